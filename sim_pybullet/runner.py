@@ -1,0 +1,193 @@
+"""The closed loop: observe -> driver.act(observation) -> world step, recorded in an EpisodeLog."""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+import numpy as np
+
+from .lidar import Lidar, LidarConfig, LidarScan
+from .route import Route
+from .state import Command, EgoState
+from .traffic import LqrPathFollower
+
+if TYPE_CHECKING:
+    from .scenarios.base import Scenario
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a driver sees at one control tick."""
+
+    t_s: float
+    ego: EgoState
+    steering_rad: float  # the ego's current (rate-limited) steering angle
+    route: Route  # reference route, world frame
+    ref_speed_mps: float
+    scan: LidarScan | None  # None unless the driver asks for lidar
+
+
+@runtime_checkable
+class Driver(Protocol):
+    """Anything that turns observations into commands."""
+
+    name: str
+    needs_lidar: bool
+
+    def reset(self, scenario: "Scenario") -> None:
+        """Called once before the episode; privileged drivers may read the scenario."""
+
+    def act(self, observation: Observation) -> Command: ...
+
+
+class ReferenceDriver:
+    """Tracks the reference route at the reference speed and ignores everything else."""
+
+    name = "reference"
+    needs_lidar = False
+
+    def __init__(self) -> None:
+        self._follower: LqrPathFollower | None = None
+
+    def reset(self, scenario: "Scenario") -> None:
+        self._follower = LqrPathFollower(scenario.ego.params.wheelbase_m, dt_s=scenario.world.control_dt_s)
+
+    def act(self, observation: Observation) -> Command:
+        return self._follower.command(observation.ego, observation.route, observation.ref_speed_mps)
+
+
+@dataclass(frozen=True)
+class Contact:
+    """The start of a contact between the ego and another body."""
+
+    t_s: float
+    body_id: int
+    name: str  # vehicle name, or the static box's kind
+    kind: str  # "vehicle" | "static"
+
+
+@dataclass
+class EpisodeLog:
+    """Everything recorded in one episode; arrays have one row per control tick (T).
+
+    ego: (T, 5) ``[x, y, v, phi, yaw_rate]`` before the tick's command; command: (T, 2)
+    ``[v_cmd, delta_cmd]`` as the driver gave it; agents: (T, M, 4) ``[x, y, phi, v]`` of the
+    other vehicles; gap_m: (T,) closest distance between the ego's and any other vehicle's
+    collision shapes after the tick (inf beyond 30 m); tick_s: (T,) wall time of the driver's act.
+    """
+
+    scenario: str
+    seed: int
+    driver: str
+    dt_s: float
+    route_xy: np.ndarray
+    ref_speed_mps: float
+    safe_gap_m: float
+    agent_names: list[str]
+    t_s: list[float] = field(default_factory=list)
+    ego: list[np.ndarray] = field(default_factory=list)
+    command: list[tuple[float, float]] = field(default_factory=list)
+    agents: list[np.ndarray] = field(default_factory=list)
+    gap_m: list[float] = field(default_factory=list)
+    tick_s: list[float] = field(default_factory=list)
+    contacts: list[Contact] = field(default_factory=list)
+    lidar_snapshots: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, (N, 3) world)
+    completion: float = 0.0
+    end_reason: str = "running"  # route_completed | collision | timeout | error
+    error: str | None = None
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        m = len(self.agent_names)
+        return {"t_s": np.asarray(self.t_s), "ego": np.asarray(self.ego).reshape(-1, 5),
+                "command": np.asarray(self.command).reshape(-1, 2),
+                "agents": np.asarray(self.agents).reshape(-1, m, 4),
+                "gap_m": np.asarray(self.gap_m), "tick_s": np.asarray(self.tick_s)}
+
+    @property
+    def collisions(self) -> int:
+        """Distinct contact events with other participants."""
+        return sum(c.kind == "vehicle" for c in self.contacts)
+
+    @property
+    def static_collisions(self) -> int:
+        return sum(c.kind == "static" for c in self.contacts)
+
+    @property
+    def min_gap_m(self) -> float:
+        return float(min(self.gap_m)) if self.gap_m else float("inf")
+
+    @property
+    def duration_s(self) -> float:
+        return float(len(self.t_s) * self.dt_s)
+
+
+def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConfig | None = None,
+                lidar_rng: np.random.Generator | None = None,
+                snapshot_times_s: tuple[float, ...] = ()) -> EpisodeLog:
+    """Drive ``scenario`` with ``driver`` until the route is completed, a collision (when the
+    scenario stops on one) or the timeout. A failure inside the loop (a PyBullet error, a
+    driver exception) ends the episode with ``end_reason='error'`` and the message recorded."""
+    world, ego = scenario.world, scenario.ego
+    others = [a.vehicle for a in scenario.traffic]
+    names = {v.body_id: v.name for v in others}
+    static_kinds = dict(zip(world.static_ids, (b.kind for b in world.layout.boxes)))
+    log = EpisodeLog(scenario.name, scenario.seed, driver.name, world.control_dt_s,
+                     scenario.route.points.copy(), scenario.ref_speed_mps, scenario.safe_gap_m,
+                     [v.name for v in others])
+    lidar = None
+    if driver.needs_lidar or snapshot_times_s:
+        lidar = Lidar(ego, lidar_config, rng=lidar_rng)
+    snapshots = sorted(snapshot_times_s)
+    touching: set[int] = set()
+    n_ticks = int(round(scenario.episode_s / world.control_dt_s))
+    goal_s = scenario.route.length_m - scenario.goal_margin_m
+    try:
+        driver.reset(scenario)
+        for _ in range(n_ticks):
+            t = world.time_s
+            state = ego.state()
+            scan = lidar.scan() if lidar is not None and (driver.needs_lidar or
+                                                          (snapshots and t >= snapshots[0] - 1e-9)) else None
+            if scan is not None and snapshots and t >= snapshots[0] - 1e-9:
+                snapshots.pop(0)
+                log.lidar_snapshots.append((t, scan.points_world()))
+            obs = Observation(t, state, ego.steering_rad(), scenario.route, scenario.ref_speed_mps,
+                              scan if driver.needs_lidar else None)
+            t0 = time.perf_counter()
+            command = driver.act(obs)
+            log.tick_s.append(time.perf_counter() - t0)
+            ego.set_command(command)
+            for agent in scenario.traffic:
+                agent.update(t)
+            log.t_s.append(t)
+            log.ego.append(np.array([state.x_m, state.y_m, state.v_mps, state.phi_rad,
+                                     state.yaw_rate_radps]))
+            log.command.append((command.v_mps, command.delta_rad))
+            log.agents.append(np.array([[s.x_m, s.y_m, s.phi_rad, s.v_mps]
+                                        for s in (v.state() for v in others)]).reshape(-1, 4))
+            world.step()
+            log.gap_m.append(min((world.gap_m(ego.body_id, v.body_id) for v in others),
+                                 default=float("inf")))
+            now = world.contacts(ego.body_id)
+            for body in sorted(now - touching):
+                kind = "vehicle" if body in names else "static"
+                log.contacts.append(Contact(world.time_s, body, names.get(body, static_kinds.get(body, "?")), kind))
+            touching = now
+            after = ego.state()
+            s_now = scenario.route.project(np.array([after.x_m, after.y_m])).s_m
+            log.completion = max(log.completion, min(1.0, s_now / goal_s))
+            if log.contacts and scenario.stop_on_collision:
+                log.end_reason = "collision"
+                break
+            if s_now >= goal_s:
+                log.end_reason = "route_completed"
+                break
+        else:
+            log.end_reason = "timeout"
+    except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop a rollout
+        log.end_reason = "error"
+        log.error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}"
+    return log

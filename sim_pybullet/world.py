@@ -1,0 +1,94 @@
+"""The PyBullet world: one DIRECT client per World, fixed 240 Hz physics under a 10 Hz tick."""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+
+from .layout import Layout
+from .state import EgoState
+from .vehicle import Vehicle, VehicleParams
+
+GROUND_FRICTION = 1.0
+
+
+class World:
+    """A physics client holding the ground, the static scenery of a ``Layout`` and vehicles.
+
+    Several worlds can live in one process: every PyBullet call names this world's client.
+    Use it as a context manager (or call ``close``) so the client is released.
+    """
+
+    def __init__(self, layout: Layout, *, physics_dt_s: float = 1.0 / 240.0,
+                 control_dt_s: float = 0.1):
+        substeps = control_dt_s / physics_dt_s
+        if physics_dt_s <= 0 or control_dt_s <= 0 or abs(substeps - round(substeps)) > 1e-6:
+            raise ValueError(f"control_dt_s={control_dt_s} must be a positive multiple of "
+                             f"physics_dt_s={physics_dt_s}")
+        self.layout = layout
+        self.physics_dt_s = physics_dt_s
+        self.control_dt_s = control_dt_s
+        self.substeps = int(round(substeps))
+        self.time_s = 0.0
+        self.client = p.connect(p.DIRECT)
+        c = self.client
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setTimeStep(physics_dt_s, physicsClientId=c)
+        plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
+        self.ground_id = p.createMultiBody(0, plane, physicsClientId=c)
+        p.changeDynamics(self.ground_id, -1, lateralFriction=GROUND_FRICTION, physicsClientId=c)
+        self.static_ids: list[int] = []
+        for box in layout.boxes:
+            shape = p.createCollisionShape(
+                p.GEOM_BOX, halfExtents=[box.length_m / 2, box.width_m / 2, box.height_m / 2],
+                physicsClientId=c)
+            self.static_ids.append(p.createMultiBody(
+                0, shape, basePosition=[box.x_m, box.y_m, box.height_m / 2],
+                baseOrientation=p.getQuaternionFromEuler([0, 0, box.yaw_rad]), physicsClientId=c))
+        self.vehicles: list[Vehicle] = []
+
+    def add_vehicle(self, state: EgoState, params: VehicleParams | None = None,
+                    name: str = "car") -> Vehicle:
+        vehicle = Vehicle(self.client, params or VehicleParams(), state, name=name)
+        self.vehicles.append(vehicle)
+        return vehicle
+
+    def step(self) -> None:
+        """Advance one control tick: every vehicle's motors follow its command, substep by
+        substep, under the acceleration and steering-rate limits."""
+        c = self.client
+        for _ in range(self.substeps):
+            for v in self.vehicles:
+                v.apply(self.physics_dt_s)
+            p.stepSimulation(physicsClientId=c)
+        self.time_s += self.control_dt_s
+
+    def contacts(self, body_id: int) -> set[int]:
+        """Bodies other than the ground touching ``body_id`` now."""
+        pts = p.getContactPoints(bodyA=body_id, physicsClientId=self.client)
+        return {cp[2] for cp in pts if cp[2] != self.ground_id}
+
+    def gap_m(self, body_a: int, body_b: int, max_m: float = 30.0) -> float:
+        """Closest distance between two bodies' collision shapes, ``inf`` beyond ``max_m``;
+        0 when they touch or overlap."""
+        pts = p.getClosestPoints(body_a, body_b, max_m, physicsClientId=self.client)
+        if not pts:
+            return float("inf")
+        return max(0.0, min(cp[8] for cp in pts))
+
+    def close(self) -> None:
+        if self.client is not None and self.client >= 0:
+            try:
+                p.disconnect(physicsClientId=self.client)
+            except p.error:
+                pass
+            self.client = -1
+
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        self.close()
