@@ -100,10 +100,10 @@ class EpisodeLog:
     error: str | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        m = len(self.agent_names)
-        return {"t_s": np.asarray(self.t_s), "ego": np.asarray(self.ego).reshape(-1, 5),
-                "command": np.asarray(self.command).reshape(-1, 2),
-                "agents": np.asarray(self.agents).reshape(-1, m, 4),
+        n, m = len(self.t_s), len(self.agent_names)
+        return {"t_s": np.asarray(self.t_s), "ego": np.asarray(self.ego).reshape(n, 5),
+                "command": np.asarray(self.command).reshape(n, 2),
+                "agents": np.asarray(self.agents).reshape(n, m, 4),
                 "gap_m": np.asarray(self.gap_m), "tick_s": np.asarray(self.tick_s)}
 
     @property

@@ -1,0 +1,4 @@
+# scenarios.build("multi_vehicle", seed, **params); params override the builder's keyword ranges,
+# e.g. +scenario.params.ego_speed_mps=[9,10]
+name: multi_vehicle
+params: {}

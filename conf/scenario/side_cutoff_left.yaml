@@ -1,0 +1,4 @@
+# scenarios.build("side_cutoff_left", seed, **params); params override the builder's keyword ranges,
+# e.g. +scenario.params.ego_speed_mps=[9,10]
+name: side_cutoff_left
+params: {}
