@@ -78,7 +78,7 @@ register_configs()
 
 
 def make_config(**overrides: Any) -> DictConfig:
-    """A validated-typed ``RolloutConfig`` from plain keyword arguments, without Hydra;
+    """A type-checked ``RolloutConfig`` from plain keyword arguments, without Hydra;
     ``scenario`` may be a name (``make_config(scenario="overtake", seeds=1, out_dir=d)``)."""
     scenario = overrides.get("scenario")
     if isinstance(scenario, str):

@@ -67,6 +67,8 @@ class Contact:
     body_id: int
     name: str  # vehicle name, or the static box's kind
     kind: str  # "vehicle" | "static"
+    x_m: float  # a contact point on the ego, world frame
+    y_m: float
 
 
 @dataclass
@@ -172,10 +174,11 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
             log.gap_m.append(min((world.gap_m(ego.body_id, v.body_id) for v in others),
                                  default=float("inf")))
             now = world.contacts(ego.body_id)
-            for body in sorted(now - touching):
+            for body in sorted(now.keys() - touching):
                 kind = "vehicle" if body in names else "static"
-                log.contacts.append(Contact(world.time_s, body, names.get(body, static_kinds.get(body, "?")), kind))
-            touching = now
+                log.contacts.append(Contact(world.time_s, body, names.get(body, static_kinds.get(body, "?")),
+                                            kind, *now[body]))
+            touching = set(now)
             after = ego.state()
             s_now = scenario.route.project(np.array([after.x_m, after.y_m])).s_m
             log.completion = max(log.completion, min(1.0, s_now / goal_s))

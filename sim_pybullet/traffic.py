@@ -62,9 +62,9 @@ class SpeedProfile:
 class LqrPathFollower:
     """Tracks a route at a speed: LQR steering (gains scheduled over speed) and PI speed."""
 
-    def __init__(self, wheelbase_m: float, *, q_lateral: float = 1.0, q_heading: float = 2.0,
-                 r_steer: float = 4.0, kp_speed: float = 0.5, ki_speed: float = 0.2,
-                 dt_s: float = 0.1, max_speed_mps: float = 25.0):
+    def __init__(self, wheelbase_m: float, *, q_lateral: float = 1.0, q_heading: float = 8.0,
+                 r_steer: float = 4.0, r_speed_ref_mps: float = 4.0, kp_speed: float = 0.5,
+                 ki_speed: float = 0.2, dt_s: float = 0.1, max_speed_mps: float = 25.0):
         self.wheelbase_m = wheelbase_m
         self.dt_s = dt_s
         self.kp_speed = kp_speed
@@ -74,7 +74,11 @@ class LqrPathFollower:
         for v in self._speeds:
             A = np.array([[0.0, v], [0.0, 0.0]])
             B = np.array([[0.0], [v / wheelbase_m]])
-            K, _, _ = control.lqr(A, B, np.diag([q_lateral, q_heading]), np.array([[r_steer]]))
+            # Steering cost grows as v^4 above r_speed_ref_mps: it bounds the lateral
+            # acceleration asked per metre of error, so the steering-rate limit does not
+            # saturate the loop (with a constant cost it diverged from 1 m offsets at 8 m/s).
+            r = r_steer * max(1.0, v / r_speed_ref_mps) ** 4
+            K, _, _ = control.lqr(A, B, np.diag([q_lateral, q_heading]), np.array([[r]]))
             gains.append(np.asarray(K).ravel())
         self._gains = np.array(gains)  # (V, 2)
         self._integral = 0.0
@@ -93,7 +97,10 @@ class LqrPathFollower:
 
     def speed(self, state: EgoState, v_ref_mps: float) -> float:
         err = v_ref_mps - state.v_mps
-        self._integral = float(np.clip(self._integral + err * self.dt_s, -5.0, 5.0))
+        # Conditional integration: while far off (accelerating under the rate limit) the
+        # integral would only wind up and overshoot.
+        if abs(err) < 1.0:
+            self._integral = float(np.clip(self._integral + err * self.dt_s, -5.0, 5.0))
         if v_ref_mps <= 0.0:
             self._integral = 0.0
             return 0.0

@@ -211,12 +211,13 @@ class Vehicle:
     def apply(self, dt_s: float) -> None:
         """Move the internal targets one physics substep toward the command, set the motors."""
         pr = self.params
-        dv = self._command.v_mps - self._v_target
-        self._v_target += float(np.clip(dv, -pr.max_decel_mps2 * dt_s, pr.max_accel_mps2 * dt_s))
-        dd = self._command.delta_rad - self._delta_target
+        v_old, d_old = self._v_target, self._delta_target
+        dv = self._command.v_mps - v_old
+        self._v_target += min(max(dv, -pr.max_decel_mps2 * dt_s), pr.max_accel_mps2 * dt_s)
         step = pr.max_steer_rate_radps * dt_s
-        self._delta_target += float(np.clip(dd, -step, step))
-        self._set_motors(self._v_target, self._delta_target)
+        self._delta_target += min(max(self._command.delta_rad - d_old, -step), step)
+        if self._v_target != v_old or self._delta_target != d_old:  # motors keep their targets
+            self._set_motors(self._v_target, self._delta_target)
 
     def _set_motors(self, v: float, delta: float) -> None:
         pr = self.params

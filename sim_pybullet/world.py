@@ -19,17 +19,21 @@ class World:
     Use it as a context manager (or call ``close``) so the client is released.
     """
 
+    client: int = -1  # class default, so that close() works on a half-built World
+
     def __init__(self, layout: Layout, *, physics_dt_s: float = 1.0 / 240.0,
                  control_dt_s: float = 0.1):
+        if not (physics_dt_s > 0 and control_dt_s > 0):
+            raise ValueError(f"control_dt_s={control_dt_s} and physics_dt_s={physics_dt_s} must be > 0")
         substeps = control_dt_s / physics_dt_s
-        if physics_dt_s <= 0 or control_dt_s <= 0 or abs(substeps - round(substeps)) > 1e-6:
+        if round(substeps) < 1 or abs(substeps - round(substeps)) > 1e-6:
             raise ValueError(f"control_dt_s={control_dt_s} must be a positive multiple of "
                              f"physics_dt_s={physics_dt_s}")
         self.layout = layout
         self.physics_dt_s = physics_dt_s
         self.control_dt_s = control_dt_s
         self.substeps = int(round(substeps))
-        self.time_s = 0.0
+        self.tick = 0  # control ticks done; time is derived so it does not drift (10 x 0.1 != 1.0)
         self.client = p.connect(p.DIRECT)
         c = self.client
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -61,12 +65,17 @@ class World:
             for v in self.vehicles:
                 v.apply(self.physics_dt_s)
             p.stepSimulation(physicsClientId=c)
-        self.time_s += self.control_dt_s
+        self.tick += 1
 
-    def contacts(self, body_id: int) -> set[int]:
-        """Bodies other than the ground touching ``body_id`` now."""
+    @property
+    def time_s(self) -> float:
+        return self.tick * self.control_dt_s
+
+    def contacts(self, body_id: int) -> dict[int, tuple[float, float]]:
+        """Bodies other than the ground touching ``body_id`` now, each with one contact
+        point's world xy (on ``body_id``)."""
         pts = p.getContactPoints(bodyA=body_id, physicsClientId=self.client)
-        return {cp[2] for cp in pts if cp[2] != self.ground_id}
+        return {cp[2]: (cp[5][0], cp[5][1]) for cp in pts if cp[2] != self.ground_id}
 
     def gap_m(self, body_a: int, body_b: int, max_m: float = 30.0) -> float:
         """Closest distance between two bodies' collision shapes, ``inf`` beyond ``max_m``;
@@ -77,7 +86,7 @@ class World:
         return max(0.0, min(cp[8] for cp in pts))
 
     def close(self) -> None:
-        if self.client is not None and self.client >= 0:
+        if self.client >= 0:
             try:
                 p.disconnect(physicsClientId=self.client)
             except p.error:

@@ -131,7 +131,7 @@ def test_range_noise_needs_rng_and_is_reproducible(box_world):
     assert not np.array_equal(a.ranges_m, c.ranges_m)
     hit = np.isfinite(clean.ranges_m)
     np.testing.assert_array_equal(np.isfinite(a.ranges_m), hit)  # noise does not create hits
-    err = (a.ranges_m - clean.ranges_m)[hit]
+    err = a.ranges_m[hit] - clean.ranges_m[hit]
     assert hit.sum() > 50
     assert 0.03 < np.std(err) < 0.07  # about the configured 0.05 m
     assert np.all(np.abs(err) < 5 * 0.05)

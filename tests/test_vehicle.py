@@ -198,8 +198,8 @@ def _construction_error(**kwargs) -> type | None:
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.parametrize("physics_dt, control_dt", [
     (1 / 240, 0.105), (0.01, 0.015), (1 / 240, -0.1),
-    # world.py divides by physics_dt_s before validating it: ZeroDivisionError (bug, reported).
-    pytest.param(0.0, 0.1, marks=pytest.mark.xfail(strict=False, reason="world.py divides before validating")),
+    (0.0, 0.1),
+    (0.1, 1e-8),  # would round to 0 substeps: step() would not advance the physics
 ])
 def test_world_rejects_bad_time_steps(physics_dt, control_dt):
     assert _construction_error(physics_dt_s=physics_dt, control_dt_s=control_dt) is ValueError
@@ -241,5 +241,5 @@ def test_separate_cars_have_no_contact(world):
     a = world.add_vehicle(EgoState(0.0, 0.0, 0.0, 0.0), name="a")
     b = world.add_vehicle(EgoState(0.0, 4.0, 0.0, 0.0), name="b")
     world.step()
-    assert world.contacts(a.body_id) == set()
+    assert world.contacts(a.body_id) == {}
     assert world.gap_m(a.body_id, b.body_id) == pytest.approx(4.0 - PARAMS.width_m, abs=0.05)

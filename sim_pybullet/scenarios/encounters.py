@@ -10,9 +10,6 @@ from ..traffic import SpeedProfile
 from .base import (EGO_START_S_M, ScenarioBuilder, ego_arrival_s, lane_change_offsets, offset_route,
                    start_delay_s)
 
-EGO_CENTRE_AHEAD_M = 1.3  # body centre ahead of the rear axle (VehicleParams at scale 8)
-
-
 def slow_leader(b: ScenarioBuilder, road: Road, ego_s0_m: float, *, name: str = "lead",
                 gap_m: tuple[float, float] = (25.0, 45.0), start_speed_mps: tuple[float, float] = (1.0, 3.0),
                 top_speed_mps: tuple[float, float] = (3.5, 5.5),
@@ -68,13 +65,14 @@ def crossing(b: ScenarioBuilder, main: Road, cross: Road, ego_s0_m: float, ego_s
     conflict_main_s = float(rel @ np.array([c, s]))
     rel_c = main.point(conflict_main_s, main.lane_offset_m(0)) - np.array(cross.start_xy)
     conflict_cross_s = float(rel_c @ np.array([np.cos(cross.heading_rad), np.sin(cross.heading_rad)]))
-    t_conflict = ego_arrival_s(conflict_main_s - EGO_CENTRE_AHEAD_M - ego_s0_m, ego_speed_mps) + dt
+    centre_ahead = b.params.centre_offset_m  # body centre ahead of the rear axle
+    t_conflict = ego_arrival_s(conflict_main_s - centre_ahead - ego_s0_m, ego_speed_mps) + dt
     t_go = start_delay_s(wait, v, acc, t_conflict)
     if t_go < 0.5:  # the ego arrives too soon to start that far out: start closer, at once
         t_go = 0.5
         wait = float(SpeedProfile.ramp(0.0, v, acc, t_start_s=t_go).distance(t_conflict))
     b.info[f"{name}_start_s"] = t_go
-    spawn = conflict_cross_s - EGO_CENTRE_AHEAD_M - wait
+    spawn = conflict_cross_s - centre_ahead - wait
     if spawn < 0.0:
         raise ValueError(f"side road {cross.name!r} too short to spawn {name} {wait:.0f} m out")
     b.add_agent(name, cross.lane_route(0, s0_m=spawn), SpeedProfile.ramp(0.0, v, acc, t_start_s=t_go))
@@ -95,13 +93,14 @@ def rear_passer(b: ScenarioBuilder, road: Road, ego_s0_m: float, ego_speed_mps: 
     t_pass = gap / (v - ego_speed_mps)
     s_pass = s0 + v * t_pass
     # It travels ``ratio`` metres per metre gained on the ego: be out before its front reaches
-    # the ego's rear (4.5 m before alignment) and cut in once its rear clears the ego's front.
+    # the ego's rear (one car length before alignment) and cut in once its rear clears the ego's front.
     ratio = v / (v - ego_speed_mps)
+    length = b.params.length_m
     s = np.arange(s0, road.length_m, 0.5)
     base = road.lane_offset_m(0)
     ramp = max(30.0, 3.5 * v)  # keeps the lane change's lateral acceleration near 1 m/s^2
-    lateral = lane_change_offsets(s, base, base + offset, s_pass - 4.5 * ratio - 15.0 - ramp, ramp,
-                                  s_pass + 4.5 * ratio + 10.0, ramp)
+    lateral = lane_change_offsets(s, base, base + offset, s_pass - length * ratio - 15.0 - ramp, ramp,
+                                  s_pass + length * ratio + 10.0, ramp)
     b.add_agent(name, offset_route(road, s, lateral), SpeedProfile.constant(v))
 
 
