@@ -70,6 +70,8 @@ class LidarScan:
     points: (N, 3) hit points in the sensor frame (x forward, y left, z up), N hits.
     point_body_ids: (N,) body hit by each point.
     sensor_to_world: (4, 4) homogeneous pose of the sensor at the time of the cast.
+    mount_xyz: (3,) the sensor's position in the vehicle base frame (ground level under the
+        rear axle, axes aligned with the sensor's): ``points + mount_xyz`` is the ego frame.
     """
 
     ranges_m: np.ndarray
@@ -77,6 +79,7 @@ class LidarScan:
     points: np.ndarray
     point_body_ids: np.ndarray
     sensor_to_world: np.ndarray
+    mount_xyz: np.ndarray
 
     def points_world(self) -> np.ndarray:
         """(N, 3) hit points in the world frame."""
@@ -136,7 +139,7 @@ class Lidar:
         points = self.directions[hit] * ranges[hit, None]
         return LidarScan(ranges.reshape(cfg.channels, cfg.azimuth_steps),
                          ids.reshape(cfg.channels, cfg.azimuth_steps), points, ids[hit],
-                         self.sensor_to_world())
+                         self.sensor_to_world(), self.mount_xyz)
 
     def sensor_to_world(self) -> np.ndarray:
         pos, quat = p.getBasePositionAndOrientation(self.vehicle.body_id, physicsClientId=self.client)

@@ -78,7 +78,8 @@ class EpisodeLog:
     ego: (T, 5) ``[x, y, v, phi, yaw_rate]`` before the tick's command; command: (T, 2)
     ``[v_cmd, delta_cmd]`` as the driver gave it; agents: (T, M, 4) ``[x, y, phi, v]`` of the
     other vehicles; gap_m: (T,) closest distance between the ego's and any other vehicle's
-    collision shapes after the tick (inf beyond 30 m); tick_s: (T,) wall time of the driver's act.
+    collision shapes after the tick (inf beyond 30 m); tick_s: (T,) wall time of the driver's act;
+    stage_s: wall time summed per stage of the loop (lidar cast, driver, traffic, physics).
     """
 
     scenario: str
@@ -97,6 +98,8 @@ class EpisodeLog:
     tick_s: list[float] = field(default_factory=list)
     contacts: list[Contact] = field(default_factory=list)
     lidar_snapshots: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, (N, 3) world)
+    stage_s: dict[str, float] = field(default_factory=lambda: {"lidar": 0.0, "driver": 0.0,
+                                                                 "traffic": 0.0, "physics": 0.0})
     completion: float = 0.0
     end_reason: str = "running"  # route_completed | collision | timeout | error
     error: str | None = None
@@ -151,8 +154,10 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
         for _ in range(n_ticks):
             t = world.time_s
             state = ego.state()
+            t0 = time.perf_counter()
             scan = lidar.scan() if lidar is not None and (driver.needs_lidar or
                                                           (snapshots and t >= snapshots[0] - 1e-9)) else None
+            log.stage_s["lidar"] += time.perf_counter() - t0
             if scan is not None and snapshots and t >= snapshots[0] - 1e-9:
                 snapshots.pop(0)
                 log.lidar_snapshots.append((t, scan.points_world()))
@@ -160,17 +165,22 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
                               scan if driver.needs_lidar else None)
             t0 = time.perf_counter()
             command = driver.act(obs)
-            log.tick_s.append(time.perf_counter() - t0)
+            t1 = time.perf_counter()
+            log.tick_s.append(t1 - t0)
+            log.stage_s["driver"] += t1 - t0
             ego.set_command(command)
             for agent in scenario.traffic:
                 agent.update(t)
+            log.stage_s["traffic"] += time.perf_counter() - t1
             log.t_s.append(t)
             log.ego.append(np.array([state.x_m, state.y_m, state.v_mps, state.phi_rad,
                                      state.yaw_rate_radps]))
             log.command.append((command.v_mps, command.delta_rad))
             log.agents.append(np.array([[s.x_m, s.y_m, s.phi_rad, s.v_mps]
                                         for s in (v.state() for v in others)]).reshape(-1, 4))
+            t0 = time.perf_counter()
             world.step()
+            log.stage_s["physics"] += time.perf_counter() - t0
             log.gap_m.append(min((world.gap_m(ego.body_id, v.body_id) for v in others),
                                  default=float("inf")))
             now = world.contacts(ego.body_id)
