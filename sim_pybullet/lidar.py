@@ -105,9 +105,11 @@ class Lidar:
         self.directions = cfg.directions()
         ends = self.mount_xyz + self.directions * cfg.max_range_m
         n = cfg.n_rays
+        # Contiguous float64 arrays: PyBullet parses them faster than lists (measured 5.5 vs
+        # 6.3 ms for 11,520 rays in an empty world).
         self._batches = [(slice(i, min(i + MAX_RAYS_PER_BATCH, n)),
-                          [self.mount_xyz.tolist()] * (min(i + MAX_RAYS_PER_BATCH, n) - i),
-                          ends[i:i + MAX_RAYS_PER_BATCH].tolist())
+                          np.ascontiguousarray(np.broadcast_to(self.mount_xyz, (min(i + MAX_RAYS_PER_BATCH, n) - i, 3))),
+                          np.ascontiguousarray(ends[i:i + MAX_RAYS_PER_BATCH]))
                          for i in range(0, n, MAX_RAYS_PER_BATCH)]
         body = vehicle.body_id
         for link in range(-1, p.getNumJoints(body, physicsClientId=self.client)):

@@ -1,0 +1,57 @@
+"""LightningDataModule over the generated dataset: generates it when missing, splits 80/10/10
+by episode, and serves windows with memory-mapped shards."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+from torch.utils.data import DataLoader
+
+from .dataset import frame_stride, horizon_frames, open_splits
+from .generate import GenerationSpec, default_out_dir, generate
+
+
+class ObserveNetDataModule(L.LightningDataModule):
+    """``data_dir=None`` caches the dataset under ``outputs/datasets/<hash of the spec>``."""
+
+    def __init__(self, *, spec: GenerationSpec, data_dir: str | None = None, tau_i: int = 5,
+                 horizon_s: float = 2.0, frame_dt_s: float = 0.5, batch_size: int = 16,
+                 num_workers: int = 0, pin_memory: bool = False, split_seed: int = 0,
+                 generate_workers: int = 2):
+        super().__init__()
+        frame_stride(frame_dt_s)
+        horizon_frames(horizon_s, frame_dt_s)
+        if batch_size < 1:
+            raise ValueError(f"batch_size={batch_size} must be >= 1")
+        self.spec = spec
+        self.data_dir = Path(data_dir) if data_dir else default_out_dir(spec)
+        self.tau_i, self.horizon_s, self.frame_dt_s = tau_i, horizon_s, frame_dt_s
+        self.batch_size, self.num_workers, self.pin_memory = batch_size, num_workers, pin_memory
+        self.split_seed = split_seed
+        self.generate_workers = generate_workers
+        self.splits = None
+
+    def prepare_data(self) -> None:
+        if not (self.data_dir / "meta.json").exists():
+            generate(self.spec, self.data_dir, workers=self.generate_workers)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.splits is None:
+            self.splits = open_splits(self.data_dir, grid=self.spec.grid, tau_i=self.tau_i,
+                                      horizon_s=self.horizon_s, frame_dt_s=self.frame_dt_s,
+                                      split_seed=self.split_seed)
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        return DataLoader(self.splits[split], batch_size=self.batch_size, shuffle=shuffle,
+                          num_workers=self.num_workers, pin_memory=self.pin_memory,
+                          persistent_workers=self.num_workers > 0)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", False)

@@ -1,0 +1,180 @@
+"""Windows of the recorded dataset for training: ``tau_i`` past and ``K`` future frames.
+
+Every window lies inside one episode. Its frames are re-expressed in the ego frame at the
+window's anchor time ``t`` (the newest past frame): grids are warped with the recorded poses,
+states rotated and translated, and the reference route is rasterised in that frame.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from ..perception import GridSpec, rasterise_route, warp_grids
+from .format import REPAIR_HINT, DatasetError, read_shard, shard_name, unpack_grids
+
+TICK_DT_S = 0.1  # the simulator's control tick: one recorded sample per tick
+
+
+def frame_stride(frame_dt_s: float, tick_dt_s: float = TICK_DT_S) -> int:
+    """Ticks per predictor frame; ``frame_dt_s`` must be a positive multiple of the tick."""
+    ratio = frame_dt_s / tick_dt_s
+    if frame_dt_s <= 0 or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
+        raise ValueError(f"frame_dt_s={frame_dt_s} must be a positive multiple of the {tick_dt_s} s control tick")
+    return int(round(ratio))
+
+
+def horizon_frames(horizon_s: float, frame_dt_s: float) -> int:
+    """K = horizon_s / frame_dt_s, which must be a positive integer."""
+    k = horizon_s / frame_dt_s
+    if horizon_s <= 0 or round(k) < 1 or abs(k - round(k)) > 1e-6:
+        raise ValueError(f"horizon_s={horizon_s} must be a positive multiple of frame_dt_s={frame_dt_s}")
+    return int(round(k))
+
+
+def to_frame(states: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """World-frame states (T, 4) ``[x, y, v, phi]`` in the ego frame at ``pose`` (x, y, phi)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    dx, dy = states[:, 0] - pose[0], states[:, 1] - pose[1]
+    out = np.empty_like(states)
+    out[:, 0] = c * dx + s * dy
+    out[:, 1] = -s * dx + c * dy
+    out[:, 2] = states[:, 2]
+    out[:, 3] = (states[:, 3] - pose[2] + np.pi) % (2 * np.pi) - np.pi
+    return out
+
+
+@dataclass(frozen=True)
+class EpisodeRef:
+    shard: int  # index into the dataset's shard list
+    episode: int  # index within the shard
+    scenario: str
+    seed: int
+    start: int
+    length: int
+
+
+def list_episodes(root: Path) -> tuple[list[Path], list[EpisodeRef]]:
+    """The shards and episodes of a complete dataset; DatasetError naming the file if not."""
+    root = Path(root)
+    meta_path = root / "meta.json"
+    if not root.is_dir():
+        raise DatasetError(f"dataset directory {root} does not exist; generate it with "
+                           f"`python -m observenet.data.generate out_dir={root}`")
+    if not meta_path.exists():
+        raise DatasetError(f"{meta_path} is missing: the dataset is incomplete; {REPAIR_HINT} (out_dir={root})")
+    meta = json.loads(meta_path.read_text())
+    paths, refs = [], []
+    for i, sh in enumerate(meta["shards"]):
+        path = root / sh["name"]
+        shard = read_shard(path)
+        paths.append(path)
+        for j, e in enumerate(shard.episodes):
+            refs.append(EpisodeRef(i, j, e.scenario, e.seed, e.start, e.length))
+    return paths, refs
+
+
+def split_episodes(refs: list[EpisodeRef], seed: int = 0,
+                   fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)) -> dict[str, list[EpisodeRef]]:
+    """80/10/10 by episode (never by window): a seeded permutation cut at the fractions, each
+    split non-empty when there are at least three episodes."""
+    order = np.random.default_rng(seed).permutation(len(refs))
+    n = len(refs)
+    n_val = max(1, int(round(fractions[1] * n))) if n >= 3 else 0
+    n_test = max(1, int(round(fractions[2] * n))) if n >= 3 else 0
+    n_train = n - n_val - n_test
+    idx = {"train": order[:n_train], "val": order[n_train:n_train + n_val], "test": order[n_train + n_val:]}
+    return {k: [refs[i] for i in sorted(v)] for k, v in idx.items()}
+
+
+class WindowDataset(Dataset):
+    """Windows over ``episodes`` of the dataset at ``root``.
+
+    Each item is a dict of float32 tensors:
+      past_grids (tau_i, H, W), future_grids (K, H, W), route (H, W) in {0, 1};
+      past_states (tau_i, 4), future_states (K, 4): ``[x, y, v, phi]`` in the anchor frame;
+      future_moving (K, H, W) only with ``with_moving`` (evaluation label, never an input).
+    Shards are memory-mapped lazily in each DataLoader worker.
+    """
+
+    def __init__(self, root: str | Path, episodes: list[EpisodeRef], *, shard_paths: list[Path],
+                 grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float, with_moving: bool = False):
+        if tau_i < 1:
+            raise ValueError(f"tau_i={tau_i} must be >= 1")
+        self.root = Path(root)
+        self.grid = grid
+        self.tau_i = tau_i
+        self.stride = frame_stride(frame_dt_s)
+        self.k = horizon_frames(horizon_s, frame_dt_s)
+        self.with_moving = with_moving
+        self.shard_paths = list(shard_paths)
+        before, after = (tau_i - 1) * self.stride, self.k * self.stride
+        anchors = [np.stack([np.full(e.length - before - after, e.shard),
+                             np.arange(e.start + before, e.start + e.length - after),
+                             np.full(e.length - before - after, e.episode)], 1)
+                   for e in episodes if e.length > before + after]
+        self.index = np.concatenate(anchors) if anchors else np.zeros((0, 3), np.int64)
+        self._shards: dict[int, object] = {}
+        self._pid = None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _shard(self, i: int):
+        if self._pid != os.getpid():  # memory maps are per process: reopen in each worker
+            self._shards, self._pid = {}, os.getpid()
+        if i not in self._shards:
+            self._shards[i] = read_shard(self.shard_paths[i], grid_shape=(self.grid.cells, self.grid.cells))
+        return self._shards[i]
+
+    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        shard_i, t, ep = (int(v) for v in self.index[item])
+        shard = self._shard(shard_i)
+        a = shard.arrays
+        past = np.arange(t - (self.tau_i - 1) * self.stride, t + 1, self.stride)
+        future = np.arange(t + self.stride, t + (self.k + 1) * self.stride, self.stride)
+        states = np.asarray(a["states"][past[0]:future[-1] + 1], np.float64)
+        off = past[0]
+        poses = states[:, [0, 1, 3]]
+        anchor = poses[t - off]
+        w = self.grid.cells
+        rows = np.concatenate([past, future])
+        grids = unpack_grids(np.asarray(a["grids"][rows]), w)
+        warped = warp_grids(grids, poses[rows - off], anchor, self.grid)
+        e = shard.meta["episodes"][ep]
+        route = np.asarray(a["routes"][e["route_start"]:e["route_start"] + e["route_length"]], np.float64)
+        out = {
+            "past_grids": torch.from_numpy(warped[:self.tau_i].astype(np.float32)),
+            "future_grids": torch.from_numpy(warped[self.tau_i:].astype(np.float32)),
+            "route": torch.from_numpy(rasterise_route(route, anchor, self.grid).astype(np.float32)),
+            "past_states": torch.from_numpy(to_frame(states[past - off], anchor).astype(np.float32)),
+            "future_states": torch.from_numpy(to_frame(states[future - off], anchor).astype(np.float32)),
+        }
+        if self.with_moving:
+            moving = unpack_grids(np.asarray(a["moving"][future]), w)
+            out["future_moving"] = torch.from_numpy(
+                warp_grids(moving, poses[future - off], anchor, self.grid).astype(np.float32))
+        return out
+
+
+def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float,
+                split_seed: int = 0, with_moving: bool = False) -> dict[str, WindowDataset]:
+    paths, refs = list_episodes(Path(root))
+    meta = json.loads((Path(root) / paths[0].name / "meta.json").read_text())
+    if tuple(meta["grid_shape"]) != (grid.cells, grid.cells):
+        raise DatasetError(f"{paths[0] / 'meta.json'}: the dataset's grids are {tuple(meta['grid_shape'])} cells, "
+                           f"the config asks for {(grid.cells, grid.cells)}; point data_dir at a dataset made "
+                           f"with this grid, or let the DataModule generate one")
+    return {name: WindowDataset(root, eps, shard_paths=paths, grid=grid, tau_i=tau_i, horizon_s=horizon_s,
+                                frame_dt_s=frame_dt_s, with_moving=with_moving or name == "test")
+            for name, eps in split_episodes(refs, split_seed).items()}
+
+
+__all__ = ["WindowDataset", "EpisodeRef", "frame_stride", "horizon_frames", "list_episodes", "open_splits",
+           "split_episodes", "to_frame", "shard_name"]

@@ -1,0 +1,302 @@
+"""Dataset generation: the privileged expert drives the scenarios while the lidar and the
+perception stage record one occupancy grid and state per 10 Hz tick.
+
+    python -m observenet.data.generate n_samples=90000 workers=2 out_dir=DIR
+    python -m observenet.data.generate -m shard_index=0,1,2,3 num_shards=4   # fan out (cluster)
+
+The dataset is cut into shards of ``samples_per_shard`` samples; shard ``k`` is a pure
+function of the config and ``k`` (its episodes' scenarios and seeds derive from ``seed`` and
+``k``), so shards can be generated in any order, by any process, on any machine, and the same
+config always gives byte-identical shards. A job handles the shards ``k`` with
+``k % num_shards == shard_index``; locally a process pool of ``workers`` runs them. Each shard
+is written under a temporary name and renamed when complete: a re-run skips complete shards
+and redoes partial ones.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from multiprocessing import Manager
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from .. import config as _config  # noqa: F401 - registers the schemas
+from ..expert import ExpertDriver
+from ..perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego
+from .format import (FORMAT_VERSION, DatasetError, EpisodeRecord, pack_grids, read_shard, shard_name,
+                     write_shard)
+
+
+@dataclass(frozen=True)
+class GenerationSpec:
+    """Everything that determines the dataset's bytes (its hash names the cache directory)."""
+
+    scenarios: tuple[str, ...]
+    n_samples: int
+    samples_per_shard: int
+    seed: int
+    grid: GridSpec = GridSpec()
+    perception: PerceptionConfig = PerceptionConfig()
+    lidar_noise_std_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        from sim_pybullet.scenarios import SCENARIOS
+
+        bad = [s for s in self.scenarios if s not in SCENARIOS]
+        if bad or not self.scenarios:
+            raise ValueError(f"scenarios={list(self.scenarios)}: unknown {bad}; valid: {', '.join(SCENARIOS)}")
+        if self.n_samples < 1:
+            raise ValueError(f"n_samples={self.n_samples} must be >= 1")
+        if self.samples_per_shard < 1:
+            raise ValueError(f"samples_per_shard={self.samples_per_shard} must be >= 1")
+        if self.seed < 0:
+            raise ValueError(f"seed={self.seed} must be >= 0")
+        if self.lidar_noise_std_m < 0:
+            raise ValueError(f"lidar_noise_std_m={self.lidar_noise_std_m} must be >= 0")
+
+    @property
+    def n_shards(self) -> int:
+        return math.ceil(self.n_samples / self.samples_per_shard)
+
+    def shard_samples(self, index: int) -> int:
+        return min(self.samples_per_shard, self.n_samples - index * self.samples_per_shard)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["scenarios"] = list(self.scenarios)
+        return d
+
+    def digest(self) -> str:
+        import hashlib
+
+        blob = json.dumps({"format_version": FORMAT_VERSION, **self.to_dict()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+    def episode(self, shard: int, j: int) -> tuple[str, int]:
+        """Scenario and scenario seed of episode ``j`` of shard ``shard``: the mix is cycled
+        so every shard holds every scenario in turn."""
+        name = self.scenarios[(shard * 7 + j) % len(self.scenarios)]
+        return name, self.seed * 1_000_000 + shard * 1_000 + j
+
+
+class Recorder:
+    """Wraps a driver: perceives every tick's lidar scan into the grid layers and records them
+    with the state, through the same ``Perception`` the closed-loop drivers use."""
+
+    needs_lidar = True
+
+    def __init__(self, driver, perception: Perception):
+        self.driver = driver
+        self.name = driver.name
+        self.perception = perception
+        self.grids: list[np.ndarray] = []
+        self.moving: list[np.ndarray] = []
+        self._moving_ids: set[int] = set()
+        self.perceive_s = 0.0
+        self.act_s = 0.0
+
+    def reset(self, scenario) -> None:
+        self._moving_ids = {a.vehicle.body_id for a in scenario.traffic}
+        self.driver.reset(scenario)
+
+    def act(self, obs):
+        t0 = time.perf_counter()
+        scan = obs.scan
+        occ, mov = self.perception.occupancy_layers(sensor_to_ego(scan.points, scan.mount_xyz),
+                                                    scan.point_body_ids, self._moving_ids)
+        self.grids.append(occ)
+        self.moving.append(mov)
+        t1 = time.perf_counter()
+        command = self.driver.act(obs)
+        self.perceive_s += t1 - t0
+        self.act_s += time.perf_counter() - t1
+        return command
+
+
+def generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None) -> dict[str, Any]:
+    """Generate shard ``index`` of ``spec`` into ``root``; returns timing shares."""
+    from sim_pybullet import scenarios
+    from sim_pybullet.lidar import LidarConfig
+    from sim_pybullet.runner import run_episode
+
+    target = spec.shard_samples(index)
+    perception = Perception(spec.grid, spec.perception)
+    lidar_cfg = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m)
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("grids", "moving", "states", "commands", "t_s", "episode", "routes")}
+    episodes: list[EpisodeRecord] = []
+    n = route_n = 0
+    timing = {"episode_s": 0.0, "perception_s": 0.0, "expert_s": 0.0, "raycast_s": 0.0, "physics_s": 0.0}
+    j = 0
+    while n < target:
+        name, seed = spec.episode(index, j)
+        t0 = time.perf_counter()
+        with scenarios.build(name, seed) as sc:
+            rec = Recorder(ExpertDriver(np.random.default_rng([spec.seed, index, j, 1])), perception)
+            log = run_episode(sc, rec, lidar_config=lidar_cfg, lidar_rng=np.random.default_rng([spec.seed, index, j, 2]))
+        timing["episode_s"] += time.perf_counter() - t0
+        timing["perception_s"] += rec.perceive_s
+        timing["expert_s"] += rec.act_s
+        timing["raycast_s"] += log.stage_s["lidar"]
+        timing["physics_s"] += log.stage_s["physics"]
+        if log.error:
+            raise RuntimeError(f"episode {name} seed {seed} (shard {index}) failed: {log.error}")
+        arr = log.arrays()
+        length = min(len(rec.grids), target - n)
+        if length > 0:
+            cols["grids"].append(pack_grids(np.stack(rec.grids[:length])))
+            cols["moving"].append(pack_grids(np.stack(rec.moving[:length])))
+            cols["states"].append(arr["ego"][:length, :4].astype(np.float32))
+            cols["commands"].append(arr["command"][:length].astype(np.float32))
+            cols["t_s"].append(arr["t_s"][:length].astype(np.float32))
+            cols["episode"].append(np.full(length, len(episodes), np.int32))
+            route = sc.route.points.astype(np.float32)
+            cols["routes"].append(route)
+            episodes.append(EpisodeRecord(name, seed, n, length, route_n, len(route), log.end_reason,
+                                          log.collisions + log.static_collisions, length < len(rec.grids),
+                                          {k: float(v) for k, v in sc.info.items()}))
+            n += length
+            route_n += len(route)
+            if progress is not None:
+                progress.put(length)
+        j += 1
+    arrays = {k: np.concatenate(v) for k, v in cols.items()}
+    write_shard(root, index, arrays, episodes, {"grid_shape": [spec.grid.cells, spec.grid.cells],
+                                                "spec_digest": spec.digest()})
+    return timing
+
+
+def _shard_complete(root: Path, index: int, spec: GenerationSpec) -> bool:
+    path = root / shard_name(index)
+    if not path.exists():
+        return False
+    try:
+        shard = read_shard(path, verify=True, grid_shape=(spec.grid.cells, spec.grid.cells))
+    except DatasetError as exc:
+        print(f"generate: rebuilding {path}: {exc}", file=sys.stderr)
+        return False
+    return shard.meta.get("spec_digest") == spec.digest() and shard.meta["n_samples"] == spec.shard_samples(index)
+
+
+def write_dataset_meta(root: Path, spec: GenerationSpec) -> None:
+    """The dataset's meta.json, once every shard is there (it lists their counts)."""
+    shards = []
+    for k in range(spec.n_shards):
+        meta = json.loads((root / shard_name(k) / "meta.json").read_text())
+        shards.append({"name": shard_name(k), "n_samples": meta["n_samples"], "n_episodes": meta["n_episodes"],
+                       "checksums": meta["checksums"]})
+    meta = {"format_version": FORMAT_VERSION, "spec": spec.to_dict(), "spec_digest": spec.digest(),
+            "n_samples": sum(s["n_samples"] for s in shards),
+            "n_episodes": sum(s["n_episodes"] for s in shards), "shards": shards}
+    tmp = root / "meta.json.partial"
+    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
+    os.replace(tmp, root / "meta.json")
+
+
+def _worker(root: str, spec: GenerationSpec, index: int, queue) -> tuple[int, dict[str, Any]]:
+    return index, generate_shard(Path(root), spec, index, queue)
+
+
+def generate(spec: GenerationSpec, out_dir: str | Path, *, workers: int = 1, shard_index: int = 0,
+             num_shards: int = 1, progress: bool = True) -> dict[str, Any]:
+    """Generate (or complete) the shards of ``spec`` this job owns; returns a summary."""
+    from tqdm import tqdm
+
+    if workers < 1:
+        raise ValueError(f"workers={workers} must be >= 1")
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise ValueError(f"shard_index={shard_index} must be in [0, num_shards={num_shards})")
+    root = Path(out_dir).expanduser()
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "spec.json").write_text(json.dumps({"spec_digest": spec.digest(), **spec.to_dict()}, indent=1))
+    mine = [k for k in range(spec.n_shards) if k % num_shards == shard_index]
+    todo = [k for k in mine if not _shard_complete(root, k, spec)]
+    skipped = len(mine) - len(todo)
+    if skipped:
+        print(f"generate: {skipped} of {len(mine)} shards already complete in {root}", file=sys.stderr)
+    total = sum(spec.shard_samples(k) for k in todo)
+    timings: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    bar = tqdm(total=total, unit="sample", desc="generate", disable=not progress, smoothing=0.1)
+    if workers == 1 or len(todo) <= 1:
+        class _Bar:
+            def put(self, k):
+                bar.update(k)
+        for k in todo:
+            timings.append(generate_shard(root, spec, k, _Bar()))
+    else:
+        with Manager() as manager, ProcessPoolExecutor(max_workers=workers) as pool:
+            queue = manager.Queue()
+            futures = [pool.submit(_worker, str(root), spec, k, queue) for k in todo]
+            pending = set(futures)
+            while pending:
+                while not queue.empty():
+                    bar.update(queue.get())
+                done = {f for f in pending if f.done()}
+                for f in done:
+                    timings.append(f.result()[1])  # re-raises a worker's exception
+                pending -= done
+                time.sleep(0.2)
+            while not queue.empty():
+                bar.update(queue.get())
+    bar.close()
+    wall = time.perf_counter() - t0
+    complete = all((root / shard_name(k)).exists() for k in range(spec.n_shards))
+    if complete:
+        write_dataset_meta(root, spec)
+    return {"out_dir": str(root), "shards_generated": len(todo), "shards_skipped": skipped,
+            "samples_generated": total, "wall_s": wall, "complete": complete, "timings": timings}
+
+
+# -- command line (Hydra stays here) ---------------------------------------------------------
+
+def spec_from_config(cfg) -> GenerationSpec:
+    """A GenerationSpec from the composed config; a bad value raises ValueError naming it."""
+    c = OmegaConf.to_container(cfg, resolve=True)
+    try:
+        grid = GridSpec(**c["grid"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"grid: {exc}") from exc
+    try:
+        perception = PerceptionConfig(**c["perception"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"perception: {exc}") from exc
+    return GenerationSpec(tuple(c["scenarios"]), c["n_samples"], c["samples_per_shard"], c["seed"],
+                          grid, perception, c["lidar_noise_std_m"])
+
+
+def default_out_dir(spec: GenerationSpec) -> Path:
+    """The dataset cache: ``outputs/datasets/<digest of the spec>``."""
+    return Path("outputs") / "datasets" / spec.digest()
+
+
+def _main(cfg) -> dict[str, Any]:
+    spec = spec_from_config(cfg)
+    out = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(spec)
+    summary = generate(spec, out, workers=cfg.workers, shard_index=cfg.shard_index, num_shards=cfg.num_shards)
+    summary.pop("timings")
+    print(json.dumps(summary), file=sys.stderr)
+    return summary
+
+
+# conf/ sits at the repository root (see sim_pybullet.config.CONF_DIR): editable install.
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="generate")
+def main(cfg: DictConfig) -> None:
+    try:
+        _main(cfg)
+    except (ValueError, DatasetError) as exc:
+        print(f"Error in the generate config: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""Dataset generation, on-disk format, windows and the DataModule, on small datasets."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from observenet.data.datamodule import ObserveNetDataModule
+from observenet.data.dataset import (frame_stride, horizon_frames, list_episodes, open_splits,
+                                     split_episodes)
+from observenet.data.format import DatasetError, read_shard, shard_name
+from observenet.data.generate import GenerationSpec, generate
+from observenet.perception import GridSpec
+
+SPEC = GenerationSpec(("overtake", "side_cutoff_left", "rear_passby"), n_samples=100, samples_per_shard=50, seed=3)
+
+
+def _digests(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != "spec.json"}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("ds")
+    summary = generate(SPEC, root, workers=1, progress=False)
+    assert summary["complete"] and summary["shards_generated"] == 2
+    return root
+
+
+def test_dataset_meta_and_counts(dataset):
+    meta = json.loads((dataset / "meta.json").read_text())
+    assert meta["n_samples"] == 100 and len(meta["shards"]) == 2
+    shard = read_shard(dataset / shard_name(0), verify=True, grid_shape=(128, 128))
+    a = shard.arrays
+    assert isinstance(a["grids"], np.memmap), "shards are memory-mapped, not loaded"
+    assert a["grids"].shape == (50, 128, 16) and a["grids"].dtype == np.uint8
+    assert a["states"].shape == (50, 4) and a["states"].dtype == np.float32
+    lengths = [e.length for e in shard.episodes]
+    assert sum(lengths) == 50
+    assert [e.start for e in shard.episodes] == list(np.cumsum([0] + lengths[:-1]))
+    assert np.array_equal(np.unique(a["episode"]), np.arange(len(lengths)))
+    # a grid is mostly free with some occupied cells; the moving layer is a subset of them
+    grids = np.unpackbits(np.asarray(a["grids"]), axis=-1)
+    moving = np.unpackbits(np.asarray(a["moving"]), axis=-1)
+    assert 0.001 < grids.mean() < 0.3
+    assert np.all(moving <= grids)
+    assert moving.sum() > 0, "the other car's hits are labelled as moving"
+
+
+def test_generation_is_deterministic_and_resumable(dataset, tmp_path):
+    again = tmp_path / "again"
+    generate(SPEC, again, workers=2, progress=False)  # a process pool gives the same bytes
+    assert _digests(again) == _digests(dataset)
+    # complete shards are skipped, a broken or partial one is rebuilt, the others untouched
+    keep = (again / shard_name(0) / "grids.npy").stat().st_mtime_ns
+    (again / shard_name(1) / "states.npy").write_bytes(b"garbage")
+    (again / (shard_name(1) + ".partial")).mkdir()
+    summary = generate(SPEC, again, workers=1, progress=False)
+    assert summary["shards_skipped"] == 1 and summary["shards_generated"] == 1
+    assert (again / shard_name(0) / "grids.npy").stat().st_mtime_ns == keep
+    assert _digests(again) == _digests(dataset)
+
+
+def test_shard_split_across_jobs(dataset, tmp_path):
+    out = tmp_path / "jobs"
+    shutil.copytree(dataset / shard_name(0), out / shard_name(0))  # job 0 is done
+    s1 = generate(SPEC, out, shard_index=1, num_shards=2, progress=False)
+    assert s1["shards_generated"] == 1 and s1["shards_skipped"] == 0  # shard 0 is not its share
+    assert s1["complete"] and (out / "meta.json").exists()
+    assert _digests(out) == _digests(dataset)
+
+
+@pytest.mark.parametrize("damage, match", [
+    (lambda d: (d / "grids.npy").write_bytes((d / "grids.npy").read_bytes()[:-100]), "truncated|rows"),
+    (lambda d: (d / "commands.npy").unlink(), "commands.npy is missing"),
+    (lambda d: (d / "meta.json").write_text(json.dumps({**json.loads((d / "meta.json").read_text()), "format_version": 99})), "format version 99"),
+])
+def test_broken_shards_name_the_file_and_the_fix(dataset, tmp_path, damage, match):
+    bad = tmp_path / "bad"
+    shutil.copytree(dataset / shard_name(0), bad)
+    damage(bad)
+    with pytest.raises(DatasetError, match=match) as err:
+        read_shard(bad)
+    assert str(bad) in str(err.value)
+    assert "generate" in str(err.value)
+
+
+def test_checksum_mismatch_is_caught(dataset, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(dataset / shard_name(0), bad)
+    states = np.load(bad / "states.npy")
+    states[0, 0] += 1.0
+    np.save(bad / "states.npy", states)
+    read_shard(bad)  # same size: only the checksum tells
+    with pytest.raises(DatasetError, match="checksum"):
+        read_shard(bad, verify=True)
+
+
+def test_missing_dataset_and_wrong_grid(dataset, tmp_path):
+    with pytest.raises(DatasetError, match="does not exist.*observenet.data.generate"):
+        list_episodes(tmp_path / "nope")
+    with pytest.raises(DatasetError, match=r"\(128, 128\).*\(64, 64\)"):
+        open_splits(dataset, grid=GridSpec(size_m=51.2, resolution_m=0.8), tau_i=3, horizon_s=1.0, frame_dt_s=0.5)
+
+
+def test_windows_stay_inside_episodes_in_the_anchor_frame(dataset):
+    splits = open_splits(dataset, grid=SPEC.grid, tau_i=3, horizon_s=1.0, frame_dt_s=0.5)
+    ds = splits["train"]
+    assert len(ds) > 0
+    item = ds[len(ds) // 2]
+    assert item["past_grids"].shape == (3, 128, 128)
+    assert item["future_grids"].shape == (2, 128, 128)
+    assert item["route"].shape == (128, 128) and item["route"].sum() > 10
+    past, fut = item["past_states"].numpy(), item["future_states"].numpy()
+    np.testing.assert_allclose(past[-1, [0, 1, 3]], 0.0, atol=1e-5)  # the anchor is the origin
+    # the expert drives forward: later frames lie ahead in the anchor frame
+    assert past[0, 0] < 0 < fut[0, 0] < fut[1, 0]
+    # every window's rows lie inside one episode
+    stride, k = frame_stride(0.5), horizon_frames(1.0, 0.5)
+    for shard_i, t, ep in ds.index:
+        e = read_shard(ds.shard_paths[shard_i]).episodes[ep]
+        assert e.start <= t - 2 * stride and t + k * stride < e.start + e.length
+
+
+def test_split_is_by_episode():
+    from observenet.data.dataset import EpisodeRef
+
+    refs = [EpisodeRef(0, i, "overtake", i, 10 * i, 10) for i in range(20)]
+    sp = split_episodes(refs, seed=0)
+    assert [len(sp[k]) for k in ("train", "val", "test")] == [16, 2, 2]
+    seen = [(e.shard, e.episode) for k in sp for e in sp[k]]
+    assert len(seen) == len(set(seen)) == 20
+    assert split_episodes(refs, seed=0) == sp
+
+
+def test_datamodule_generates_when_missing(tmp_path):
+    spec = GenerationSpec(("overtake",), n_samples=40, samples_per_shard=40, seed=1)
+    dm = ObserveNetDataModule(spec=spec, data_dir=str(tmp_path / "dm"), tau_i=2, horizon_s=0.5,
+                              frame_dt_s=0.5, batch_size=4, generate_workers=1)
+    dm.prepare_data()
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["past_grids"].shape == (4, 2, 128, 128)
+    assert batch["future_states"].shape == (4, 1, 4)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"frame_dt_s": 0.25}, "frame_dt_s=0.25"),
+    ({"horizon_s": -1.0}, "horizon_s=-1.0"),
+    ({"batch_size": 0}, "batch_size=0"),
+])
+def test_datamodule_rejects_bad_values(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ObserveNetDataModule(spec=SPEC, **kwargs)
+
+
+@pytest.mark.parametrize("override, match", [
+    ("n_samples=0", "n_samples=0"),
+    ("scenarios=[nope]", "nope.*valid: overtake"),
+    ("grid.resolution_m=0", "grid: .*resolution_m"),
+    ("workers=0", "workers=0"),
+    ("n_samples=abc", "n_samples"),
+])
+def test_generate_cli_bad_input(override, match, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "observenet.data.generate", override, f"out_dir={tmp_path}"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    import re
+    assert re.search(match, proc.stderr), proc.stderr
+
+
+def test_inspect_cli(dataset, tmp_path):
+    out = tmp_path / "m.png"
+    proc = subprocess.run([sys.executable, "-m", "observenet.data.inspect", str(dataset), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "overtake" in proc.stdout and "total" in proc.stdout
+    assert out.stat().st_size > 10_000
