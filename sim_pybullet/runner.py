@@ -131,10 +131,11 @@ class EpisodeLog:
 
 def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConfig | None = None,
                 lidar_rng: np.random.Generator | None = None,
-                snapshot_times_s: tuple[float, ...] = ()) -> EpisodeLog:
+                snapshot_times_s: tuple[float, ...] = (), max_ticks: int | None = None) -> EpisodeLog:
     """Drive ``scenario`` with ``driver`` until the route is completed, a collision (when the
-    scenario stops on one) or the timeout. A failure inside the loop (a PyBullet error, a
-    driver exception) ends the episode with ``end_reason='error'`` and the message recorded."""
+    scenario stops on one) or the timeout; ``max_ticks`` cuts it shorter (``end_reason``
+    'truncated'). A failure inside the loop (a PyBullet error, a driver exception) ends the
+    episode with ``end_reason='error'`` and the message recorded."""
     world, ego = scenario.world, scenario.ego
     others = [a.vehicle for a in scenario.traffic]
     names = {v.body_id: v.name for v in others}
@@ -147,7 +148,8 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
         lidar = Lidar(ego, lidar_config, rng=lidar_rng)
     snapshots = sorted(snapshot_times_s)
     touching: set[int] = set()
-    n_ticks = int(round(scenario.episode_s / world.control_dt_s))
+    n_scenario_ticks = int(round(scenario.episode_s / world.control_dt_s))
+    n_ticks = n_scenario_ticks if max_ticks is None else min(n_scenario_ticks, max_ticks)
     goal_s = scenario.route.length_m - scenario.goal_margin_m
     try:
         driver.reset(scenario)
@@ -199,7 +201,7 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
                 log.end_reason = "route_completed"
                 break
         else:
-            log.end_reason = "timeout"
+            log.end_reason = "truncated" if n_ticks < n_scenario_ticks else "timeout"
     except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop a rollout
         log.end_reason = "error"
         log.error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}"

@@ -133,3 +133,9 @@ def test_unknown_scenario_lists_choices():
         scenarios.build("nope", 0)
     with pytest.raises(ValueError, match="seed"):
         scenarios.build("overtake", -1)
+
+
+def test_max_ticks_truncates():
+    with _empty_road_scenario(episode_s=30.0) as sc:
+        log = run_episode(sc, ReferenceDriver(), max_ticks=7)
+    assert log.end_reason == "truncated" and len(log.t_s) == 7

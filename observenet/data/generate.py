@@ -142,7 +142,9 @@ def generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None) 
         t0 = time.perf_counter()
         with scenarios.build(name, seed) as sc:
             rec = Recorder(ExpertDriver(np.random.default_rng([spec.seed, index, j, 1])), perception)
-            log = run_episode(sc, rec, lidar_config=lidar_cfg, lidar_rng=np.random.default_rng([spec.seed, index, j, 2]))
+            # The shard's last episode stops when the shard is full: no ticks simulated in vain.
+            log = run_episode(sc, rec, lidar_config=lidar_cfg, lidar_rng=np.random.default_rng([spec.seed, index, j, 2]),
+                              max_ticks=target - n)
         timing["episode_s"] += time.perf_counter() - t0
         timing["perception_s"] += rec.perceive_s
         timing["expert_s"] += rec.act_s
@@ -162,7 +164,7 @@ def generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None) 
             route = sc.route.points.astype(np.float32)
             cols["routes"].append(route)
             episodes.append(EpisodeRecord(name, seed, n, length, route_n, len(route), log.end_reason,
-                                          log.collisions + log.static_collisions, length < len(rec.grids),
+                                          log.collisions + log.static_collisions, log.end_reason == "truncated",
                                           {k: float(v) for k, v in sc.info.items()}))
             n += length
             route_n += len(route)
