@@ -9,9 +9,8 @@ import pytest
 
 from observenet.expert import ExpertDriver, ExpertStyle
 from sim_pybullet import scenarios
-from sim_pybullet.layout import Road
 from sim_pybullet.runner import Driver, EpisodeLog, run_episode
-from sim_pybullet.scenarios.base import ScenarioBuilder
+from sim_pybullet.scenarios.base import empty_road
 from sim_pybullet.vehicle import VehicleParams
 
 CASES = [("overtake", 0), ("overtake", 1), ("opposite", 0), ("opposite", 1),
@@ -24,14 +23,6 @@ def _episode(name: str, seed: int) -> EpisodeLog:
         with scenarios.build(name, seed) as sc:
             _LOGS[(name, seed)] = run_episode(sc, ExpertDriver(np.random.default_rng(seed)))
     return _LOGS[(name, seed)]
-
-
-def _empty_road_scenario(episode_s: float = 30.0):
-    b = ScenarioBuilder("empty", 0)
-    road = Road("main", (0.0, 0.0), 0.0, 150.0)
-    b.layout.roads.append(road)
-    b.layout.add_roadside(road, b.rng)
-    return b.build(road.lane_route(0, s1_m=120.0), 10.0, episode_s=episode_s)
 
 
 def test_is_a_driver():
@@ -90,7 +81,7 @@ def test_same_rng_same_episode():
 
 @pytest.mark.parametrize("style", [ExpertStyle(), ExpertStyle.sample(np.random.default_rng(3))])
 def test_tracks_reference_on_empty_road(style):
-    with _empty_road_scenario() as sc:
+    with empty_road() as sc:
         log = run_episode(sc, ExpertDriver(np.random.default_rng(0), style=style))
         lateral = sc.route.signed_distances(log.arrays()["ego"][:, :2])
     assert log.end_reason == "route_completed"

@@ -7,9 +7,8 @@ import pybullet as p
 import pytest
 
 from sim_pybullet import scenarios
-from sim_pybullet.layout import Road
 from sim_pybullet.runner import Observation, ReferenceDriver, run_episode
-from sim_pybullet.scenarios.base import ScenarioBuilder
+from sim_pybullet.scenarios.base import empty_road
 from sim_pybullet.state import Command
 
 COLLIDING = ("overtake", "opposite", "side_cutoff_left", "side_cutoff_right", "multi_vehicle")
@@ -64,16 +63,8 @@ def test_same_seed_same_episode():
         np.testing.assert_array_equal(logs[0][key], logs[1][key])
 
 
-def _empty_road_scenario(episode_s: float):
-    b = ScenarioBuilder("empty", 0)
-    road = Road("main", (0.0, 0.0), 0.0, 150.0)
-    b.layout.roads.append(road)
-    b.layout.add_roadside(road, b.rng)
-    return b.build(road.lane_route(0, s1_m=120.0), 10.0, episode_s=episode_s)
-
-
 def test_route_completed_on_empty_road():
-    with _empty_road_scenario(episode_s=30.0) as sc:
+    with empty_road(episode_s=30.0) as sc:
         log = run_episode(sc, ReferenceDriver())
     assert log.end_reason == "route_completed"
     assert log.completion == pytest.approx(1.0)
@@ -85,7 +76,7 @@ def test_route_completed_on_empty_road():
 
 
 def test_timeout():
-    with _empty_road_scenario(episode_s=3.0) as sc:
+    with empty_road(episode_s=3.0) as sc:
         log = run_episode(sc, ReferenceDriver())
     assert log.end_reason == "timeout"
     assert log.duration_s == pytest.approx(3.0)
@@ -136,6 +127,6 @@ def test_unknown_scenario_lists_choices():
 
 
 def test_max_ticks_truncates():
-    with _empty_road_scenario(episode_s=30.0) as sc:
+    with empty_road(episode_s=30.0) as sc:
         log = run_episode(sc, ReferenceDriver(), max_ticks=7)
     assert log.end_reason == "truncated" and len(log.t_s) == 7

@@ -153,7 +153,7 @@ def generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None) 
         if log.error:
             raise RuntimeError(f"episode {name} seed {seed} (shard {index}) failed: {log.error}")
         arr = log.arrays()
-        length = min(len(rec.grids), target - n)
+        length = len(rec.grids)  # max_ticks kept it within the shard
         if length > 0:
             cols["grids"].append(pack_grids(np.stack(rec.grids[:length])))
             cols["moving"].append(pack_grids(np.stack(rec.moving[:length])))

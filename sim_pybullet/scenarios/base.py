@@ -95,6 +95,16 @@ class ScenarioBuilder:
                         info=dict(self.info), **kwargs)
 
 
+def empty_road(episode_s: float = 30.0, ref_speed_mps: float = 10.0) -> Scenario:
+    """A straight road with scenery and no traffic: a 120 m route to drive at ``ref_speed_mps``
+    (tests, and a baseline for planners)."""
+    b = ScenarioBuilder("empty_road", 0)
+    road = Road("main", (0.0, 0.0), 0.0, 150.0)
+    b.layout.roads.append(road)
+    b.layout.add_roadside(road, b.rng)
+    return b.build(road.lane_route(0, s1_m=120.0), ref_speed_mps, episode_s=episode_s)
+
+
 def ego_arrival_s(route_s_m: float, ref_speed_mps: float) -> float:
     """When a reference-following ego's rear axle reaches arc length ``route_s_m``."""
     return (route_s_m - EGO_START_S_M) / ref_speed_mps
