@@ -4,11 +4,27 @@ Rays are defined once in the vehicle's base frame and cast with ``parentObjectUn
 PyBullet applies the body pose (roll and pitch included) and no per-call transform of 10^4 rays
 is needed in Python. The ego body is excluded with a collision-filter bit rather than by
 post-filtering, so rays pass through it to whatever lies behind.
+
+Ray culling (optional, ``LidarConfig(region=RayRegion(...))``): a consumer that keeps only the
+points inside a region of the vehicle frame (a height band, a distance and azimuth cones, as
+the perception filters of ``observenet.perception`` do) need not cast the rays that cannot end
+in that region. ``ray_limits`` computes, per ray, the largest range at which a point on it can
+lie inside the region; rays with none are not cast and come back as misses (range ``inf``,
+body -1). The others are cast exactly as without culling - same start, same full-length end -
+so they report the same hits, bit for bit (casting each only up to its limit would move hits by
+rounding, measured up to 5e-12 m, for about 8% less cast time). Points are in the sensor frame, whose
+axes are the vehicle body's, so the region is fixed to the body and body pitch and roll do not
+change which rays matter; ``RayRegion.margin_deg`` still widens every ray's limit to all
+directions within that angle of it, as a safeguard. Range noise is drawn per hit of a cast
+ray, so culling changes the noise draws (deterministically): with noise, culled and uncut
+scans are equally distributed, not equal.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 from operator import itemgetter
 
 import numpy as np
@@ -21,6 +37,41 @@ EGO_GROUP = 0x4  # collision-filter group bit reserved for the lidar's own vehic
 RAY_MASK = 0x7FFFFFFF ^ EGO_GROUP  # rays hit every group but the ego's
 _hit_id = itemgetter(0)
 _hit_fraction = itemgetter(2)
+
+
+@dataclass(frozen=True)
+class RayRegion:
+    """The part of the vehicle base frame (ground level under the rear axle, x forward, y left,
+    z up) where a consumer of the scan keeps points; points elsewhere are dropped by it, so rays
+    that cannot end there need not be cast.
+
+    min_z_m, max_z_m: keep ``min_z <= z <= max_z``.
+    max_distance_m: keep points with ``|p| < max_distance`` (3D, from the frame's origin).
+    fov_half_deg: keep azimuths ``a = atan2(y, x)`` about the frame's origin with ``|a| <= T``
+        or ``|a| >= 180 - T`` (front and rear cones); 90 keeps every azimuth.
+    margin_deg: each ray's limit is the largest over the directions within this angle of it in
+        elevation and azimuth (a safeguard; the region is fixed to the body, see the module).
+    margin_m: added to every ray's limit (``ray_limits``) before it is compared with 0: rays
+        that reach the region's boundary only within rounding are cast too. Range noise adds
+        6 sigma (a noisy hit just outside may move inside).
+    """
+
+    min_z_m: float = -math.inf
+    max_z_m: float = math.inf
+    max_distance_m: float = math.inf
+    fov_half_deg: float = 90.0
+    margin_deg: float = 1.0
+    margin_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not self.max_z_m >= self.min_z_m:
+            raise ValueError(f"RayRegion: max_z_m ({self.max_z_m}) must be >= min_z_m ({self.min_z_m})")
+        if not self.max_distance_m > 0:
+            raise ValueError(f"RayRegion.max_distance_m must be > 0, got {self.max_distance_m}")
+        if not 0 < self.fov_half_deg <= 90:
+            raise ValueError(f"RayRegion.fov_half_deg must be in (0, 90], got {self.fov_half_deg}")
+        if not (self.margin_deg >= 0 and self.margin_m >= 0):
+            raise ValueError(f"RayRegion: margins must be >= 0, got {self.margin_deg} deg, {self.margin_m} m")
 
 
 @dataclass(frozen=True)
@@ -38,6 +89,9 @@ class LidarConfig:
     mount_height_m: float = 0.25  # above the roof
     range_noise_std_m: float = 0.0
     num_threads: int = 0  # 0: let Bullet decide
+    # cast only the rays that can end in this region of the vehicle base frame (ray_limits);
+    # the others come back as misses. None: every ray.
+    region: RayRegion | None = None
 
     def __post_init__(self) -> None:
         if self.channels < 1 or self.azimuth_steps < 1:
@@ -59,6 +113,84 @@ class LidarConfig:
         az = np.arange(self.azimuth_steps) * (2 * np.pi / self.azimuth_steps)
         el, az = np.meshgrid(el, az, indexing="ij")
         return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
+
+
+def _region_sup(origin: np.ndarray, d: np.ndarray, max_range_m: float, region: RayRegion) -> np.ndarray:
+    """(N,) the largest r in [0, max_range] with ``origin + r * d`` inside ``region`` (the
+    closure of it), -inf where there is none; ``d`` (N, 3) unit directions."""
+    n = len(d)
+    lo = np.zeros(n)
+    hi = np.full(n, float(max_range_m))
+    # height band: origin_z + r * dz in [min_z, max_z]
+    oz, dz = origin[2], d[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (region.min_z_m - oz) / dz
+        b = (region.max_z_m - oz) / dz
+    flat = dz == 0
+    inside = region.min_z_m <= oz <= region.max_z_m
+    lo = np.maximum(lo, np.where(flat, 0.0 if inside else np.inf, np.minimum(a, b)))
+    hi = np.minimum(hi, np.where(flat, np.inf if inside else -np.inf, np.maximum(a, b)))
+    # distance: |origin + r d|^2 <= D^2, i.e. r^2 + 2 r (o.d) + |o|^2 - D^2 <= 0
+    if math.isfinite(region.max_distance_m):
+        od = d @ origin
+        disc = od * od - (origin @ origin - region.max_distance_m ** 2)
+        root = np.sqrt(np.maximum(disc, 0.0))
+        lo = np.where(disc < 0, np.inf, np.maximum(lo, -od - root))
+        hi = np.minimum(hi, -od + root)
+    if region.fov_half_deg >= 90:
+        return np.where(lo <= hi, hi, -np.inf)
+    # field of view: |oy + r dy| <= t |ox + r dx|. Both sides are linear between the ranges
+    # where ox + r dx or oy + r dy change sign: on each piece it is one linear inequality.
+    t = math.tan(math.radians(region.fov_half_deg))
+    ox, oy, dx, dy = origin[0], origin[1], d[:, 0], d[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bx = np.where(dx != 0, -ox / dx, np.inf)
+        by = np.where(dy != 0, -oy / dy, np.inf)
+    cuts = np.sort(np.stack([lo, np.clip(bx, lo, hi), np.clip(by, lo, hi), hi], 1), axis=1)
+    best = np.full(n, -np.inf)
+    for k in range(3):
+        a, b = cuts[:, k], cuts[:, k + 1]
+        ok = a <= b
+        mid = np.where(ok, 0.5 * (a + b), 0.0)
+        sx = np.where(ox + mid * dx >= 0, 1.0, -1.0)
+        sy = np.where(oy + mid * dy >= 0, 1.0, -1.0)
+        # sy (oy + r dy) <= t sx (ox + r dx)  <=>  r * kk <= c
+        kk = sy * dy - t * sx * dx
+        c = t * sx * ox - sy * oy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = c / kk
+        seg_lo = np.where(kk < 0, np.maximum(a, bound), a)
+        seg_hi = np.where(kk > 0, np.minimum(b, bound), b)
+        seg_ok = ok & (seg_lo <= seg_hi) & ((kk != 0) | (c >= 0))
+        best = np.where(seg_ok, np.maximum(best, seg_hi), best)
+    return np.where(lo <= hi, best, -np.inf)
+
+
+def ray_limits(config: LidarConfig, mount_xyz: np.ndarray, region: RayRegion) -> np.ndarray:
+    """(n_rays,) per ray of ``config`` (cast from ``mount_xyz`` in the vehicle base frame,
+    row-major over (channel, azimuth)): the largest range at which a point on it, or on a ray
+    within ``margin_deg`` of it, lies in ``region``, plus ``margin_m`` (and 6 range-noise
+    sigmas), capped at ``max_range_m``; 0 for the rays that cannot end in the region.
+
+    ``Lidar`` casts the rays with a limit > 0 (at full length); a hit of a ray with limit 0 -
+    and a hit of any ray beyond its limit - would be outside the region. Exact geometry: the
+    region is an intersection of a slab, a ball and two cones, and along a ray each is an
+    interval (the cones piecewise), computed in closed form.
+    """
+    origin = np.asarray(mount_xyz, dtype=np.float64).reshape(3)
+    el0 = np.deg2rad(np.linspace(config.min_elevation_deg, config.max_elevation_deg, config.channels))
+    az0 = np.arange(config.azimuth_steps) * (2 * np.pi / config.azimuth_steps)
+    m = math.radians(region.margin_deg)
+    offsets = (-m, 0.0, m) if m > 0 else (0.0,)
+    best = np.full(config.n_rays, -np.inf)
+    for de in offsets:
+        for da in offsets:
+            el, az = np.meshgrid(np.clip(el0 + de, -np.pi / 2, np.pi / 2), az0 + da, indexing="ij")
+            d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                best = np.maximum(best, _region_sup(origin, d, config.max_range_m, region))
+    pad = region.margin_m + 6.0 * config.range_noise_std_m  # noise: a hit past the edge may fall inside
+    return np.where(np.isfinite(best), np.minimum(best + pad, config.max_range_m), 0.0)
 
 
 @dataclass(frozen=True)
@@ -87,8 +219,21 @@ class LidarScan:
         return self.points @ R.T + t
 
 
+@lru_cache(maxsize=16)
+def _cast_index(config: LidarConfig, mount_xyz: tuple[float, float, float]) -> np.ndarray:
+    """Indices of the rays to cast (ray order), once per config and mount (an episode builds a
+    new Lidar; the geometry takes ~30 ms)."""
+    index = np.flatnonzero(ray_limits(config, np.array(mount_xyz), config.region) > 0)
+    index.setflags(write=False)
+    return index
+
+
 class Lidar:
-    """A lidar mounted on the roof of ``vehicle`` above its body centre."""
+    """A lidar mounted on the roof of ``vehicle`` above its body centre.
+
+    With ``config.region`` set it casts only the rays that can end inside that region of the
+    vehicle base frame (``RayRegion``, ``ray_limits``); the others come back as misses.
+    """
 
     def __init__(self, vehicle: Vehicle, config: LidarConfig | None = None,
                  rng: np.random.Generator | None = None):
@@ -103,21 +248,28 @@ class Lidar:
         # Base frame of the racecar: ground level under the rear axle.
         self.mount_xyz = np.array([pr.centre_offset_m, 0.0, pr.height_m + cfg.mount_height_m])
         self.directions = cfg.directions()
-        ends = self.mount_xyz + self.directions * cfg.max_range_m
-        n = cfg.n_rays
+        # cast_index: the rays cast, in ray order; None: all of them.
+        self.cast_index: np.ndarray | None = None
+        if cfg.region is not None:
+            self.cast_index = _cast_index(cfg, tuple(self.mount_xyz.tolist()))
+        cast_dirs = self.directions if self.cast_index is None else self.directions[self.cast_index]
+        ends = self.mount_xyz + cast_dirs * cfg.max_range_m  # full length: hits as an uncut scan's
+        m = len(cast_dirs)
         # Contiguous float64 arrays: PyBullet parses them faster than lists (measured 5.5 vs
         # 6.3 ms for 11,520 rays in an empty world).
-        self._batches = [(slice(i, min(i + MAX_RAYS_PER_BATCH, n)),
-                          np.ascontiguousarray(np.broadcast_to(self.mount_xyz, (min(i + MAX_RAYS_PER_BATCH, n) - i, 3))),
+        self._batches = [(slice(i, min(i + MAX_RAYS_PER_BATCH, m)),
+                          np.ascontiguousarray(np.broadcast_to(self.mount_xyz, (min(i + MAX_RAYS_PER_BATCH, m) - i, 3))),
                           np.ascontiguousarray(ends[i:i + MAX_RAYS_PER_BATCH]))
-                         for i in range(0, n, MAX_RAYS_PER_BATCH)]
+                         for i in range(0, m, MAX_RAYS_PER_BATCH)]
+        self.n_cast = m
         body = vehicle.body_id
         for link in range(-1, p.getNumJoints(body, physicsClientId=self.client)):
             p.setCollisionFilterGroupMask(body, link, EGO_GROUP, 0x7FFFFFFF,
                                           physicsClientId=self.client)
 
     def cast_raw(self) -> list[tuple]:
-        """The bare ``rayTestBatch`` calls, results concatenated (used by the benchmark)."""
+        """The bare ``rayTestBatch`` calls of the cast rays, results concatenated (used by the
+        benchmark)."""
         out: list[tuple] = []
         for _, starts, ends in self._batches:
             out.extend(p.rayTestBatch(starts, ends, numThreads=self.config.num_threads,
@@ -129,11 +281,17 @@ class Lidar:
     def scan(self) -> LidarScan:
         cfg = self.config
         raw = self.cast_raw()
-        n = cfg.n_rays
-        ids = np.fromiter(map(_hit_id, raw), dtype=np.int32, count=n)
-        frac = np.fromiter(map(_hit_fraction, raw), dtype=np.float64, count=n)
+        m = self.n_cast
+        ids = np.fromiter(map(_hit_id, raw), dtype=np.int32, count=m)
+        frac = np.fromiter(map(_hit_fraction, raw), dtype=np.float64, count=m)
+        if self.cast_index is not None:  # back to every ray, the others as misses
+            all_ids = np.full(cfg.n_rays, -1, dtype=np.int32)
+            all_ids[self.cast_index] = ids
+            all_frac = np.ones(cfg.n_rays)
+            all_frac[self.cast_index] = frac
+            ids, frac = all_ids, all_frac
         hit = ids >= 0
-        ranges = np.full(n, np.inf)
+        ranges = np.full(cfg.n_rays, np.inf)
         ranges[hit] = frac[hit] * cfg.max_range_m
         if cfg.range_noise_std_m > 0:
             ranges[hit] = np.clip(ranges[hit] + self.rng.normal(0.0, cfg.range_noise_std_m, int(hit.sum())),

@@ -210,12 +210,16 @@ class Vehicle:
 
     def apply(self, dt_s: float) -> None:
         """Move the internal targets one physics substep toward the command, set the motors."""
-        pr = self.params
         v_old, d_old = self._v_target, self._delta_target
-        dv = self._command.v_mps - v_old
+        cmd = self._command
+        dv = cmd.v_mps - v_old
+        dd = cmd.delta_rad - d_old
+        if dv == 0.0 and dd == 0.0:  # on target: the motors keep their targets (the common case)
+            return
+        pr = self.params
         self._v_target += min(max(dv, -pr.max_decel_mps2 * dt_s), pr.max_accel_mps2 * dt_s)
         step = pr.max_steer_rate_radps * dt_s
-        self._delta_target += min(max(self._command.delta_rad - d_old, -step), step)
+        self._delta_target += min(max(dd, -step), step)
         if self._v_target != v_old or self._delta_target != d_old:  # motors keep their targets
             self._set_motors(self._v_target, self._delta_target)
 

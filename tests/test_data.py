@@ -184,3 +184,71 @@ def test_inspect_cli(dataset, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "overtake" in proc.stdout and "total" in proc.stdout
     assert out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("scenario, seed", [("multi_vehicle", 0), ("overtake", 1)])
+def test_ray_culling_changes_no_grid(scenario, seed):
+    """The culled lidar of the generation (noise 0) casts about half the rays, its kept rays
+    report bit-identical hits, no skipped ray's hit passes the perception filters, and the
+    occupancy and moving layers are identical to the full scan's, tick after tick."""
+    from observenet.data.generate import perception_ray_region
+    from observenet.expert import ExpertDriver
+    from observenet.perception import Perception, PerceptionConfig, sensor_to_ego
+    from sim_pybullet import scenarios
+    from sim_pybullet.lidar import Lidar, LidarConfig
+    from sim_pybullet.runner import run_episode
+
+    perception = Perception(GridSpec(), PerceptionConfig())
+    seen = {"ticks": 0, "moving": 0}
+
+    class Compare:
+        name, needs_lidar = "compare", False
+
+        def __init__(self):
+            self.expert = ExpertDriver(np.random.default_rng(seed))
+
+        def reset(self, sc):
+            self.expert.reset(sc)
+            self.full = Lidar(sc.ego, LidarConfig())
+            self.culled = Lidar(sc.ego, LidarConfig(region=perception_ray_region(perception.config)))
+            assert self.culled.n_cast < 0.52 * self.full.n_cast
+            self.moving = {a.vehicle.body_id for a in sc.traffic}
+
+        def act(self, obs):
+            a, b = self.full.scan(), self.culled.scan()
+            cast = np.zeros(a.ranges_m.size, bool)
+            cast[self.culled.cast_index] = True
+            np.testing.assert_array_equal(b.ranges_m.reshape(-1)[cast], a.ranges_m.reshape(-1)[cast])
+            np.testing.assert_array_equal(b.body_ids.reshape(-1)[cast], a.body_ids.reshape(-1)[cast])
+            assert np.all(b.body_ids.reshape(-1)[~cast] == -1) and np.all(np.isinf(b.ranges_m.reshape(-1)[~cast]))
+            hit = a.body_ids.reshape(-1) >= 0
+            skipped_hits = self.full.directions[~cast & hit] * a.ranges_m.reshape(-1)[~cast & hit, None]
+            assert not perception.filter(sensor_to_ego(skipped_hits, a.mount_xyz)).any()
+            la = perception.occupancy_layers(sensor_to_ego(a.points, a.mount_xyz), a.point_body_ids, self.moving)
+            lb = perception.occupancy_layers(sensor_to_ego(b.points, b.mount_xyz), b.point_body_ids, self.moving)
+            np.testing.assert_array_equal(la[0], lb[0])
+            np.testing.assert_array_equal(la[1], lb[1])
+            seen["ticks"] += 1
+            seen["moving"] += int(la[1].any())
+            return self.expert.act(obs)
+
+    with scenarios.build(scenario, seed) as sc:
+        log = run_episode(sc, Compare(), max_ticks=60)
+    assert log.error is None, log.error
+    assert seen["ticks"] == 60
+    assert seen["moving"] >= 10, "other vehicles were in view: the moving layer was compared too"
+
+
+def test_launcher_fan_out_equals_one_process(dataset, tmp_path):
+    """Two shard jobs run by Hydra's joblib launcher (conf/hydra/launcher/local.yaml) give the
+    single-process dataset byte for byte, meta.json included (the last job writes it)."""
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    out = tmp_path / "fan"
+    cmd = [sys.executable, "-m", "observenet.data.generate", "-m", "hydra/launcher=local",
+           "shard_index=0,1", "num_shards=2", "workers=1", f"out_dir={out}",
+           f"hydra.sweep.dir={tmp_path / 'sweep'}", f"scenarios=[{','.join(SPEC.scenarios)}]",
+           f"n_samples={SPEC.n_samples}", f"samples_per_shard={SPEC.samples_per_shard}", f"seed={SPEC.seed}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "sweep" / "0").is_dir() and (tmp_path / "sweep" / "1").is_dir()  # two jobs
+    assert _digests(out) == _digests(dataset)

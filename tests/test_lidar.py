@@ -177,3 +177,103 @@ def test_scan_follows_vehicle_pose(box_world):
     assert scan.body_ids[ch, right] == world.static_ids[0]
     assert scan.ranges_m[ch, right] == pytest.approx(5.0 / np.cos(el[ch]), abs=RANGE_TOL_M)
     assert scan.body_ids[ch, 90] == -1  # nothing on its left
+
+
+def _brute_sup(origin, d, max_range, region, n=100_001):
+    """Largest sampled r in [0, max_range] with origin + r d inside the region, -inf if none."""
+    r = np.linspace(0.0, max_range, n)
+    p = origin + r[:, None] * d
+    ok = (p[:, 2] >= region.min_z_m) & (p[:, 2] <= region.max_z_m) & \
+         (np.einsum("ij,ij->i", p, p) < region.max_distance_m ** 2)
+    if region.fov_half_deg < 90:
+        ok &= np.abs(p[:, 1]) <= np.tan(np.deg2rad(region.fov_half_deg)) * np.abs(p[:, 0])
+    return r[ok].max() if ok.any() else -np.inf
+
+
+def test_region_limits_match_brute_force():
+    from sim_pybullet.lidar import RayRegion, _region_sup
+
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        origin = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(0, 3)])
+        d = rng.normal(size=3) * [1, 1, 0.3]
+        d /= np.linalg.norm(d)
+        region = RayRegion(rng.uniform(0, 1), rng.uniform(1, 2.5), rng.uniform(5, 60),
+                           float(rng.choice([30.0, 80.0, 89.0, 90.0])))
+        with np.errstate(all="ignore"):
+            got = _region_sup(origin, d[None], 50.0, region)[0]
+        want = _brute_sup(origin, d, 50.0, region)
+        assert np.isinf(got) == np.isinf(want)
+        if np.isfinite(want):  # the sampling's resolution: 0.5 mm
+            assert got == pytest.approx(want, abs=1e-3)
+
+
+def test_ray_limits_of_the_perception_band():
+    """Sensor 1.77 m up, band 0.25..1.52 m: no upward or level channel can end in the band,
+    a downward one only up to where it leaves it (or to the distance limit); the side wedges
+    outside the +-80 deg cones keep only the rays that reach the band near the ego."""
+    from sim_pybullet.lidar import RayRegion, ray_limits
+
+    cfg = LidarConfig()
+    mount = np.array([1.3, 0.0, 1.77])
+    region = RayRegion(0.25, 1.52, 50.0, 80.0, margin_deg=0.0, margin_m=0.0)
+    lim = ray_limits(cfg, mount, region).reshape(cfg.channels, cfg.azimuth_steps)
+    el = np.linspace(cfg.min_elevation_deg, cfg.max_elevation_deg, cfg.channels)
+    assert np.all(lim[el >= 0] == 0)
+    front = lim[el < 0, 0]  # straight ahead: the band's floor, or |p| < 50 m
+    s = np.sin(np.deg2rad(-el[el < 0]))
+    c = np.cos(np.deg2rad(el[el < 0]))
+    floor = (1.77 - 0.25) / s
+    dist = -(1.3 * c + 1.77 * -s) + np.sqrt((1.3 * c - 1.77 * s) ** 2 - (1.3 ** 2 + 1.77 ** 2 - 50 ** 2))
+    np.testing.assert_allclose(front, np.minimum(floor, dist), rtol=1e-9)
+    # -1 deg reaches the band 14.3 m out; at 86..94 deg (and 266..274) a point that far lies
+    # outside the cones about the rear axle (at 90 deg: beyond 1.3 tan(80 deg) = 7.4 m)
+    az = np.arange(cfg.azimuth_steps) * 0.5
+    side = (np.abs(az - 90) <= 4) | (np.abs(az - 270) <= 4)
+    assert np.all(lim[el == -1.0][0][side] == 0)
+    assert np.all(lim[el == -15.0][0] > 0)
+    assert 0.45 < (lim > 0).mean() < 0.5
+    # margins only add rays
+    wide = ray_limits(cfg, mount, RayRegion(0.25, 1.52, 50.0, 80.0, margin_deg=1.0, margin_m=0.1))
+    assert np.all(wide >= lim.reshape(-1))
+
+
+def test_culled_scan_casts_fewer_rays_and_keeps_their_hits(box_world):
+    from sim_pybullet.lidar import RayRegion
+
+    _, ego = box_world
+    full = Lidar(ego, LidarConfig())
+    region = RayRegion(0.25, 1.52, 50.0, 80.0)
+    culled = Lidar(ego, LidarConfig(region=region))
+    assert culled.n_cast < 0.52 * full.n_cast
+    a, b = full.scan(), culled.scan()
+    assert b.ranges_m.shape == a.ranges_m.shape
+    cast = np.zeros(a.ranges_m.size, bool)
+    cast[culled.cast_index] = True
+    np.testing.assert_array_equal(b.ranges_m.reshape(-1)[cast], a.ranges_m.reshape(-1)[cast])
+    np.testing.assert_array_equal(b.body_ids.reshape(-1)[cast], a.body_ids.reshape(-1)[cast])
+    assert np.all(np.isinf(b.ranges_m.reshape(-1)[~cast])) and np.all(b.body_ids.reshape(-1)[~cast] == -1)
+    assert len(b.points) == len(b.point_body_ids) == int((b.body_ids >= 0).sum())
+    # the box face 10 m ahead is hit by the kept rays; nothing upward is cast
+    el = np.linspace(-15.0, 15.0, 16)
+    assert np.all(b.body_ids[el > 0] == -1)
+    assert np.any(a.body_ids[el > 0] >= 0)  # ... though the full scan sees the box there
+
+
+def test_culled_scan_with_noise_is_reproducible(box_world):
+    from sim_pybullet.lidar import RayRegion
+
+    _, ego = box_world
+    cfg = LidarConfig(range_noise_std_m=0.05, region=RayRegion(0.25, 1.52, 50.0, 80.0))
+    a = Lidar(ego, cfg, rng=np.random.default_rng(7)).scan()
+    b = Lidar(ego, cfg, rng=np.random.default_rng(7)).scan()
+    np.testing.assert_array_equal(a.ranges_m, b.ranges_m)
+
+
+@pytest.mark.parametrize("kwargs", [dict(min_z_m=2.0, max_z_m=1.0), dict(max_distance_m=0.0),
+                                    dict(fov_half_deg=0.0), dict(fov_half_deg=91.0), dict(margin_deg=-1.0)])
+def test_region_rejects_bad_values(kwargs):
+    from sim_pybullet.lidar import RayRegion
+
+    with pytest.raises(ValueError):
+        RayRegion(**kwargs)

@@ -11,7 +11,7 @@ import tempfile
 import time
 
 from .dataset import open_splits
-from .generate import GenerationSpec, generate
+from .generate import GenerationSpec, generate, lidar_config
 
 FULL_DATASET = 90_000
 
@@ -46,10 +46,26 @@ def measure(samples: int = 2000, workers: int = 2, tau_i: int = 5, horizon_s: fl
         del it, loader
     sps = samples / wall
     return {"samples": samples, "workers": workers, "samples_per_s": round(sps, 1),
+            "rays_cast": rays_cast(spec), "rays": lidar_config(spec).n_rays,
             "projected_90k_min": round(FULL_DATASET / sps / 60, 1),
             **{f"share_{k}": round(v, 3) for k, v in share.items()},
             "windows_per_s": round(windows_per_s, 1), "tau_i": tau_i, "horizon_s": horizon_s,
             "frame_dt_s": frame_dt_s, "batch_size": batch_size}
+
+
+def rays_cast(spec: GenerationSpec) -> int:
+    """Rays the generation's lidar casts per sweep (ray culling, ``perception_ray_region``)."""
+    import numpy as np
+
+    from sim_pybullet.lidar import ray_limits
+    from sim_pybullet.vehicle import VehicleParams
+
+    cfg = lidar_config(spec)
+    if cfg.region is None:
+        return cfg.n_rays
+    pr = VehicleParams()
+    mount = np.array([pr.centre_offset_m, 0.0, pr.height_m + cfg.mount_height_m])  # as Lidar's
+    return int((ray_limits(cfg, mount, cfg.region) > 0).sum())
 
 
 def main(argv: list[str] | None = None) -> None:

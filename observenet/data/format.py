@@ -101,16 +101,29 @@ def write_shard(root: Path, index: int, arrays: dict[str, np.ndarray], episodes:
         json.dump(meta, f, indent=1, sort_keys=True)
         f.flush()
         os.fsync(f.fileno())
+    stale = root / (shard_name(index) + ".stale")
     if final.exists():  # a broken shard being rebuilt: move it aside, then swap in the new one
-        stale = root / (shard_name(index) + ".stale")
         if stale.exists():
             shutil.rmtree(stale)
         os.replace(final, stale)
-        os.replace(tmp, final)
+    os.replace(tmp, final)
+    _fsync_dir(root)  # the rename itself survives a crash
+    if stale.exists():  # also one left by a job killed between the two renames
         shutil.rmtree(stale)
-    else:
-        os.replace(tmp, final)
     return final
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 @dataclass

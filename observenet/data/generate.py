@@ -2,7 +2,8 @@
 perception stage record one occupancy grid and state per 10 Hz tick.
 
     python -m observenet.data.generate n_samples=90000 workers=2 out_dir=DIR
-    python -m observenet.data.generate -m shard_index=0,1,2,3 num_shards=4   # fan out (cluster)
+    python -m observenet.data.generate -m hydra/launcher=local shard_index=0,1 num_shards=2 workers=1 out_dir=DIR
+    python -m observenet.data.generate -m hydra/launcher=slurm shard_index='range(0,30)' num_shards=30 out_dir=DIR
 
 The dataset is cut into shards of ``samples_per_shard`` samples; shard ``k`` is a pure
 function of the config and ``k`` (its episodes' scenarios and seeds derive from ``seed`` and
@@ -10,19 +11,28 @@ function of the config and ``k`` (its episodes' scenarios and seeds derive from 
 config always gives byte-identical shards. A job handles the shards ``k`` with
 ``k % num_shards == shard_index``; locally a process pool of ``workers`` runs them. Each shard
 is written under a temporary name and renamed when complete: a re-run skips complete shards
-and redoes partial ones.
+and redoes partial ones, so a job killed at any moment (SIGKILL included; its pool workers die
+with it) is resumed by running it again. The dataset's meta.json is written by whichever job
+finds every shard in place after placing its own (the last to finish); re-running the command
+as a single job is the finalise step when a job was lost (conf/generate.yaml).
+
+The lidar casts only the rays that can give a point the perception filters keep
+(``perception_ray_region``, ``GenerationSpec.lidar_culling``): about half of them, for the same
+grids.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
 import math
+import multiprocessing
 import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
-from multiprocessing import Manager
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +58,9 @@ class GenerationSpec:
     grid: GridSpec = GridSpec()
     perception: PerceptionConfig = PerceptionConfig()
     lidar_noise_std_m: float = 0.02
+    # Cast only the lidar rays that can yield a point the perception filters keep (see
+    # ``perception_ray_region``): the same grids at half the rays; the noise draws differ.
+    lidar_culling: bool = True
 
     def __post_init__(self) -> None:
         from sim_pybullet.scenarios import SCENARIOS
@@ -89,6 +102,33 @@ class GenerationSpec:
         return name, self.seed * 1_000_000 + shard * 1_000 + j
 
 
+# Angular safety margin of the ray culling. The perception filters act in the body frame, in
+# which the rays are fixed, so body pitch and roll change nothing; measured anyway over the
+# six scenarios (two seeds each, expert driving): |pitch| <= 0.45 deg, |roll| <= 0.48 deg.
+RAY_CULL_MARGIN_DEG = 1.0
+
+
+def perception_ray_region(config: PerceptionConfig, margin_deg: float = RAY_CULL_MARGIN_DEG):
+    """The ``sim_pybullet.lidar.RayRegion`` of the points that ``filter_points`` keeps (eqs.
+    3-5, in the ego frame, which is the vehicle base frame the lidar's rays are defined in):
+    ``LidarConfig(region=perception_ray_region(cfg))`` casts only the rays that can give such
+    a point, and ``Perception`` builds the same grids from its scans as from full scans. For
+    the closed loop as for generation."""
+    from sim_pybullet.lidar import RayRegion
+
+    return RayRegion(min_z_m=config.min_height_m, max_z_m=config.max_height_m,
+                     max_distance_m=config.max_distance_m, fov_half_deg=config.fov_half_deg,
+                     margin_deg=margin_deg)
+
+
+def lidar_config(spec: GenerationSpec):
+    """The lidar of the generation: default geometry, the spec's noise and ray culling."""
+    from sim_pybullet.lidar import LidarConfig
+
+    return LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
+                       region=perception_ray_region(spec.perception) if spec.lidar_culling else None)
+
+
 class Recorder:
     """Wraps a driver: perceives every tick's lidar scan into the grid layers and records them
     with the state, through the same ``Perception`` the closed-loop drivers use."""
@@ -123,15 +163,62 @@ class Recorder:
         return command
 
 
+# (get, set) thread-count functions of the OpenBLAS builds numpy and scipy ship
+_OPENBLAS_FUNCS = [(f"{pre}openblas_get_num_threads{suf}", f"{pre}openblas_set_num_threads{suf}")
+                   for pre in ("scipy_", "") for suf in ("64_", "")]
+
+
+@contextlib.contextmanager
+def single_threaded_blas():
+    """Run the block with every loaded OpenBLAS at one thread, then restore the counts.
+
+    A generation process is single-threaded by design (parallelism is across processes), and
+    OpenBLAS's thread hand-off on tiny problems is slow: the 2 x 2 Riccati solves behind every
+    LQR path follower (25 per follower, one follower per vehicle and episode) measured 16 ms
+    each with the default threads on a loaded 2-core machine and 0.7 ms with one, about 15%
+    of the generation time. The results do not depend on it (2 x 2 problems run on one thread
+    either way). Linux (reads /proc/self/maps); elsewhere a no-op.
+    """
+    restore = []
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({line.split()[-1] for line in f if "openblas" in line.lower()
+                            and line.split()[-1].startswith("/")})
+    except OSError:
+        paths = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)  # already loaded: the same handle
+        except OSError:
+            continue
+        for get_name, set_name in _OPENBLAS_FUNCS:
+            get, set_ = getattr(lib, get_name, None), getattr(lib, set_name, None)
+            if get is not None and set_ is not None:
+                restore.append((set_, int(get())))
+                set_(1)
+                break
+    try:
+        yield
+    finally:
+        for set_, n in restore:
+            set_(n)
+
+
 def generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None) -> dict[str, Any]:
     """Generate shard ``index`` of ``spec`` into ``root``; returns timing shares."""
+    from sim_pybullet import scenarios  # noqa: F401 - loads scipy (control) before the BLAS limit
+
+    with single_threaded_blas():
+        return _generate_shard(root, spec, index, progress)
+
+
+def _generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None) -> dict[str, Any]:
     from sim_pybullet import scenarios
-    from sim_pybullet.lidar import LidarConfig
     from sim_pybullet.runner import run_episode
 
     target = spec.shard_samples(index)
     perception = Perception(spec.grid, spec.perception)
-    lidar_cfg = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m)
+    lidar_cfg = lidar_config(spec)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("grids", "moving", "states", "commands", "t_s", "episode", "routes")}
     episodes: list[EpisodeRecord] = []
     n = route_n = 0
@@ -189,8 +276,36 @@ def _shard_complete(root: Path, index: int, spec: GenerationSpec) -> bool:
     return shard.meta.get("spec_digest") == spec.digest() and shard.meta["n_samples"] == spec.shard_samples(index)
 
 
+def _write_text_atomic(path: Path, text: str) -> None:
+    """Write ``path`` through a temporary file of this process and a rename: a reader (or a
+    job killed midway) never sees a partial file, and concurrent jobs writing the same file
+    (they write the same bytes) do not clobber each other's temporary."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def dataset_complete(root: Path, spec: GenerationSpec) -> bool:
+    """Every shard of ``spec`` is in ``root`` (a shard directory exists only once complete),
+    generated from this spec."""
+    for k in range(spec.n_shards):
+        path = root / shard_name(k) / "meta.json"
+        try:
+            meta = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return False
+        if meta.get("spec_digest") != spec.digest() or meta.get("n_samples") != spec.shard_samples(k):
+            return False
+    return True
+
+
 def write_dataset_meta(root: Path, spec: GenerationSpec) -> None:
-    """The dataset's meta.json, once every shard is there (it lists their counts)."""
+    """The dataset's meta.json, once every shard is there (it lists their counts). It holds
+    nothing but the spec and the shards' metadata, so whichever job writes it, and however
+    often, it is the same bytes."""
     shards = []
     for k in range(spec.n_shards):
         meta = json.loads((root / shard_name(k) / "meta.json").read_text())
@@ -199,13 +314,33 @@ def write_dataset_meta(root: Path, spec: GenerationSpec) -> None:
     meta = {"format_version": FORMAT_VERSION, "spec": spec.to_dict(), "spec_digest": spec.digest(),
             "n_samples": sum(s["n_samples"] for s in shards),
             "n_episodes": sum(s["n_episodes"] for s in shards), "shards": shards}
-    tmp = root / "meta.json.partial"
-    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True))
-    os.replace(tmp, root / "meta.json")
+    _write_text_atomic(root / "meta.json", json.dumps(meta, indent=1, sort_keys=True))
 
 
-def _worker(root: str, spec: GenerationSpec, index: int, queue) -> tuple[int, dict[str, Any]]:
-    return index, generate_shard(Path(root), spec, index, queue)
+_progress_queue = None  # a pool worker's progress queue, set by _init_worker
+
+
+def _init_worker(queue, parent_pid: int) -> None:
+    """Pool worker start-up: the progress queue (passed at process creation, as
+    multiprocessing queues must be) and, on Linux, death with the parent. A job killed with
+    SIGKILL (or by the OOM killer) takes its pool along instead of leaving orphans that
+    would go on writing shards a re-run writes too."""
+    global _progress_queue
+    _progress_queue = queue
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
+            os._exit(1)
+
+
+def _worker(root: str, spec: GenerationSpec, index: int) -> tuple[int, dict[str, Any]]:
+    return index, generate_shard(Path(root), spec, index, _progress_queue)
 
 
 def generate(spec: GenerationSpec, out_dir: str | Path, *, workers: int = 1, shard_index: int = 0,
@@ -219,7 +354,7 @@ def generate(spec: GenerationSpec, out_dir: str | Path, *, workers: int = 1, sha
         raise ValueError(f"shard_index={shard_index} must be in [0, num_shards={num_shards})")
     root = Path(out_dir).expanduser()
     root.mkdir(parents=True, exist_ok=True)
-    (root / "spec.json").write_text(json.dumps({"spec_digest": spec.digest(), **spec.to_dict()}, indent=1))
+    _write_text_atomic(root / "spec.json", json.dumps({"spec_digest": spec.digest(), **spec.to_dict()}, indent=1))
     mine = [k for k in range(spec.n_shards) if k % num_shards == shard_index]
     todo = [k for k in mine if not _shard_complete(root, k, spec)]
     skipped = len(mine) - len(todo)
@@ -236,9 +371,11 @@ def generate(spec: GenerationSpec, out_dir: str | Path, *, workers: int = 1, sha
         for k in todo:
             timings.append(generate_shard(root, spec, k, _Bar()))
     else:
-        with Manager() as manager, ProcessPoolExecutor(max_workers=workers) as pool:
-            queue = manager.Queue()
-            futures = [pool.submit(_worker, str(root), spec, k, queue) for k in todo]
+        ctx = multiprocessing.get_context()
+        queue = ctx.Queue()
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx,
+                                 initializer=_init_worker, initargs=(queue, os.getpid())) as pool:
+            futures = [pool.submit(_worker, str(root), spec, k) for k in todo]
             pending = set(futures)
             while pending:
                 while not queue.empty():
@@ -252,7 +389,9 @@ def generate(spec: GenerationSpec, out_dir: str | Path, *, workers: int = 1, sha
                 bar.update(queue.get())
     bar.close()
     wall = time.perf_counter() - t0
-    complete = all((root / shard_name(k)).exists() for k in range(spec.n_shards))
+    # Fan-out: every job checks after renaming its own shards into place, so the job that
+    # finishes last sees them all and writes meta.json (two at once write the same bytes).
+    complete = dataset_complete(root, spec)
     if complete:
         write_dataset_meta(root, spec)
     return {"out_dir": str(root), "shards_generated": len(todo), "shards_skipped": skipped,
@@ -273,7 +412,7 @@ def spec_from_config(cfg) -> GenerationSpec:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"perception: {exc}") from exc
     return GenerationSpec(tuple(c["scenarios"]), c["n_samples"], c["samples_per_shard"], c["seed"],
-                          grid, perception, c["lidar_noise_std_m"])
+                          grid, perception, c["lidar_noise_std_m"], bool(c.get("lidar_culling", True)))
 
 
 def default_out_dir(spec: GenerationSpec) -> Path:
