@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import lightning as L
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Subset
 
 from .dataset import frame_stride, horizon_frames, open_splits
 from .generate import GenerationSpec, default_out_dir, generate
@@ -18,7 +18,8 @@ class ObserveNetDataModule(L.LightningDataModule):
     def __init__(self, *, spec: GenerationSpec, data_dir: str | None = None, tau_i: int = 5,
                  horizon_s: float = 2.0, frame_dt_s: float = 0.5, batch_size: int = 16,
                  num_workers: int = 0, pin_memory: bool = False, split_seed: int = 0,
-                 generate_workers: int = 2):
+                 generate_workers: int = 2, test_scenarios: tuple[str, ...] = (),
+                 eval_window_stride: int = 1, motion_prior: bool = False):
         super().__init__()
         frame_stride(frame_dt_s)
         horizon_frames(horizon_s, frame_dt_s)
@@ -30,6 +31,11 @@ class ObserveNetDataModule(L.LightningDataModule):
         self.batch_size, self.num_workers, self.pin_memory = batch_size, num_workers, pin_memory
         self.split_seed = split_seed
         self.generate_workers = generate_workers
+        self.test_scenarios = tuple(test_scenarios)
+        if eval_window_stride < 1:
+            raise ValueError(f"eval_window_stride={eval_window_stride} must be >= 1")
+        self.eval_window_stride = eval_window_stride
+        self.motion_prior = motion_prior
         self.splits = None
 
     def prepare_data(self) -> None:
@@ -40,10 +46,14 @@ class ObserveNetDataModule(L.LightningDataModule):
         if self.splits is None:
             self.splits = open_splits(self.data_dir, grid=self.spec.grid, tau_i=self.tau_i,
                                       horizon_s=self.horizon_s, frame_dt_s=self.frame_dt_s,
-                                      split_seed=self.split_seed)
+                                      split_seed=self.split_seed, test_scenarios=self.test_scenarios,
+                                      motion_prior=self.motion_prior)
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
-        return DataLoader(self.splits[split], batch_size=self.batch_size, shuffle=shuffle,
+        data = self.splits[split]
+        if split != "train" and self.eval_window_stride > 1:
+            data = Subset(data, range(0, len(data), self.eval_window_stride))
+        return DataLoader(data, batch_size=self.batch_size, shuffle=shuffle,
                           num_workers=self.num_workers, pin_memory=self.pin_memory,
                           persistent_workers=self.num_workers > 0)
 

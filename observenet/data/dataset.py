@@ -17,6 +17,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..perception import GridSpec, rasterise_route, warp_grids
+from ..perception.motion import constant_velocity
 from .format import REPAIR_HINT, DatasetError, read_shard, shard_name, unpack_grids
 
 TICK_DT_S = 0.1  # the simulator's control tick: one recorded sample per tick
@@ -99,12 +100,14 @@ class WindowDataset(Dataset):
     Each item is a dict of float32 tensors:
       past_grids (tau_i, H, W), future_grids (K, H, W), route (H, W) in {0, 1};
       past_states (tau_i, 4), future_states (K, 4): ``[x, y, v, phi]`` in the anchor frame;
-      future_moving (K, H, W) only with ``with_moving`` (evaluation label, never an input).
+      future_moving (K, H, W) only with ``with_moving`` (evaluation label, never an input);
+      motion_prior (K, H, W) only with ``motion_prior``: ``constant_velocity(past_grids, K)``.
     Shards are memory-mapped lazily in each DataLoader worker.
     """
 
     def __init__(self, root: str | Path, episodes: list[EpisodeRef], *, shard_paths: list[Path],
-                 grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float, with_moving: bool = False):
+                 grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float, with_moving: bool = False,
+                 motion_prior: bool = False):
         if tau_i < 1:
             raise ValueError(f"tau_i={tau_i} must be >= 1")
         self.root = Path(root)
@@ -113,6 +116,7 @@ class WindowDataset(Dataset):
         self.stride = frame_stride(frame_dt_s)
         self.k = horizon_frames(horizon_s, frame_dt_s)
         self.with_moving = with_moving
+        self.motion_prior = motion_prior
         self.shard_paths = list(shard_paths)
         before, after = (tau_i - 1) * self.stride, self.k * self.stride
         anchors = [np.stack([np.full(e.length - before - after, e.shard),
@@ -156,6 +160,8 @@ class WindowDataset(Dataset):
             "past_states": torch.from_numpy(to_frame(states[past - off], anchor).astype(np.float32)),
             "future_states": torch.from_numpy(to_frame(states[future - off], anchor).astype(np.float32)),
         }
+        if self.motion_prior:  # the network's input, computed in the DataLoader's workers
+            out["motion_prior"] = torch.from_numpy(constant_velocity(warped[:self.tau_i], self.k).astype(np.float32))
         if self.with_moving:
             moving = unpack_grids(np.asarray(a["moving"][future]), w)
             out["future_moving"] = torch.from_numpy(
@@ -164,16 +170,28 @@ class WindowDataset(Dataset):
 
 
 def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float,
-                split_seed: int = 0, with_moving: bool = False) -> dict[str, WindowDataset]:
+                split_seed: int = 0, with_moving: bool = False,
+                test_scenarios: tuple[str, ...] = (), motion_prior: bool = False) -> dict[str, WindowDataset]:
+    """Train/val/test WindowDatasets (the test split with the moving layer); ``test_scenarios``
+    keeps only those scenarios' episodes in the test split (empty: all)."""
     paths, refs = list_episodes(Path(root))
     meta = json.loads((Path(root) / paths[0].name / "meta.json").read_text())
     if tuple(meta["grid_shape"]) != (grid.cells, grid.cells):
         raise DatasetError(f"{paths[0] / 'meta.json'}: the dataset's grids are {tuple(meta['grid_shape'])} cells, "
                            f"the config asks for {(grid.cells, grid.cells)}; point data_dir at a dataset made "
                            f"with this grid, or let the DataModule generate one")
+    splits = split_episodes(refs, split_seed)
+    if test_scenarios:
+        present = {e.scenario for e in refs}
+        unknown = [s for s in test_scenarios if s not in present]
+        if unknown:
+            raise DatasetError(f"eval scenarios {unknown} are not in the dataset at {root} "
+                               f"(it holds {sorted(present)})")
+        splits["test"] = [e for e in splits["test"] if e.scenario in test_scenarios]
     return {name: WindowDataset(root, eps, shard_paths=paths, grid=grid, tau_i=tau_i, horizon_s=horizon_s,
-                                frame_dt_s=frame_dt_s, with_moving=with_moving or name == "test")
-            for name, eps in split_episodes(refs, split_seed).items()}
+                                frame_dt_s=frame_dt_s, with_moving=with_moving or name == "test",
+                                motion_prior=motion_prior)
+            for name, eps in splits.items()}
 
 
 __all__ = ["WindowDataset", "EpisodeRef", "frame_stride", "horizon_frames", "list_episodes", "open_splits",

@@ -1,0 +1,3 @@
+name: none
+kalman: true
+next_state_only: false

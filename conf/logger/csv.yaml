@@ -1,0 +1,1 @@
+name: csv  # <run_dir>/logs/version_N/metrics.csv

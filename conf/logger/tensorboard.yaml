@@ -1,0 +1,1 @@
+name: tensorboard  # tensorboard --logdir <run_dir>/logs

@@ -1,0 +1,7 @@
+# One GPU, mixed precision.
+defaults:
+  - cpu
+  - _self_
+accelerator: gpu
+devices: 1
+precision: 16-mixed

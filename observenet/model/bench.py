@@ -1,0 +1,99 @@
+"""``python -m observenet.model.bench [--core convgru] [--horizon-s 5] [--device cpu]``: one JSON
+line with ObserveNet's training throughput (samples/s on synthetic batches, all threads) and
+the latency of ``ObserveNetModule.predict`` for one window on one CPU thread (warping the
+Augmented Memory, rasterising the route and the forward pass)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from ..memory import AugmentedMemory
+from .system import ObserveNetModule
+
+
+def _batch(b: int, tau_i: int, k: int, cells: int, device: str, rng: np.random.Generator) -> dict:
+    def grids(n):
+        return torch.from_numpy((rng.random((b, n, cells, cells)) < 0.012).astype(np.float32)).to(device)
+    return {"past_grids": grids(tau_i), "future_grids": grids(k),
+            "route": torch.zeros(b, cells, cells, device=device),
+            "past_states": torch.from_numpy(rng.normal(size=(b, tau_i, 4)).astype(np.float32)).to(device),
+            "future_states": torch.from_numpy(rng.normal(size=(b, k, 4)).astype(np.float32)).to(device)}
+
+
+def train_throughput(module: ObserveNetModule, batch_size: int, steps: int, device: str, precision: str) -> float:
+    rng = np.random.default_rng(0)
+    module.to(device).train()
+    opt = torch.optim.Adam(module.parameters(), lr=3e-4)
+    b = _batch(batch_size, module.hparams.tau_i, module.k, module.grid.cells, device, rng)
+    autocast = torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16, enabled=precision == "bf16")
+    times = []
+    for i in range(steps + 2):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        with autocast:
+            loss = module.losses(b)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        if i >= 2:  # the first steps pay for allocations and kernel selection
+            times.append(time.perf_counter() - t0)
+    return batch_size / float(np.median(times))
+
+
+def predict_latency_ms(module: ObserveNetModule, repeats: int) -> tuple[float, float]:
+    module.to("cpu").eval()
+    cells = module.grid.cells
+    rng = np.random.default_rng(1)
+    memory = AugmentedMemory(module.hparams.tau_i, module.hparams.frame_dt_s)
+    stride = memory.stride
+    for i in range(module.hparams.tau_i * stride):
+        grid = (rng.random((cells, cells)) < 0.012).astype(np.uint8)
+        memory.push(0.1 * i, grid, [1.0 * i, 0.1 * i, 10.0, 0.01 * i])
+    route = np.stack([np.linspace(-50, 150, 200), np.zeros(200)], 1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        module.predict(memory, route)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            module.predict(memory, route)
+            times.append((time.perf_counter() - t0) * 1e3)
+    finally:
+        torch.set_num_threads(threads)
+    return float(np.median(times)), float(np.percentile(times, 95))
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--core", default="convgru", choices=["convgru", "gru"])
+    p.add_argument("--horizon-s", type=float, default=5.0)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", default="32", choices=["32", "bf16"])
+    a = p.parse_args(argv)
+    torch.manual_seed(0)
+    module = ObserveNetModule(horizon_s=a.horizon_s, core=a.core)
+    out = {"core": a.core, "horizon_s": a.horizon_s, "n_parameters": module.n_parameters,
+           "device": a.device, "precision": a.precision, "batch_size": a.batch_size,
+           "train_threads": torch.get_num_threads(),
+           "train_samples_per_s": round(train_throughput(module, a.batch_size, a.steps, a.device, a.precision), 1)}
+    if a.device == "cpu":
+        median, p95 = predict_latency_ms(module, a.repeats)
+        out.update(predict_ms_median=round(median, 2), predict_ms_p95=round(p95, 2), predict_threads=1)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,212 @@
+"""ObserveNet, the pure ``nn.Module`` (no Lightning): past grids, past ego states and the
+reference route in -> ``K`` future grids and ``K`` future ego states out, one branch per frame.
+
+Layout (the paper's Fig. 5, after World Discovery Models): a convolutional encoder per past
+frame, a recurrent core over the ``tau_i`` frames, and ``K = horizon_s / frame_dt_s`` output
+branches. Everything runs at 1/8 of the grid's resolution except the first encoder layer
+(1/4): grids enter through a space-to-depth (``pixel_unshuffle``) of 4 and leave through its
+inverse, which keeps the 0.8 m cells exact at a fraction of full-resolution convolutions, so a
+90K-sample epoch is practical on a CPU.
+
+Two cores are offered, to be compared at equal cost (``core``):
+  "convgru": a convolutional GRU on the (C, H/8, W/8) feature maps: keeps the spatial layout;
+  "gru": a GRU over the flattened encoding of each frame: spatial layout only through a linear map.
+
+Each grid branch ``k`` starts from the core's last hidden map and the newest frame's encoding
+and has its own weights (grouped convolutions, ``groups=K``, are exactly ``K`` separate
+branches computed in one call); its output logit map is added to ``skip_gain_k * (2 I^t - 1)``
+so that an untrained network already predicts "nothing moves" (copy-last) and learns the
+change. With ``motion_prior`` (the default) branch ``k`` also takes the constant-velocity
+extrapolation ``C^{t+k}`` of the input (OpenCV dense flow between the two newest frames,
+``observenet.perception.motion``), as 16 sub-pixel channels at 1/4 resolution and as a second
+skip ``prior_gain_k * (2 C^{t+k} - 1)``: the network starts from the two classic predictors and
+learns where each is wrong. Without it (``motion_prior=False``) the recurrent core must infer
+motion from the frames alone, which it had not learned after 8,000 training windows (see the
+README's training section). State branch ``k`` is a linear head on pooled features and the past states.
+
+Frames and units: every input and output is in the ego frame at the anchor time ``t`` (the
+newest past frame); states are ``[x_m, y_m, v_mps, phi_rad]``, scaled inside the network by
+``STATE_SCALE`` so that all four are of order one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ..perception.motion import constant_velocity_batch
+
+SPACE_TO_DEPTH = 4
+# x, y (m), v (m/s), phi (rad) -> order one: positions within the 5 s horizon reach ~100 m
+STATE_SCALE = (20.0, 20.0, 10.0, 1.0)
+GRU_SQUEEZE = 8  # channels of the "gru" core's flattened input
+
+
+@dataclass(frozen=True)
+class ObserveNetConfig:
+    """Sizes of ObserveNet. ``grid_cells`` must be a multiple of 8."""
+
+    grid_cells: int = 128  # H = W of the input and output grids
+    tau_i: int = 5  # past frames in
+    horizon_frames: int = 10  # K future frames out (horizon_s / frame_dt_s)
+    core: str = "convgru"  # "convgru" | "gru"
+    enc_channels: tuple[int, int] = (24, 48)  # at H/4 and H/8
+    hidden_channels: int = 32  # recurrent state: (hidden, H/8, W/8) maps, or hidden*8 features for "gru"
+    branch_channels: int = 16  # per output branch
+    next_state_only: bool = False  # the paper's third ablation: only the t+1 branch, states only
+    motion_prior: bool = True  # branch k also sees the constant-velocity extrapolation of the input
+
+    def __post_init__(self) -> None:
+        def positive_int(name, value):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"ObserveNetConfig.{name} must be an integer >= 1, got {value!r}")
+        for name in ("grid_cells", "tau_i", "horizon_frames", "hidden_channels", "branch_channels"):
+            positive_int(name, getattr(self, name))
+        if self.grid_cells % (2 * SPACE_TO_DEPTH):
+            raise ValueError(f"ObserveNetConfig.grid_cells must be a multiple of {2 * SPACE_TO_DEPTH}, "
+                             f"got {self.grid_cells}")
+        if self.core not in ("convgru", "gru"):
+            raise ValueError(f"ObserveNetConfig.core must be 'convgru' or 'gru', got {self.core!r}")
+        if len(self.enc_channels) != 2:
+            raise ValueError(f"ObserveNetConfig.enc_channels must have 2 entries, got {self.enc_channels!r}")
+        for c in self.enc_channels:
+            positive_int("enc_channels", c)
+        if self.next_state_only and self.horizon_frames != 1:
+            raise ValueError("ObserveNetConfig.next_state_only=True predicts only the t+1 branch: "
+                             f"horizon_frames must be 1, got {self.horizon_frames}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["enc_channels"] = list(self.enc_channels)
+        return d
+
+
+class ConvGRUCell(nn.Module):
+    """GRU with 3x3 convolutions: x (B, Cx, h, w), h (B, Ch, h, w) -> h' (B, Ch, h, w)."""
+
+    def __init__(self, in_channels: int, hidden_channels: int):
+        super().__init__()
+        self.gates = nn.Conv2d(in_channels + hidden_channels, 2 * hidden_channels, 3, padding=1)
+        self.candidate = nn.Conv2d(in_channels + hidden_channels, hidden_channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        z, r = torch.sigmoid(self.gates(torch.cat([x, h], 1))).chunk(2, 1)
+        n = torch.tanh(self.candidate(torch.cat([x, r * h], 1)))
+        return (1 - z) * h + z * n
+
+
+class ObserveNet(nn.Module):
+    """forward(past_grids (B, tau_i, H, W), route (B, H, W), past_states (B, tau_i, 4))
+    -> (grid_logits (B, K, H, W) or None with ``next_state_only``, states (B, K, 4)).
+
+    Grids are occupancy in [0, 1] (``sigmoid(grid_logits)`` is the predicted probability);
+    states are ``[x_m, y_m, v_mps, phi_rad]`` in the ego frame at the newest past frame.
+    """
+
+    def __init__(self, config: ObserveNetConfig = ObserveNetConfig()):
+        super().__init__()
+        self.config = cfg = config
+        c1, c2 = cfg.enc_channels
+        s = SPACE_TO_DEPTH
+        self.low = cfg.grid_cells // (2 * s)  # side of the core's maps
+        self.register_buffer("state_scale", torch.tensor(STATE_SCALE), persistent=False)
+        # encoder, shared by the past frames: [grid, route] -> (c2, H/8, W/8)
+        self.enc1 = nn.Conv2d(2 * s * s, c1, 3, padding=1)
+        self.enc2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
+        self.enc_state = nn.Linear(4, c2)  # the frame's ego state as a per-channel bias
+        ch = cfg.hidden_channels
+        if cfg.core == "convgru":
+            self.core = ConvGRUCell(c2, ch)
+        else:
+            # squeeze to GRU_SQUEEZE channels before flattening so that its cost matches the ConvGRU's
+            flat = GRU_SQUEEZE * self.low * self.low
+            self.core_squeeze = nn.Conv2d(c2, GRU_SQUEEZE, 1)
+            self.core_in = nn.Linear(flat, ch * 8)
+            self.core = nn.GRUCell(ch * 8, ch * 8)
+            self.core_out = nn.Linear(ch * 8, flat)
+            self.core_expand = nn.Conv2d(GRU_SQUEEZE, ch, 1)
+        k, cb = cfg.horizon_frames, cfg.branch_channels
+        if not cfg.next_state_only:
+            # K grid branches, each (ch + c2) -> cb at H/8 -> cb at H/4 -> s*s sub-pixels -> (H, W)
+            self.branch1 = nn.Conv2d(ch + c2, k * cb, 3, padding=1)
+            self.branch_up = nn.ConvTranspose2d(k * cb, k * cb, 2, stride=2, groups=k)
+            prior_ch = s * s if cfg.motion_prior else 0
+            self.branch2 = nn.Conv2d(k * (cb + prior_ch), k * cb, 3, padding=1, groups=k)
+            self.branch_out = nn.Conv2d(k * cb, k * s * s, 1, groups=k)
+            # start from "nothing moves" (copy-last) or, with the motion prior, from the average of
+            # copy-last and constant velocity: where they disagree the logit starts at 0 (p = 0.5)
+            gain = 2.0 if cfg.motion_prior else 4.0
+            self.skip_gain = nn.Parameter(torch.full((k,), gain))
+            self.prior_gain = nn.Parameter(torch.full((k,), gain)) if cfg.motion_prior else None
+            self.skip_bias = nn.Parameter(torch.zeros(k))
+        # K state branches on pooled features and the past states
+        pooled = ch + c2 + 4 * cfg.tau_i
+        self.state_trunk = nn.Sequential(nn.Linear(pooled, 128), nn.ReLU())
+        self.state_out = nn.Linear(128, k * 4)
+
+    def encode(self, past_grids: torch.Tensor, route: torch.Tensor, past_states: torch.Tensor) -> torch.Tensor:
+        """(B, T, H, W), (B, H, W), (B, T, 4) -> per-frame features (B, T, c2, H/8, W/8)."""
+        b, t, h, w = past_grids.shape
+        x = torch.stack([past_grids, route.unsqueeze(1).expand(b, t, h, w)], 2).reshape(b * t, 2, h, w)
+        x = F.pixel_unshuffle(x, SPACE_TO_DEPTH)
+        x = F.relu(self.enc1(x))
+        x = self.enc2(x) + self.enc_state(past_states.reshape(b * t, 4) / self.state_scale)[:, :, None, None]
+        x = F.relu(x)
+        return x.reshape(b, t, *x.shape[1:])
+
+    def forward(self, past_grids: torch.Tensor, route: torch.Tensor, past_states: torch.Tensor,
+                motion_prior: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """motion_prior: (B, K, H, W) ``constant_velocity`` of ``past_grids`` (computed here, on
+        the CPU, when not given; the DataLoader's workers give it in training)."""
+        cfg = self.config
+        b, t, h, w = past_grids.shape
+        if t != cfg.tau_i or h != cfg.grid_cells or w != cfg.grid_cells:
+            raise ValueError(f"past_grids has shape {tuple(past_grids.shape)}; this ObserveNet expects "
+                             f"(B, {cfg.tau_i}, {cfg.grid_cells}, {cfg.grid_cells})")
+        feats = self.encode(past_grids, route, past_states)
+        ch = cfg.hidden_channels
+        if cfg.core == "convgru":
+            hid = feats.new_zeros(b, ch, self.low, self.low)
+            for i in range(t):
+                hid = self.core(feats[:, i], hid)
+            core_map = hid
+        else:
+            hid = feats.new_zeros(b, ch * 8)
+            squeezed = self.core_squeeze(feats.flatten(0, 1))  # (B*T, GRU_SQUEEZE, H/8, W/8)
+            x = self.core_in(squeezed.reshape(b, t, -1))  # (B, T, ch*8)
+            for i in range(t):
+                hid = self.core(x[:, i], hid)
+            core_map = F.relu(self.core_expand(self.core_out(hid).reshape(b, GRU_SQUEEZE, self.low, self.low)))
+        last = feats[:, -1]
+        joint = torch.cat([core_map, last], 1)  # (B, ch + c2, H/8, W/8)
+        pooled = torch.cat([joint.mean((2, 3)), past_states.reshape(b, -1) / self.state_scale.repeat(t)], 1)
+        states = self.state_out(self.state_trunk(pooled)).reshape(b, cfg.horizon_frames, 4)
+        # predicted positions relative to the anchor (the origin), v and phi as they are
+        states = states * self.state_scale
+        if cfg.next_state_only:
+            return None, states
+        k = cfg.horizon_frames
+        y = F.relu(self.branch1(joint))
+        y = F.relu(self.branch_up(y))
+        if cfg.motion_prior:
+            if motion_prior is None:
+                motion_prior = constant_velocity_batch(past_grids, k).to(past_grids.device)
+            prior = F.pixel_unshuffle(motion_prior.reshape(b * k, 1, h, w), SPACE_TO_DEPTH)
+            y = torch.cat([y.reshape(b, k, -1, *y.shape[2:]), prior.reshape(b, k, -1, *prior.shape[2:])], 2)
+            y = y.flatten(1, 2)  # branch-major channels for the grouped convolution
+        y = F.relu(self.branch2(y))
+        y = self.branch_out(y)  # (B, K*s*s, H/4, W/4), branch-major channels
+        y = F.pixel_shuffle(y.reshape(b * k, SPACE_TO_DEPTH ** 2, *y.shape[2:]), SPACE_TO_DEPTH)
+        logits = y.reshape(b, k, h, w)
+        newest = past_grids[:, -1:]  # (B, 1, H, W)
+        logits = logits + self.skip_gain.view(1, k, 1, 1) * (2 * newest - 1) + self.skip_bias.view(1, k, 1, 1)
+        if cfg.motion_prior:
+            logits = logits + self.prior_gain.view(1, k, 1, 1) * (2 * motion_prior - 1)
+        return logits, states
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)

@@ -1,0 +1,295 @@
+"""``ObserveNetModule``: the LightningModule "system" around the pure ``ObserveNet``.
+
+It owns the loss, the optimiser, the validation/test metrics against the copy-last and
+constant-velocity baselines, and ``predict(memory, route)`` for the closed loop. It is built
+from typed keyword arguments only (no Hydra), so::
+
+    module = ObserveNetModule.load_from_checkpoint("run/checkpoints/last.ckpt")
+
+works in a plain Python session. ``ObserveNetModule.load(path, horizon_s=..., grid=...)`` does
+the same and first checks the checkpoint against what the caller expects, naming what differs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from ..data.dataset import frame_stride, horizon_frames, to_frame
+from ..perception import GridSpec, rasterise_route
+from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
+from .network import ObserveNet, ObserveNetConfig, STATE_SCALE, count_parameters
+
+GRID_LOSSES = ("mse", "bce", "focal")
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint that does not fit what the caller asked for (horizon, grid, ...)."""
+
+
+class ObserveNetModule(L.LightningModule):
+    """Self-supervised training of ObserveNet on windows of the recorded dataset.
+
+    Batches are the ``WindowDataset`` dicts: past_grids (B, tau_i, H, W), route (B, H, W),
+    past_states (B, tau_i, 4), future_grids (B, K, H, W), future_states (B, K, 4) and, in
+    the test split, future_moving (B, K, H, W).
+
+    grid_loss: "mse" (the paper's), "bce" (binary cross-entropy with ``pos_weight`` on the
+    occupied cells) or "focal" (``focal_gamma``); ``state_loss_weight`` weighs the MSE of
+    the scaled future states.
+    """
+
+    def __init__(self, *, grid_size_m: float = 102.4, grid_resolution_m: float = 0.8,
+                 grid_forward_offset_m: float = 0.0, tau_i: int = 5, horizon_s: float = 5.0,
+                 frame_dt_s: float = 0.5, core: str = "convgru", enc_channels: tuple[int, int] = (24, 48),
+                 hidden_channels: int = 32, branch_channels: int = 16, next_state_only: bool = False,
+                 motion_prior: bool = True,
+                 grid_loss: str = "bce", pos_weight: float = 3.0, focal_gamma: float = 2.0,
+                 state_loss_weight: float = 1.0, lr: float = 3e-4, weight_decay: float = 0.0,
+                 net: torch.nn.Module | None = None):
+        super().__init__()
+        self.save_hyperparameters(ignore=["net"])
+        if grid_loss not in GRID_LOSSES:
+            raise ValueError(f"grid_loss={grid_loss!r}: choose one of {', '.join(GRID_LOSSES)}")
+        for name, value in (("pos_weight", pos_weight), ("lr", lr), ("state_loss_weight", state_loss_weight)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value} must be a finite number > 0")
+        frame_stride(frame_dt_s)
+        self.grid = GridSpec(size_m=grid_size_m, resolution_m=grid_resolution_m,
+                             forward_offset_m=grid_forward_offset_m)
+        k = 1 if next_state_only else horizon_frames(horizon_s, frame_dt_s)
+        self.net_config = ObserveNetConfig(
+            grid_cells=self.grid.cells, tau_i=tau_i, horizon_frames=k, core=core,
+            enc_channels=tuple(enc_channels), hidden_channels=hidden_channels,
+            branch_channels=branch_channels, next_state_only=next_state_only, motion_prior=motion_prior)
+        self.net = net if net is not None else ObserveNet(self.net_config)
+        self.k = k
+        self.steps_s = steps_s(k, frame_dt_s)
+        self.register_buffer("state_scale", torch.tensor(STATE_SCALE), persistent=False)
+        self.run_dir: Path | None = None  # where test metrics and plots go (train() sets it)
+        self._acc: dict[str, StepAccumulator] = {}
+        self._example: dict | None = None
+
+    # -- the network -----------------------------------------------------------------------
+    def forward(self, past_grids, route, past_states, motion_prior=None):
+        return self.net(past_grids, route, past_states, motion_prior)
+
+    @property
+    def n_parameters(self) -> int:
+        return count_parameters(self.net)
+
+    # -- losses ----------------------------------------------------------------------------
+    def grid_loss(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        hp = self.hparams
+        if hp.grid_loss == "mse":
+            return F.mse_loss(torch.sigmoid(logits), target)
+        if hp.grid_loss == "bce":
+            return F.binary_cross_entropy_with_logits(
+                logits, target, pos_weight=logits.new_tensor(hp.pos_weight))
+        # focal: BCE scaled by (1 - p_t)^gamma, positives weighted by pos_weight as in "bce"
+        bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+        p = torch.sigmoid(logits)
+        p_t = p * target + (1 - p) * (1 - target)
+        w = target * hp.pos_weight + (1 - target)
+        return (w * (1 - p_t) ** hp.focal_gamma * bce).mean()
+
+    def losses(self, batch) -> dict[str, torch.Tensor]:
+        logits, states = self(batch["past_grids"], batch["route"], batch["past_states"], batch.get("motion_prior"))
+        target_states = batch["future_states"][:, :self.k]
+        err = (states - target_states) / self.state_scale
+        err = torch.cat([err[..., :3], torch.atan2(torch.sin(err[..., 3:]), torch.cos(err[..., 3:]))], -1)
+        out = {"state": (err ** 2).mean()}
+        total = self.hparams.state_loss_weight * out["state"]
+        if logits is not None:
+            out["grid"] = self.grid_loss(logits, batch["future_grids"])
+            total = total + out["grid"]
+        out["loss"] = total
+        out["_logits"], out["_states"] = logits, states
+        return out
+
+    def training_step(self, batch, batch_idx):
+        out = self.losses(batch)
+        loss = out["loss"]
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"non-finite training loss ({loss.item()}) at epoch {self.current_epoch}, step "
+                f"{self.global_step}: training stopped; the checkpoints saved so far are untouched "
+                f"(resume from the last good one with ckpt_path=last, perhaps with a lower model.lr="
+                f"{self.hparams.lr})")
+        bs = batch["past_grids"].shape[0]
+        self.log("train/loss", loss, prog_bar=True, batch_size=bs)
+        for name in ("grid", "state"):
+            if name in out:
+                self.log(f"train/{name}_loss", out[name], batch_size=bs)
+        return loss
+
+    def validation_step(self, batch, batch_idx):
+        out = self.losses(batch)
+        bs = batch["past_grids"].shape[0]
+        self.log("val/loss", out["loss"], prog_bar=True, batch_size=bs, sync_dist=True)
+        for name in ("grid", "state"):
+            if name in out:
+                self.log(f"val/{name}_loss", out[name], batch_size=bs, sync_dist=True)
+        if out["_logits"] is not None:
+            acc = self._acc.setdefault("val", StepAccumulator(self.k))
+            moving = batch.get("future_moving", torch.zeros_like(batch["future_grids"]))
+            acc.update(torch.sigmoid(out["_logits"]), batch["future_grids"], moving)
+
+    def on_validation_epoch_end(self) -> None:
+        acc = self._acc.pop("val", None)
+        if acc is None:
+            return
+        m = acc.compute()
+        for name in ("mse", "iou"):
+            for t, v in zip(self.steps_s, m[name]):
+                if t in (1.0, self.steps_s[-1]) and math.isfinite(v):
+                    self.log(f"val/{name}@{step_key(t)}", v, sync_dist=True)
+
+    # -- test: the model against copy-last and constant velocity on the same windows -------------
+    def on_test_epoch_start(self) -> None:
+        self._acc = {name: StepAccumulator(self.k) for name in ("model", "copy_last", "const_vel")}
+        self._state_err = torch.zeros(self.k, 2, dtype=torch.float64)  # sum of position error, count
+        self._example = None
+
+    def test_step(self, batch, batch_idx):
+        out = self.losses(batch)
+        bs = batch["past_grids"].shape[0]
+        self.log("test/loss", out["loss"], batch_size=bs)
+        pos_err = (out["_states"][..., :2] - batch["future_states"][:, :self.k, :2]).norm(dim=-1)
+        self._state_err[:, 0] += pos_err.sum(0).double().cpu()
+        self._state_err[:, 1] += bs
+        if out["_logits"] is None:
+            return
+        target, moving, past = batch["future_grids"], batch["future_moving"], batch["past_grids"]
+        prob = torch.sigmoid(out["_logits"])
+        self._acc["model"].update(prob, target, moving)
+        self._acc["copy_last"].update(copy_last(past, self.k), target, moving)
+        const_vel = batch["motion_prior"] if "motion_prior" in batch else constant_velocity_batch(past, self.k)
+        self._acc["const_vel"].update(const_vel, target, moving)
+        if self._example is None:
+            moving_sum = moving.flatten(1).sum(1)
+            i = int(moving_sum.argmax())  # the window with the most moving cells: shows motion
+            self._example = {k: v[i].detach().cpu() for k, v in batch.items()}
+            self._example["prob"] = prob[i].detach().cpu()
+            self._example["pred_states"] = out["_states"][i].detach().cpu()
+
+    def on_test_epoch_end(self) -> None:
+        self.prediction_metrics = result = {"steps_s": self.steps_s}
+        err = self._state_err
+        result["model_state_pos_err_m"] = (err[:, 0] / err[:, 1].clamp(min=1)).tolist()
+        if self.net_config.next_state_only:
+            self._write(result)
+            return
+        for name, acc in self._acc.items():
+            result[name] = acc.compute()
+        for name in ("model", "copy_last", "const_vel"):
+            for metric, values in result[name].items():
+                for t, v in zip(self.steps_s, values):
+                    if math.isfinite(v):
+                        self.log(f"test/{metric}@{step_key(t)}" if name == "model"
+                                 else f"test/{name}/{metric}@{step_key(t)}", v)
+        self._write(result)
+
+    def _write(self, result: dict) -> None:
+        if self.run_dir is None or self.global_rank != 0:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "prediction_metrics.json").write_text(json.dumps(result, indent=1))
+        if "model" in result:
+            from .plots import plot_horizon_curves, plot_prediction
+            figs = {"metrics_vs_horizon": plot_horizon_curves(result)}
+            if self._example is not None:
+                figs["prediction_examples"] = plot_prediction(self._example, self.grid, self.steps_s)
+            for name, fig in figs.items():
+                fig.savefig(self.run_dir / f"{name}.png", dpi=110)
+                experiment = getattr(self.logger, "experiment", None)
+                if hasattr(experiment, "add_figure"):
+                    experiment.add_figure(f"test/{name}", fig)
+            import matplotlib.pyplot as plt
+            for fig in figs.values():
+                plt.close(fig)
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+
+    # -- the closed loop -------------------------------------------------------------------
+    @torch.no_grad()
+    def predict(self, memory, route_xy_world) -> tuple[np.ndarray | None, np.ndarray]:
+        """One prediction from an ``AugmentedMemory`` holding ``tau_i`` frames.
+
+        route_xy_world: (N, 2) world-frame reference route (or a ``Route``).
+        Returns (grids (K, H, W) float32 occupancy probabilities, or None with
+        ``next_state_only``; states (K, 4) float32 ``[x, y, v, phi]``), both in the ego frame
+        of the newest frame in memory, for t + frame_dt_s .. t + K frame_dt_s.
+        """
+        if not memory.ready:
+            raise ValueError(f"the memory holds {len(memory)} frames; ObserveNet needs tau_i="
+                             f"{self.hparams.tau_i} (push more ticks first)")
+        if abs(memory.frame_dt_s - self.hparams.frame_dt_s) > 1e-9:
+            raise ValueError(f"memory.frame_dt_s={memory.frame_dt_s} but the model was trained with "
+                             f"frame_dt_s={self.hparams.frame_dt_s}")
+        _, states_w, _ = memory.frames()
+        anchor = np.asarray(states_w[-1], np.float64)[[0, 1, 3]]
+        grids = memory.frames_in(spec=self.grid).astype(np.float32)
+        states = to_frame(np.asarray(states_w, np.float64), anchor).astype(np.float32)
+        route = rasterise_route(route_xy_world, anchor, self.grid).astype(np.float32)
+        was_training = self.training
+        self.eval()
+        dev = self.device
+        logits, pred = self(torch.from_numpy(grids)[None].to(dev), torch.from_numpy(route)[None].to(dev),
+                            torch.from_numpy(states)[None].to(dev))
+        if was_training:
+            self.train()
+        prob = None if logits is None else torch.sigmoid(logits[0]).cpu().numpy()
+        return prob, pred[0].cpu().numpy()
+
+    # -- loading with checks ------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path, *, horizon_s: float | None = None, grid: GridSpec | None = None,
+             tau_i: int | None = None, frame_dt_s: float | None = None,
+             map_location: str = "cpu") -> "ObserveNetModule":
+        """``load_from_checkpoint`` after checking the checkpoint's horizon, grid, history and
+        frame spacing against the caller's (None: not checked); errors name the file and the fix."""
+        hp = read_checkpoint_hparams(path)
+        expected = {"horizon_s": horizon_s, "tau_i": tau_i, "frame_dt_s": frame_dt_s}
+        if grid is not None:
+            expected.update(grid_size_m=grid.size_m, grid_resolution_m=grid.resolution_m,
+                            grid_forward_offset_m=grid.forward_offset_m)
+        wrong = [f"{k}={hp.get(k)!r} (expected {v!r})" for k, v in expected.items()
+                 if v is not None and hp.get(k) is not None and not _same(hp.get(k), v)]
+        if wrong:
+            raise CheckpointMismatch(f"checkpoint {path} was trained with {', '.join(wrong)}; train one "
+                                     f"for this setting or pass a matching checkpoint")
+        return cls.load_from_checkpoint(str(path), map_location=map_location)
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return abs(float(a) - float(b)) <= 1e-9 * max(1.0, abs(float(b)))
+    return a == b
+
+
+def read_checkpoint_hparams(path: str | Path) -> dict:
+    """The hyper-parameters stored in a Lightning checkpoint; a clear error if it is no checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist (train one with `python train.py`, "
+                                f"or point ckpt= at <run dir>/checkpoints/last.ckpt)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated or not a torch file at all
+        raise CheckpointMismatch(f"checkpoint {path} cannot be read ({type(e).__name__}: {e}); it is corrupt "
+                                 f"or truncated: use another checkpoint of the run (e.g. the epoch ones "
+                                 f"in the same directory) or train again") from e
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise CheckpointMismatch(f"{path} is not a Lightning checkpoint of ObserveNetModule (no state_dict)")
+    return dict(ckpt.get("hyper_parameters", {}))
+
+
+__all__ = ["CheckpointMismatch", "GRID_LOSSES", "ObserveNetModule", "read_checkpoint_hparams"]

@@ -1,0 +1,200 @@
+"""ObserveNet (pure network), ObserveNetModule (losses, checkpoints, predict) and the
+prediction metrics with their baselines."""
+
+import math
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from observenet.memory import AugmentedMemory
+from observenet.model import CheckpointMismatch, ObserveNet, ObserveNetConfig, ObserveNetModule
+from observenet.model.metrics import StepAccumulator, constant_velocity, copy_last
+from observenet.perception import GridSpec
+
+SMALL = dict(grid_size_m=25.6, grid_resolution_m=0.8)  # 32 x 32 cells: fast
+
+
+def batch(b=2, t=5, k=4, cells=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    past = (torch.rand(b, t, cells, cells, generator=g) < 0.05).float()
+    return {"past_grids": past, "route": torch.zeros(b, cells, cells),
+            "past_states": torch.randn(b, t, 4, generator=g),
+            "future_grids": past[:, -1:].expand(b, k, cells, cells).clone(),
+            "future_states": torch.randn(b, k, 4, generator=g),
+            "future_moving": torch.zeros(b, k, cells, cells)}
+
+
+@pytest.mark.parametrize("core", ["convgru", "gru"])
+@pytest.mark.parametrize("horizon_s", [1.0, 2.0, 5.0, 10.0, 20.0])
+def test_output_shapes_follow_the_horizon(core, horizon_s):
+    k = int(horizon_s / 0.5)
+    net = ObserveNet(ObserveNetConfig(grid_cells=32, tau_i=5, horizon_frames=k, core=core))
+    b = batch(k=k)
+    logits, states = net(b["past_grids"], b["route"], b["past_states"])
+    assert logits.shape == (2, k, 32, 32)
+    assert states.shape == (2, k, 4)
+    assert torch.isfinite(logits).all() and torch.isfinite(states).all()
+
+
+def test_next_state_only_has_one_state_branch_and_no_grids():
+    net = ObserveNet(ObserveNetConfig(grid_cells=32, horizon_frames=1, next_state_only=True))
+    b = batch(k=1)
+    logits, states = net(b["past_grids"], b["route"], b["past_states"])
+    assert logits is None and states.shape == (2, 1, 4)
+    with pytest.raises(ValueError, match="horizon_frames must be 1"):
+        ObserveNetConfig(horizon_frames=10, next_state_only=True)
+
+
+def test_branches_are_independent():
+    """Perturbing branch k's weights changes only output k: one separate branch per frame."""
+    net = ObserveNet(ObserveNetConfig(grid_cells=32, horizon_frames=4))
+    b = batch(k=4)
+    with torch.no_grad():
+        before, _ = net(b["past_grids"], b["route"], b["past_states"])
+        cb = net.config.branch_channels
+        net.branch2.weight[2 * cb:3 * cb] += 0.5  # the grouped conv's weights of branch 2
+        after, _ = net(b["past_grids"], b["route"], b["past_states"])
+    changed = (after - before).abs().flatten(2).amax(2).amax(0)
+    assert changed[2] > 1e-3
+    assert torch.all(changed[[0, 1, 3]] == 0)
+
+
+def test_wrong_input_shape_names_the_expected_one():
+    net = ObserveNet(ObserveNetConfig(grid_cells=32, tau_i=5, horizon_frames=2))
+    b = batch(t=3, k=2)
+    with pytest.raises(ValueError, match=r"expects \(B, 5, 32, 32\)"):
+        net(b["past_grids"], b["route"], b["past_states"])
+
+
+@pytest.mark.parametrize("grid_loss", ["mse", "bce", "focal"])
+def test_loss_decreases_on_a_handful_of_windows(grid_loss):
+    torch.manual_seed(0)
+    module = ObserveNetModule(**SMALL, horizon_s=2.0, grid_loss=grid_loss, lr=3e-3)
+    b = batch(b=4, k=4)
+    # a moving block: the targets are not the newest frame, so there is something to learn
+    for j in range(4):
+        b["future_grids"][:, j] = torch.roll(b["past_grids"][:, -1], shifts=j + 1, dims=2)
+    opt = torch.optim.Adam(module.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = module.losses(b)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0], losses[::10]
+
+
+def test_non_finite_loss_stops_with_a_clear_message():
+    module = ObserveNetModule(**SMALL, horizon_s=2.0)
+    b = batch(k=4)
+    b["past_states"][0, 0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match="non-finite training loss.*ckpt_path=last"):
+        module.training_step(b, 0)
+
+
+class _Windows(Dataset):
+    def __init__(self, n=8, k=4):
+        self.items = [{key: v[0] for key, v in batch(b=1, k=k, seed=i).items()} for i in range(n)]
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt")
+    torch.manual_seed(0)
+    module = ObserveNetModule(**SMALL, horizon_s=2.0, grid_loss="bce")
+    trainer = L.Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, default_root_dir=str(d))
+    trainer.fit(module, DataLoader(_Windows(), batch_size=4))
+    path = d / "model.ckpt"
+    trainer.save_checkpoint(path)
+    return path, module
+
+
+def test_checkpoint_round_trip_without_hydra(checkpoint):
+    path, trained = checkpoint
+    loaded = ObserveNetModule.load_from_checkpoint(str(path), map_location="cpu")
+    assert loaded.hparams.horizon_s == 2.0 and loaded.k == 4
+    b = batch(k=4, seed=3)
+    trained.eval()
+    loaded.eval()
+    with torch.no_grad():
+        a, sa = trained(b["past_grids"], b["route"], b["past_states"])
+        c, sc = loaded(b["past_grids"], b["route"], b["past_states"])
+    assert torch.equal(a, c) and torch.equal(sa, sc)
+
+
+def test_checkpoint_of_another_horizon_or_grid_fails_with_the_reason(checkpoint, tmp_path):
+    path, _ = checkpoint
+    with pytest.raises(CheckpointMismatch, match=r"horizon_s=2.0 \(expected 5.0\)"):
+        ObserveNetModule.load(path, horizon_s=5.0)
+    with pytest.raises(CheckpointMismatch, match=r"grid_size_m=25.6 \(expected 102.4\)"):
+        ObserveNetModule.load(path, grid=GridSpec())
+    assert ObserveNetModule.load(path, horizon_s=2.0, grid=GridSpec(**{"size_m": 25.6})).k == 4
+    bad = tmp_path / "corrupt.ckpt"
+    bad.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointMismatch, match="corrupt.ckpt cannot be read"):
+        ObserveNetModule.load(bad)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        ObserveNetModule.load(tmp_path / "missing.ckpt")
+
+
+def test_predict_from_the_augmented_memory(checkpoint):
+    _, module = checkpoint
+    memory = AugmentedMemory(tau_i=5, frame_dt_s=0.5)
+    route = np.stack([np.linspace(0, 50, 20), np.zeros(20)], 1)
+    with pytest.raises(ValueError, match="holds 0 frames"):
+        module.predict(memory, route)
+    grid = np.zeros((32, 32), np.uint8)
+    grid[5, 10] = 1
+    for i in range(25):  # 2.5 s at the 10 Hz tick: 5 frames kept
+        memory.push(0.1 * i, grid, [1.0 * i, 0.0, 10.0, 0.0])
+    grids, states = module.predict(memory, route)
+    assert grids.shape == (4, 32, 32) and grids.dtype == np.float32
+    assert 0 <= grids.min() and grids.max() <= 1
+    assert states.shape == (4, 4)
+
+
+def test_iou_and_dynamic_iou_on_hand_made_grids():
+    target = torch.zeros(1, 1, 4, 4)
+    target[0, 0, 0, :] = 1  # a static wall: 4 cells
+    target[0, 0, 2, 2] = 1  # a moving car: 1 cell
+    moving = torch.zeros_like(target)
+    moving[0, 0, 2, 2] = 1
+    pred = torch.zeros_like(target)
+    pred[0, 0, 0, :2] = 1  # half the wall
+    pred[0, 0, 2, 1] = 1  # the car one cell off
+    acc = StepAccumulator(1)
+    acc.update(pred, target, moving)
+    m = acc.compute()
+    assert m["iou"][0] == pytest.approx(2 / 6)  # tp 2 (wall), fp 1, fn 2 wall + 1 car
+    assert m["mse"][0] == pytest.approx(4 / 16)
+    # dynamic: the wall's cells are excluded; the car is missed and one free cell is wrong
+    assert m["dyn_iou"][0] == 0.0
+    acc = StepAccumulator(1)
+    acc.update(target, target, moving)
+    assert acc.compute()["dyn_iou"][0] == 1.0 and acc.compute()["iou"][0] == 1.0
+
+
+def test_copy_last_and_constant_velocity_baselines():
+    g = np.zeros((2, 64, 64), np.uint8)
+    g[0, 30:33, 10:16] = 1
+    g[1, 30:33, 14:20] = 1  # 4 cells to the right per frame
+    g[:, 5, :] = 1  # a static wall
+    out = constant_velocity(g, 3)
+    for j in range(3):
+        rows, cols = np.nonzero(out[j, 20:])
+        assert abs(cols.min() - (14 + 4 * (j + 1))) <= 1 and abs(cols.max() - (19 + 4 * (j + 1))) <= 1
+        assert out[j, 5].sum() == 64  # the wall stays
+    past = torch.from_numpy(g[None].astype(np.float32))
+    assert torch.equal(copy_last(past, 3)[0, 2], past[0, -1])
+    assert math.isclose(float(out.sum()) / 3, float(g[1].sum()), rel_tol=0.15)

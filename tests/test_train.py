@@ -1,0 +1,142 @@
+"""conf/train.yaml: every group option composes and validates, bad values fail naming the key,
+and ``train(cfg)`` runs end to end on a tiny generated dataset."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+import observenet.config  # noqa: F401  (registers the schemas)
+from observenet.data.generate import generate
+from observenet.model import ObserveNetModule
+from observenet.training import ConfigError, check_config, train, _generation_spec
+from sim_pybullet.config import CONF_DIR
+
+ROOT = Path(__file__).resolve().parents[1]
+GROUPS = {g: sorted(p.stem for p in (CONF_DIR / g).glob("*.yaml"))
+          for g in ("data", "model", "trainer", "callbacks", "logger", "horizon", "ablation")}
+EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
+
+
+def compose_train(overrides):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("train", overrides=overrides)
+
+
+def as_dict(cfg):
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def test_groups_hold_what_the_design_asks_for():
+    assert GROUPS["horizon"] == sorted(["1s", "2s", "5s", "10s", "20s"])
+    assert GROUPS["ablation"] == ["next_state_only", "no_kalman", "none"]
+    assert {"quickstart", "overtake", "opposite", "side_cutoff_left", "side_cutoff_right", "rear_passby",
+            "multi_vehicle"} <= set(EXPERIMENTS)
+
+
+@pytest.mark.parametrize("group,option", [(g, o) for g, opts in GROUPS.items() for o in opts])
+def test_every_group_option_composes_and_validates(group, option):
+    c = as_dict(compose_train([f"{group}={option}"]))
+    check_config(c)
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_every_experiment_composes_and_validates(name):
+    check_config(as_dict(compose_train([f"+experiment={name}"])))
+
+
+def test_horizon_and_ablation_options_set_what_they_say():
+    assert compose_train(["horizon=20s"]).horizon_s == 20.0
+    assert compose_train([]).horizon_s == 5.0  # the paper's AMTU setting
+    c = compose_train(["ablation=next_state_only"])
+    assert c.ablation.next_state_only and not c.ablation.kalman
+    assert compose_train(["+experiment=overtake"]).eval_scenarios == ["overtake"]
+
+
+@pytest.mark.parametrize("override,key", [
+    ("horizon_s=-1.0", "horizon_s"),
+    ("frame_dt_s=0.25", "frame_dt_s"),
+    ("horizon_s=1.2", "horizon_s"),
+    ("data.scenarios=[nowhere]", "data.scenarios"),
+    ("eval_scenarios=[nowhere]", "eval_scenarios"),
+    ("data.grid.resolution_m=0.0", "data.grid.resolution_m"),
+    ("data.grid.size_m=100.0", "data.grid"),
+    ("model.grid_loss=l1", "model.grid_loss"),
+    ("model.core=lstm", "model.core"),
+    ("model.lr=-0.1", "model.lr"),
+    ("data.batch_size=0", "data.batch_size"),
+    ("tau_i=1", "tau_i"),
+    ("logger.name=wandb", "logger.name"),
+])
+def test_out_of_range_values_name_the_key(override, key):
+    c = as_dict(compose_train([override]))
+    with pytest.raises(ConfigError) as e:
+        check_config(c)
+    assert str(e.value).startswith(key + "=")
+
+
+def test_wrong_type_and_unknown_key_fail_at_composition():
+    with pytest.raises(Exception, match="horizon_s"):
+        compose_train(["horizon_s=five"])
+    with pytest.raises(Exception, match="learning_rate"):
+        compose_train(["model.learning_rate=0.1"])
+
+
+def test_train_py_exits_non_zero_with_the_key_before_any_work(tmp_path):
+    r = subprocess.run([sys.executable, "train.py", "frame_dt_s=0.33", f"run_dir={tmp_path}"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120, env={**os.environ, "HYDRA_FULL_ERROR": "0"})
+    assert r.returncode == 2
+    assert "frame_dt_s=0.33" in r.stderr and "multiple of the 0.1 s" in r.stderr
+    assert not (tmp_path / "checkpoints").exists()
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    c = as_dict(compose_train(["data=tiny"]))
+    root = tmp_path_factory.mktemp("tinyds")
+    generate(_generation_spec(c["data"]), root, workers=1, progress=False)
+    return root
+
+
+def tiny_cfg(data_dir, run_dir, *extra):
+    return as_dict(compose_train(["data=tiny", f"data.data_dir={data_dir}", "horizon=2s", f"run_dir={run_dir}",
+                                  "callbacks.progress_bar=false", *extra]))
+
+
+def test_fast_dev_run_of_train(tiny_dataset, tmp_path):
+    result = train(tiny_cfg(tiny_dataset, tmp_path, "trainer.fast_dev_run=true"))
+    assert result["n_parameters"] > 10_000
+    metrics = json.loads((tmp_path / "prediction_metrics.json").read_text())
+    assert metrics["steps_s"] == [0.5, 1.0, 1.5, 2.0]
+    for name in ("model", "copy_last", "const_vel"):
+        assert set(metrics[name]) >= {"mse", "iou", "dyn_iou"} and len(metrics[name]["mse"]) == 4
+    assert "test/dyn_iou@1s" in result["test"] and "test/copy_last/dyn_iou@1s" in result["test"]
+    assert (tmp_path / "metrics_vs_horizon.png").stat().st_size > 10_000
+
+
+def test_short_training_writes_checkpoints_that_load_without_hydra(tiny_dataset, tmp_path):
+    result = train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=2", "trainer.limit_train_batches=3",
+                            "trainer.limit_val_batches=2", "trainer.limit_test_batches=2"))
+    assert (tmp_path / "checkpoints" / "last.ckpt").exists()
+    module = ObserveNetModule.load(result["best_checkpoint"], horizon_s=2.0)
+    assert module.k == 4
+    assert [e["epoch"] for e in result["timing"]] == [0, 1]
+    # resuming a finished run with ckpt_path=last trains the extra epoch only and keeps the old logs
+    again = train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=3", "trainer.limit_train_batches=3",
+                           "trainer.limit_val_batches=2", "ckpt_path=last", "run_test=false"))
+    assert [e["epoch"] for e in again["timing"]] == [2]
+    assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["version_0", "version_1"]
+
+
+def test_next_state_only_trains_states_only(tiny_dataset, tmp_path):
+    result = train(tiny_cfg(tiny_dataset, tmp_path, "ablation=next_state_only", "trainer.fast_dev_run=true"))
+    metrics = json.loads((tmp_path / "prediction_metrics.json").read_text())
+    assert metrics["steps_s"] == [0.5] and "model" not in metrics
+    assert len(metrics["model_state_pos_err_m"]) == 1
+    full = ObserveNetModule(horizon_s=0.5).n_parameters
+    assert result["n_parameters"] < 0.5 * full  # no grid branches

@@ -1,0 +1,34 @@
+"""python train.py [+experiment=NAME] [overrides]: generate or reuse the dataset, train
+ObserveNet, test its predictions. The work is ``observenet.training.train(cfg)``."""
+
+import json
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+import observenet.config  # noqa: F401  (registers the config schemas)
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    from hydra.core.hydra_config import HydraConfig
+
+    from observenet.data.format import DatasetError
+    from observenet.model.system import CheckpointMismatch
+    from observenet.training import ConfigError, train
+
+    run_dir = cfg.run_dir or HydraConfig.get().runtime.output_dir
+    try:
+        result = train(cfg, run_dir=run_dir)
+    except (ConfigError, DatasetError, CheckpointMismatch, FileNotFoundError, FloatingPointError) as exc:
+        print(f"train: {exc}", file=sys.stderr)
+        sys.exit(2)
+    summary = {k: result[k] for k in ("run_dir", "n_parameters", "best_checkpoint")}
+    summary["test"] = {k: round(v, 4) for k, v in result["test"].items() if "@1s" in k or k == "test/loss"}
+    print(json.dumps(summary, indent=1))
+    return result["fit"].get("val/loss")  # the value a Hydra sweeper optimises
+
+
+if __name__ == "__main__":
+    main()
