@@ -1,0 +1,321 @@
+"""The closed-loop drivers: the DWA baseline, ObserveNet Control, its ablations and an oracle.
+
+Each implements ``sim_pybullet.runner.Driver`` (``reset(scenario)``, ``act(observation) ->
+Command``) and shares one front end and one back end:
+
+  perception  lidar scan -> ``Perception.occupancy`` -> (H, W) grid in the ego frame (the same
+              call that dataset generation records, so the network sees what it was trained on)
+  path        the reference route around the ego, in the ego frame
+  NMPC        ``observenet.control.NMPC`` tracks the plan, in the world frame so that its warm
+              start (the previous solution shifted by a tick) stays valid from tick to tick
+
+and in between:
+
+  DWADriver            DWA on the current grid (the paper's baseline)
+  ObserveNetDriver     Augmented Memory -> ObserveNet -> EKF over the predicted states ->
+                       temporal planner over past and predicted grids -> TOPP-RA profile
+                       (``kalman=False``: the ``no_kalman`` ablation)
+  NextStateDriver      the ``next_state_only`` ablation: the network's predicted next state is
+                       the NMPC's reference (no temporal planner, no EKF)
+  OracleDriver         the temporal planner on ground-truth future grids rendered from the
+                       scripted traffic: an upper bound no paper anchor reports
+
+The network's frames are every ``frame_dt_s``, the newest being the current tick (that is how
+the dataset's windows are anchored): the driver keeps the last ``(tau_i - 1) * stride + 1`` ticks
+and refills the ``AugmentedMemory`` with every ``stride``-th of them each tick. Until the history
+is full (the first ``(tau_i - 1) * frame_dt_s``) the learned drivers plan with plain DWA.
+
+Per-stage wall times (ms) of every tick are kept in ``stage_ms``; NMPC and profile fallbacks and
+planner fallbacks are counted in ``counters``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim_pybullet.state import Command
+
+from .control import NMPC, NMPCConfig
+from .dynamics import VehicleLimits
+from .memory import AugmentedMemory
+from .perception import GridSpec, Perception, PerceptionConfig, rasterise_footprints, sensor_to_ego, world_to_ego
+from .planning import DWAConfig, DWAPlanner, EKFConfig, AckermannEKF, TemporalConfig, TemporalPlanner, Trajectory
+
+PATH_BEHIND_M = 10.0  # reference path kept behind the ego
+PATH_AHEAD_M = 80.0  # and ahead of it: beyond the DWA's 30 m look-ahead and the grid's 51 m
+
+
+@dataclass
+class DriverStats:
+    """What a driver measured over an episode."""
+
+    stage_ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    counters: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+    def reset(self) -> None:
+        self.stage_ms.clear()
+        self.counters.clear()
+
+    def summary(self) -> dict[str, float]:
+        out = {f"{k}_ms_median": float(np.median(v)) for k, v in self.stage_ms.items() if v}
+        out.update({f"{k}_ms_p95": float(np.percentile(v, 95)) for k, v in self.stage_ms.items() if v})
+        out.update({k: int(v) for k, v in self.counters.items()})
+        return out
+
+
+class _Timer:
+    def __init__(self, stats: DriverStats, name: str):
+        self.stats, self.name = stats, name
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc):
+        self.stats.stage_ms[self.name].append((time.perf_counter() - self.t0) * 1e3)
+
+
+def ego_pose(ego) -> np.ndarray:
+    return np.array([ego.x_m, ego.y_m, ego.phi_rad])
+
+
+def path_in_ego_frame(route, ego) -> np.ndarray:
+    """(M, 2): the route's vertices from ``PATH_BEHIND_M`` behind to ``PATH_AHEAD_M`` ahead of
+    the ego's projection, in the ego frame."""
+    s0 = route.project(np.array([ego.x_m, ego.y_m])).s_m
+    keep = (route.s >= s0 - PATH_BEHIND_M) & (route.s <= s0 + PATH_AHEAD_M)
+    pts = route.points[keep]
+    if len(pts) < 2:  # at the very end of the route: the last two vertices
+        pts = route.points[-2:]
+    return world_to_ego(pts, ego_pose(ego))
+
+
+class _ClosedLoopDriver:
+    """Front end (perception, path) and back end (NMPC) shared by every driver."""
+
+    name = "base"
+    needs_lidar = True
+
+    def __init__(self, *, grid: GridSpec = GridSpec(), perception: PerceptionConfig = PerceptionConfig(),
+                 dwa: DWAConfig = DWAConfig(), nmpc: NMPCConfig = NMPCConfig(),
+                 limits: VehicleLimits = VehicleLimits()):
+        self.grid = grid
+        self.perception = Perception(grid, perception)
+        self.limits = limits
+        self.dwa = DWAPlanner(dwa, limits, grid)
+        self.nmpc = NMPC(nmpc, limits)
+        self.stats = DriverStats()
+        self.last_plan: Trajectory | None = None  # ego frame of the tick that made it
+
+    def reset(self, scenario) -> None:
+        self.nmpc.reset()
+        self.stats.reset()
+        self.last_plan = None
+
+    def perceive(self, obs) -> np.ndarray:
+        with _Timer(self.stats, "perception"):
+            scan = obs.scan
+            return self.perception.occupancy(sensor_to_ego(scan.points, scan.mount_xyz))
+
+    def track(self, obs, plan: Trajectory) -> Command:
+        """NMPC on ``plan`` (ego frame of this tick), solved in the world frame."""
+        self.last_plan = plan
+        with _Timer(self.stats, "nmpc"):
+            result = self.nmpc.control(obs.ego, plan.to_world(ego_pose(obs.ego)), obs.steering_rad)
+        if result.fallback is not None:
+            self.stats.counters[f"nmpc_fallback_{result.fallback}"] += 1
+            self.stats.counters["nmpc_fallbacks"] += 1
+        return result.command
+
+    def plain_dwa(self, obs, grid: np.ndarray, path: np.ndarray) -> Trajectory:
+        with _Timer(self.stats, "dwa"):
+            res = self.dwa.plan(obs.ego.v_mps, grid, path, delta_rad=obs.steering_rad,
+                                target_speed_mps=obs.ref_speed_mps)
+        if res.fallback:
+            self.stats.counters["planner_fallbacks"] += 1
+        return res.trajectory
+
+    def act(self, obs) -> Command:
+        t0 = time.perf_counter()
+        command = self._act(obs)
+        self.stats.stage_ms["tick"].append((time.perf_counter() - t0) * 1e3)
+        return command
+
+    def _act(self, obs) -> Command:
+        raise NotImplementedError
+
+
+class DWADriver(_ClosedLoopDriver):
+    """The baseline: DWA on the current grid, then the NMPC."""
+
+    name = "dwa"
+
+    def _act(self, obs) -> Command:
+        grid = self.perceive(obs)
+        return self.track(obs, self.plain_dwa(obs, grid, path_in_ego_frame(obs.route, obs.ego)))
+
+
+class _History:
+    """The last ``(tau_i - 1) * stride + 1`` ticks; ``memory()`` refills an AugmentedMemory with
+    every ``stride``-th of them, the newest being the current tick."""
+
+    def __init__(self, tau_i: int, frame_dt_s: float, tick_dt_s: float = 0.1):
+        self.memory_ = AugmentedMemory(tau_i, frame_dt_s, tick_dt_s)
+        self.stride = self.memory_.stride
+        self.ticks: deque = deque(maxlen=(tau_i - 1) * self.stride + 1)
+
+    def reset(self) -> None:
+        self.ticks.clear()
+
+    def push(self, t_s: float, grid: np.ndarray, state: np.ndarray) -> AugmentedMemory | None:
+        self.ticks.append((t_s, grid, state))
+        if len(self.ticks) < self.ticks.maxlen:
+            return None
+        self.memory_.reset()
+        for t, g, s in list(self.ticks)[::self.stride]:
+            self.memory_.push(t, g, s)
+        return self.memory_
+
+
+class ObserveNetDriver(_ClosedLoopDriver):
+    """ObserveNet Control: memory -> prediction -> EKF -> temporal planner -> profile -> NMPC.
+
+    module: a trained ``ObserveNetModule`` (``ObserveNetModule.load(path)``), or any object
+    with ``predict(memory, route) -> (grids (K, H, W), states (K, 4))`` and ``hparams``
+    holding ``tau_i`` and ``frame_dt_s``.
+    kalman: False is the ``no_kalman`` ablation.
+    torch_threads: intra-op threads of the prediction (torch's setting is process-wide); one
+    thread is the fastest for a single window, and parallel episodes run in separate processes.
+    """
+
+    name = "observenet"
+
+    def __init__(self, module, *, kalman: bool = True, temporal: TemporalConfig = TemporalConfig(),
+                 ekf: EKFConfig = EKFConfig(), profile=None, torch_threads: int | None = 1, **kwargs):
+        super().__init__(**kwargs)
+        if torch_threads:
+            import torch
+            torch.set_num_threads(int(torch_threads))
+        from .planning import SpeedProfiler  # toppra: imported only by the drivers that profile
+
+        self.module = module
+        self.tau_i = int(module.hparams.tau_i)
+        self.frame_dt_s = float(module.hparams.frame_dt_s)
+        self.kalman = kalman
+        self.temporal = TemporalPlanner(temporal, self.dwa)
+        self.ekf = AckermannEKF(ekf, self.limits)
+        self.profiler = SpeedProfiler(profile, self.limits) if profile is not None else SpeedProfiler(limits=self.limits)
+        self.history = _History(self.tau_i, self.frame_dt_s)
+        if kalman is False:
+            self.name = "no_kalman"
+        self.last_prediction: tuple | None = None
+
+    def reset(self, scenario) -> None:
+        super().reset(scenario)
+        self.history.reset()
+        self.last_prediction = None
+
+    def _act(self, obs) -> Command:
+        grid = self.perceive(obs)
+        ego = obs.ego
+        path = path_in_ego_frame(obs.route, ego)
+        memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
+        if memory is None:  # history not full yet
+            self.stats.counters["warmup_ticks"] += 1
+            return self.track(obs, self.plain_dwa(obs, grid, path))
+        with _Timer(self.stats, "predict"):
+            pred_grids, pred_states = self.module.predict(memory, obs.route.points)
+        self.last_prediction = (pred_grids, pred_states)
+        return self.plan_and_track(obs, memory, path, pred_grids, pred_states)
+
+    def plan_and_track(self, obs, memory, path, pred_grids, pred_states) -> Command:
+        ego = obs.ego
+        start = np.array([0.0, 0.0, ego.v_mps, 0.0])
+        if pred_states is not None and self.kalman:
+            with _Timer(self.stats, "ekf"):
+                pred_states = self.ekf.smooth(pred_states, self.frame_dt_s, start, obs.steering_rad)
+        grids_w, states_w, times = memory.frames()
+        past_grids = memory.frames_in(spec=self.grid)
+        from .data.dataset import to_frame
+        past_states = to_frame(np.asarray(states_w, np.float64), ego_pose(ego))
+        with _Timer(self.stats, "temporal"):
+            res = self.temporal.plan(pred_grids, path, self.frame_dt_s, state=start, delta_rad=obs.steering_rad,
+                                     past_grids=past_grids, past_states=past_states,
+                                     past_times_s=times - obs.t_s, predicted_states=pred_states,
+                                     target_speed_mps=obs.ref_speed_mps)
+        self.stats.counters["planner_fallbacks"] += int(res.n_fallback)
+        desired = res.desired
+        with _Timer(self.stats, "profile"):
+            prof = self.profiler.profile(desired.states[:, :2], ego.v_mps, v_cap_mps=desired.states[:, 2])
+        if prof.fallback:
+            self.stats.counters["profile_fallbacks"] += 1
+        plan = prof.to_trajectory() if prof.t_s[-1] > 0 else desired
+        return self.track(obs, plan)
+
+
+class NextStateDriver(ObserveNetDriver):
+    """The ``next_state_only`` ablation: the predicted state at ``t + frame_dt_s`` is the NMPC
+    reference, straight from the network (a module trained with ``next_state_only``)."""
+
+    name = "next_state_only"
+
+    def _act(self, obs) -> Command:
+        grid = self.perceive(obs)
+        ego = obs.ego
+        memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
+        if memory is None:
+            self.stats.counters["warmup_ticks"] += 1
+            return self.track(obs, self.plain_dwa(obs, grid, path_in_ego_frame(obs.route, ego)))
+        with _Timer(self.stats, "predict"):
+            _, pred_states = self.module.predict(memory, obs.route.points)
+        nxt = np.asarray(pred_states[0], np.float64)
+        plan = Trajectory(t_s=np.array([0.0, self.frame_dt_s]),
+                          states=np.stack([np.array([0.0, 0.0, ego.v_mps, 0.0]), nxt]))
+        return self.track(obs, plan)
+
+
+class _GroundTruthFuture:
+    """``predict`` of the oracle: future grids rendered from the traffic's scripted future
+    (footprints at their planned positions), no states."""
+
+    def __init__(self, tau_i: int, frame_dt_s: float, horizon_s: float, grid: GridSpec):
+        from types import SimpleNamespace
+        self.hparams = SimpleNamespace(tau_i=tau_i, frame_dt_s=frame_dt_s)
+        self.k = int(round(horizon_s / frame_dt_s))
+        self.grid = grid
+        self.scenario = None
+
+    def predict(self, memory, route):
+        _, states, times = memory.frames()
+        t_now, pose = float(times[-1]), np.asarray(states[-1], np.float64)[[0, 1, 3]]
+        taus = t_now + self.hparams.frame_dt_s * np.arange(1, self.k + 1)
+        out = np.zeros((self.k,) + self.grid.shape, np.float32)
+        for agent in self.scenario.traffic:
+            st = agent.vehicle.state()
+            shift = agent.route.project(np.array([st.x_m, st.y_m])).s_m - float(agent.profile.distance(t_now))
+            pts = agent.planned_xy(taus, s0_m=shift)
+            heads = agent.route.heading_at(shift + agent.profile.distance(taus))
+            for k in range(self.k):  # a handful of agents x K frames: fillPoly per footprint
+                fp = agent.vehicle.params.footprint(pts[k, 0], pts[k, 1], float(heads[k]))
+                out[k] = np.maximum(out[k], rasterise_footprints(fp, pose, self.grid))
+        return out, None
+
+
+class OracleDriver(ObserveNetDriver):
+    """The temporal planner on ground-truth future grids from the scripted traffic."""
+
+    name = "oracle"
+
+    def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
+                 grid: GridSpec = GridSpec(), **kwargs):
+        super().__init__(_GroundTruthFuture(tau_i, frame_dt_s, horizon_s, grid), grid=grid, **kwargs)
+
+    def reset(self, scenario) -> None:
+        super().reset(scenario)
+        self.module.scenario = scenario
+
+
+__all__ = ["DWADriver", "DriverStats", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "path_in_ego_frame"]

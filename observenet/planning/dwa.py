@@ -1,0 +1,464 @@
+"""Dynamic Window Approach for the Ackermann model, after ROS ``dwa_local_planner``.
+
+One planning call, all in the grid's frame (the ego frame at the planning time: +x forward, +y
+left, metres):
+
+1. **Dynamic window**: target speeds reachable within ``window_s`` from the current speed at the
+   acceleration / deceleration limits (plus a full stop), and, per target speed, target steering
+   angles reachable within ``window_s`` at the steering-rate limit and below the lateral
+   acceleration limit ``v^2 tan(delta) / L <= max_lat_accel_mps2``. ``n_speed x n_steer``
+   samples (+ ``n_steer`` stop samples).
+2. **Forward simulation** of every sample over ``sim_time_s`` in steps of ``dt_s``: speed and
+   steering ramp from the current values to the sample's targets at the limits, then hold (so
+   every candidate is dynamically feasible), and eq. 2 is integrated exactly along the arcs
+   (``dynamics.arc_rollout``): (S, T + 1, 4) in one vectorised pass, no loop over samples.
+3. **Collision check**: the body box (4.5 x 2.32 m) is covered by ``n_discs`` discs along its
+   centreline; the obstacle distance field is ``cv2.distanceTransform`` of the free cells. A
+   candidate is infeasible if at any step after the start a disc centre lies closer than
+   ``radius + collision_margin_m`` to an occupied cell. With a stack of fields at frame times
+   (``plan_in_time``) a candidate's state at time ``t0 + tau`` is checked against the field for
+   that time, linearly interpolated between the two nearest frames (space-time checking).
+4. **Costs** (weights in ``DWAConfig``, natural units): mean distance to the reference path,
+   distance of the end point to the local goal (``lookahead_m`` ahead along the path),
+   clearance (obstacle proximity below ``clearance_scale_m``), speed preference (mean
+   ``|v - v_target|``), steering change and, for the temporal planner, an optional prior.
+   The cheapest feasible sample wins. If none is feasible the fallback is braking at
+   ``max_decel_mps2`` with the steering held; ``DWAResult.fallback`` flags it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..dynamics import VehicleLimits, arc_rollout, ramp
+from ..perception.grid import GridSpec
+from .trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class DWAConfig:
+    """DWA parameters. Defaults are sized for a passenger car at ~10 m/s on a 0.8 m grid."""
+
+    # Forward simulation. 3 s covers braking from 10 m/s at the 6 m/s^2 limit (1.7 s, 8 m) plus
+    # reaction, and sees 30 m ahead at 10 m/s; 0.1 s steps (the control tick) keep the body
+    # discs' travel per step (<= 2 m at 20 m/s) below their 1.38 m radius x 2.
+    sim_time_s: float = 3.0
+    dt_s: float = 0.1
+    # Dynamic window: targets reachable within 1 s (ROS uses the controller period; a car's
+    # plan has to commit to speed changes over longer than one 0.1 s tick to brake in time).
+    window_s: float = 1.0
+    n_speed: int = 7  # speed targets across the window (0.5-1.5 m/s apart at 10 m/s)
+    n_steer: int = 15  # steering targets, odd so that "straight" / "hold" is a sample
+    include_stop: bool = True  # always offer a full stop, whatever the window
+    target_speed_mps: float = 10.0  # preferred speed (the scenarios' reference speed)
+    # 4 m/s^2 (0.4 g): comfortable, below tyre friction (mu = 1) and the expert's 5 m/s^2 bound.
+    max_lat_accel_mps2: float = 4.0
+    # Collision model.
+    occupied_threshold: float = 0.5  # a cell with value > this is occupied (grids in [0, 1])
+    n_discs: int = 3  # 3 discs of radius 1.38 m cover the 4.5 x 2.32 m body
+    # Margin beyond the discs: absorbs the linear interpolation of distances between cells and
+    # frames and the steering / speed tracking error of the controller.
+    collision_margin_m: float = 0.3
+    clearance_scale_m: float = 2.0  # clearance below this (beyond the margin) is penalised
+    # Reference path handling.
+    lookahead_m: float = 30.0  # local goal this far along the path (10 m/s x sim_time_s)
+    path_spacing_m: float = 2.0  # path resampled to this; chord error 2^2 / (8 R) = 2.5 cm at R = 20 m
+    path_eval_stride: int = 5  # path distance evaluated every 5th step (0.5 s) and at the end
+    path_cost_cap_m: float = 10.0  # distance to the path saturates (a lane and a half)
+    # Cost weights. Path deviation dominates goal progress per metre (like ROS' 32 vs 24), so
+    # the ego leaves the path only for an obstacle; speed weight 0.5 per m/s makes slowing by
+    # 2 m/s cost about one metre of lateral deviation.
+    path_weight_per_m: float = 1.0
+    goal_weight_per_m: float = 0.3
+    speed_weight_per_mps: float = 0.5
+    obstacle_weight: float = 2.0  # at zero clearance beyond the margin: 2 m of path deviation
+    steer_change_weight_per_rad: float = 2.0  # 0.1 rad of steering change = 0.2 m of deviation
+
+    def __post_init__(self) -> None:
+        positive = ("sim_time_s", "dt_s", "window_s", "target_speed_mps", "max_lat_accel_mps2",
+                    "clearance_scale_m", "lookahead_m", "path_spacing_m", "path_cost_cap_m")
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"DWAConfig.{name} must be a finite number > 0, got {value!r}")
+        for name in ("n_speed", "n_steer", "n_discs", "path_eval_stride"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"DWAConfig.{name} must be an integer >= 1, got {value!r}")
+        for name in ("collision_margin_m", "path_weight_per_m", "goal_weight_per_m",
+                     "speed_weight_per_mps", "obstacle_weight", "steer_change_weight_per_rad"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"DWAConfig.{name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 <= self.occupied_threshold < 1.0:
+            raise ValueError(f"DWAConfig.occupied_threshold must lie in [0, 1), got {self.occupied_threshold!r}")
+        if self.sim_time_s < self.dt_s:
+            raise ValueError("DWAConfig.sim_time_s must be >= dt_s")
+
+    @property
+    def n_steps(self) -> int:
+        return max(1, int(round(self.sim_time_s / self.dt_s)))
+
+
+@dataclass(frozen=True)
+class DWAResult:
+    """Outcome of one DWA call.
+
+    trajectory: the chosen candidate (or the fallback), ``t_s = t0 + k dt``, in the grid frame,
+      with its steering ``delta_rad``.
+    v_target_mps, delta_target_rad: the chosen sample's targets (the commands it ramps to).
+    samples: (S, 2) [v_target, delta_target] of every candidate.
+    candidates: (S, T + 1, 4) simulated states; candidate_delta: (S, T + 1) steering.
+    costs: (S,) total cost, +inf where infeasible; cost_terms: (S,) each, unweighted.
+    feasible: (S,) bool; n_feasible; clearance_m: (S,) smallest disc clearance over the
+      candidate (beyond the disc radius, before the margin).
+    fallback: True when nothing was feasible and the braking fallback was returned.
+    """
+
+    trajectory: Trajectory
+    v_target_mps: float
+    delta_target_rad: float
+    samples: np.ndarray
+    candidates: np.ndarray
+    candidate_delta: np.ndarray
+    costs: np.ndarray
+    cost_terms: dict = field(repr=False)
+    feasible: np.ndarray = field(repr=False)
+    n_feasible: int = 0
+    clearance_m: np.ndarray = field(default=None, repr=False)
+    fallback: bool = False
+    best_index: int = -1  # index into samples, -1 for the fallback
+
+
+# -- footprint and obstacle field -----------------------------------------------------------------
+def footprint_discs(limits: VehicleLimits, n_discs: int = 3) -> tuple[np.ndarray, float]:
+    """Discs covering the body box: (n,) centre offsets along the heading from the rear axle (m)
+    and their common radius (m). Disc i covers a length/n slice of the box, so its radius is
+    the half-diagonal of a (length/n) x width rectangle."""
+    n = int(n_discs)
+    piece = limits.length_m / n
+    offsets = limits.centre_offset_m - limits.length_m / 2 + piece * (np.arange(n) + 0.5)
+    return offsets, math.hypot(piece / 2, limits.width_m / 2)
+
+
+def obstacle_distance_field(grid: np.ndarray, spec: GridSpec, occupied_threshold: float = 0.5) -> np.ndarray:
+    """(H, W) float32 distance (m) from each cell centre to the nearest occupied cell's edge.
+
+    grid: (H, W) occupancy in {0, 1} or probabilities (occupied where > threshold; NaN counts as
+    occupied). ``cv2.distanceTransform`` (exact L2) measures centre-to-centre distances; half a
+    cell is subtracted so that the value is the distance to the occupied cell's near edge
+    (occupied cells get -res / 2). With no occupied cell the field is the grid's diagonal.
+    """
+    g = np.asarray(grid)
+    if g.shape != spec.shape:
+        raise ValueError(f"grid must have shape {spec.shape}, got {g.shape}")
+    g = np.nan_to_num(g.astype(np.float32, copy=False), nan=1.0)
+    free = (g <= occupied_threshold).astype(np.uint8)
+    res = spec.resolution_m
+    cap = spec.size_m * math.sqrt(2.0)
+    if free.all():
+        return np.full(spec.shape, cap, np.float32)
+    d = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.minimum(d * np.float32(res) - np.float32(res / 2), np.float32(cap))
+
+
+def frame_weights(frame_times_s: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each time in t_s (T,): frame indices (i0, i1) and weight w of frame i1, so that a
+    quantity at t is ``(1 - w) f[i0] + w f[i1]``; times outside the frames hold the end frame."""
+    ft = np.asarray(frame_times_s, dtype=np.float64).reshape(-1)
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    if len(ft) == 1:
+        z = np.zeros(len(t), np.int64)
+        return z, z, np.zeros(len(t))
+    i1 = np.clip(np.searchsorted(ft, t, side="right"), 1, len(ft) - 1)
+    i0 = i1 - 1
+    w = np.clip((t - ft[i0]) / (ft[i1] - ft[i0]), 0.0, 1.0)
+    return i0, i1, w
+
+
+def sample_fields(fields: np.ndarray, spec: GridSpec, xy: np.ndarray, i0, i1, w) -> np.ndarray:
+    """Bilinear lookup of the (F, H, W) float32 fields at ego-frame points xy (S, T, D, 2),
+    blended in time between frames i0 and i1 (T,) with weight w (T,) of frame i1. Points
+    outside the grid take the nearest border value. Returns (S, T, D).
+
+    The frames are stacked into one (F * H, W) image and each time step's row coordinate is
+    offset into its frame, so two ``cv2.remap`` calls (frames i0, frames i1) do every lookup;
+    remap's fixed-point weights resolve 1/32 cell (2.5 cm on the default grid). Coordinates
+    are clamped into their own frame first, so a lookup never bleeds into the next one.
+    """
+    n_f, h, w_cells = fields.shape
+    m = spec.ego_to_pixel()
+    u = np.clip(m[0, 1] * xy[..., 1] + m[0, 2], 0.0, w_cells - 1.0).astype(np.float32)
+    v = np.clip(m[1, 0] * xy[..., 0] + m[1, 2], 0.0, h - 1.0).astype(np.float32)
+    stacked = np.ascontiguousarray(fields, dtype=np.float32).reshape(n_f * h, w_cells)
+    n_s, n_t, n_d = xy.shape[:3]
+    u = u.reshape(n_s, n_t * n_d)
+    v = v.reshape(n_s, n_t, n_d)
+    i0 = np.asarray(i0, dtype=np.float32)
+    i1 = np.asarray(i1, dtype=np.float32)
+    w = np.asarray(w, dtype=np.float32)
+    off0 = (v + (i0 * h)[None, :, None]).reshape(n_s, n_t * n_d)
+    out = cv2.remap(stacked, u, off0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(n_s, n_t, n_d)
+    if np.any(w > 0):
+        off1 = (v + (i1 * h)[None, :, None]).reshape(n_s, n_t * n_d)
+        val1 = cv2.remap(stacked, u, off1, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(n_s, n_t, n_d)
+        out = out + w[None, :, None] * (val1 - out)
+    return out
+
+
+# -- reference path -------------------------------------------------------------------------------
+class ReferencePath:
+    """A polyline in the grid frame, resampled to ``spacing_m``, with arc length, projection and
+    distance queries. path_xy: (M, 2), M >= 1 finite points (non-finite rows are dropped)."""
+
+    def __init__(self, path_xy: np.ndarray, spacing_m: float = 2.0):
+        pts = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if len(pts) == 0:
+            raise ValueError("the reference path needs at least one finite point")
+        keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-9])
+        pts = pts[keep]
+        if len(pts) > 1:
+            s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+            n = max(2, int(math.ceil(s[-1] / spacing_m)) + 1)
+            s_new = np.linspace(0.0, s[-1], n)
+            pts = np.stack([np.interp(s_new, s, pts[:, 0]), np.interp(s_new, s, pts[:, 1])], -1)
+        self.points = pts
+        seg = np.diff(pts, axis=0)
+        self._seg = seg
+        self._seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
+        self.s = np.concatenate([[0.0], np.cumsum(np.sqrt(self._seg_len2))]) if len(seg) else np.zeros(1)
+
+    @property
+    def length_m(self) -> float:
+        return float(self.s[-1])
+
+    def _closest(self, p: np.ndarray, lo: int = 0, hi: int | None = None):
+        """Distances (N,) of points p (N, 2) to the segments between path points lo .. hi - 1,
+        and the arc length of the closest point."""
+        if len(self._seg) == 0:
+            d = np.hypot(p[:, 0] - self.points[0, 0], p[:, 1] - self.points[0, 1])
+            return d, np.zeros(len(p))
+        hi = len(self.points) if hi is None else hi
+        a, seg, l2 = self.points[lo:hi - 1], self._seg[lo:hi - 1], self._seg_len2[lo:hi - 1]
+        dx = p[:, None, 0] - a[None, :, 0]
+        dy = p[:, None, 1] - a[None, :, 1]
+        t = np.clip((dx * seg[:, 0] + dy * seg[:, 1]) / l2, 0.0, 1.0)
+        ex = dx - t * seg[:, 0]
+        ey = dy - t * seg[:, 1]
+        d2 = ex * ex + ey * ey
+        j = np.argmin(d2, axis=1)
+        rows = np.arange(len(p))
+        return np.sqrt(d2[rows, j]), self.s[lo + j] + t[rows, j] * np.sqrt(l2[j])
+
+    def project(self, xy) -> float:
+        """Arc length (m) of the path point closest to xy (2,)."""
+        return float(self._closest(np.asarray(xy, dtype=np.float64).reshape(1, 2))[1][0])
+
+    def point_at(self, s_m: float) -> np.ndarray:
+        """(2,) path point at arc length s (clamped to the path)."""
+        return np.array([np.interp(s_m, self.s, self.points[:, 0]), np.interp(s_m, self.s, self.points[:, 1])])
+
+    def distance(self, xy: np.ndarray, s_lo_m: float = -np.inf, s_hi_m: float = np.inf) -> np.ndarray:
+        """Distance (m) of points xy (..., 2) to the part of the path with arc length in
+        [s_lo, s_hi] (the part a plan can reach; points far from it get a larger distance, which
+        the cost saturates anyway). Returns (...)."""
+        p = np.asarray(xy, dtype=np.float64)
+        n = len(self.s)
+        lo = max(0, int(np.searchsorted(self.s, s_lo_m, side="right")) - 1)
+        hi = min(n, int(np.searchsorted(self.s, s_hi_m, side="left")) + 1)
+        if hi - lo < 2:  # the window misses the path: use the whole of it
+            lo, hi = 0, n
+        return self._closest(p.reshape(-1, 2), lo, hi)[0].reshape(p.shape[:-1])
+
+
+@dataclass(frozen=True)
+class StatePrior:
+    """Soft targets for the temporal planner: be near ``xy`` (J, 2) at times ``t_s`` (J,)
+    (relative to the planning time). Cost: ``weight_per_m`` times the mean distance over the
+    targets that fall within a candidate's simulated time span (0 if none do)."""
+
+    t_s: np.ndarray
+    xy: np.ndarray
+    weight_per_m: float
+
+
+# -- the planner ----------------------------------------------------------------------------------
+class DWAPlanner:
+    """Dynamic Window Approach on an ego-centred occupancy grid (see the module docstring)."""
+
+    def __init__(self, config: DWAConfig | None = None, limits: VehicleLimits | None = None,
+                 grid_spec: GridSpec | None = None):
+        self.config = config or DWAConfig()
+        self.limits = limits or VehicleLimits()
+        self.grid_spec = grid_spec or GridSpec()
+        self.disc_offsets_m, self.disc_radius_m = footprint_discs(self.limits, self.config.n_discs)
+        self._t_rel = np.arange(self.config.n_steps + 1) * self.config.dt_s
+
+    # -- public API ----------------------------------------------------------------------------
+    def distance_field(self, grid: np.ndarray, occupied_threshold: float | None = None) -> np.ndarray:
+        """(H, W) obstacle distance field of one grid (see ``obstacle_distance_field``)."""
+        thr = self.config.occupied_threshold if occupied_threshold is None else occupied_threshold
+        return obstacle_distance_field(grid, self.grid_spec, thr)
+
+    def plan(self, state, grid: np.ndarray, path_xy, *, delta_rad: float = 0.0,
+             target_speed_mps: float | None = None) -> DWAResult:
+        """Plan on one grid.
+
+        state: the current speed v (m/s), the ego then starting at the grid frame's origin
+          heading +x, or a start state (4,) [x, y, v, phi] in the grid frame.
+        grid: (H, W) occupancy ({0, 1} or probabilities) in the frame of ``grid_spec``.
+        path_xy: (M, 2) reference polyline in the grid frame (or a ``ReferencePath``).
+        delta_rad: the current steering angle; target_speed_mps: overrides the config's.
+        """
+        field_ = self.distance_field(grid)[None]
+        return self.plan_in_time(state, field_, np.zeros(1), path_xy, delta_rad=delta_rad,
+                                 target_speed_mps=target_speed_mps)
+
+    def plan_in_time(self, state, obstacle_distance: np.ndarray, frame_times_s, path_xy, *,
+                     delta_rad: float = 0.0, t0_s: float = 0.0, target_speed_mps: float | None = None,
+                     prior: StatePrior | None = None) -> DWAResult:
+        """Plan against a time-varying obstacle field (space-time checking).
+
+        obstacle_distance: (F, H, W) distance fields (m, ``obstacle_distance_field``) at
+          ``frame_times_s`` (F,) increasing, seconds relative to the planning time.
+        t0_s: the time of ``state``: candidate state k is checked against the field at
+          ``t0_s + k dt_s``, interpolated linearly between the two nearest frames (held
+          beyond the last). Other arguments as in ``plan``.
+        """
+        cfg, lim = self.config, self.limits
+        start = self._start(state)
+        fields = np.asarray(obstacle_distance, dtype=np.float32)
+        if fields.ndim == 2:
+            fields = fields[None]
+        ft = np.asarray(frame_times_s, dtype=np.float64).reshape(-1)
+        if fields.ndim != 3 or fields.shape[1:] != self.grid_spec.shape or len(ft) != len(fields):
+            raise ValueError(f"obstacle_distance must be (F, {self.grid_spec.shape[0]}, "
+                             f"{self.grid_spec.shape[1]}) with F = len(frame_times_s), got "
+                             f"{fields.shape} and {ft.shape}")
+        if np.any(np.diff(ft) <= 0) or not np.all(np.isfinite(ft)):
+            raise ValueError("frame_times_s must be finite and strictly increasing")
+        path = path_xy if isinstance(path_xy, ReferencePath) else ReferencePath(path_xy, cfg.path_spacing_m)
+        delta0 = float(np.clip(np.nan_to_num(float(delta_rad)), -lim.max_steer_rad, lim.max_steer_rad))
+        v_pref = float(np.clip(cfg.target_speed_mps if target_speed_mps is None else target_speed_mps,
+                               lim.min_speed_mps, lim.max_speed_mps))
+
+        samples = self._window(start[2], delta0)
+        samples = np.concatenate([samples, [[lim.min_speed_mps, delta0]]])  # the fallback, last
+        states, deltas = self._simulate(start, delta0, samples)
+        clearance = self._clearance(states, fields, ft, t0_s)  # (S, T + 1)
+        min_clear = clearance[:, 1:].min(axis=1)  # the start state cannot be changed
+        feasible = min_clear >= cfg.collision_margin_m
+        terms = self._cost_terms(start, delta0, samples, states, path, v_pref, min_clear, t0_s, prior)
+        weights = {"path": cfg.path_weight_per_m, "goal": cfg.goal_weight_per_m,
+                   "speed": cfg.speed_weight_per_mps, "obstacle": cfg.obstacle_weight,
+                   "steer": cfg.steer_change_weight_per_rad,
+                   "prior": prior.weight_per_m if prior is not None else 0.0}
+        total = sum(weights[k] * terms[k] for k in terms)
+
+        n = len(samples) - 1  # the real samples; the last row is the fallback
+        feasible_s = feasible[:n]
+        costs = np.where(feasible_s, total[:n], np.inf)
+        fallback = not feasible_s.any()
+        best = n if fallback else int(np.argmin(costs))
+        traj = Trajectory(t0_s + self._t_rel, states[best], deltas[best], "ego")
+        return DWAResult(trajectory=traj, v_target_mps=float(samples[best, 0]),
+                         delta_target_rad=float(samples[best, 1]), samples=samples[:n],
+                         candidates=states[:n], candidate_delta=deltas[:n], costs=costs,
+                         cost_terms={k: v[:n] for k, v in terms.items()}, feasible=feasible_s,
+                         n_feasible=int(feasible_s.sum()), clearance_m=min_clear[:n],
+                         fallback=bool(fallback), best_index=-1 if fallback else best)
+
+    # -- steps ----------------------------------------------------------------------------------
+    def _start(self, state) -> np.ndarray:
+        s = np.asarray(state, dtype=np.float64).reshape(-1)
+        if s.shape == (1,):
+            s = np.array([0.0, 0.0, s[0], 0.0])
+        if s.shape != (4,) or not np.all(np.isfinite(s)):
+            raise ValueError(f"state must be a speed or a finite [x, y, v, phi], got {state!r}")
+        return s
+
+    def _window(self, v0: float, delta0: float) -> np.ndarray:
+        """(S, 2) [v_target, delta_target] samples of the dynamic window."""
+        cfg, lim = self.config, self.limits
+        tw = cfg.window_s
+        v_lo = float(np.clip(v0 - lim.max_decel_mps2 * tw, lim.min_speed_mps, lim.max_speed_mps))
+        v_hi = float(np.clip(v0 + lim.max_accel_mps2 * tw, lim.min_speed_mps, lim.max_speed_mps))
+        speeds = np.linspace(v_lo, v_hi, cfg.n_speed)
+        if cfg.include_stop:
+            speeds = np.concatenate([speeds, [lim.min_speed_mps]])
+        speeds = np.unique(speeds)
+        # Lateral acceleration bound at the larger of the current and the target speed: the
+        # steering ramps while the speed does, so the bound must hold at both ends.
+        v_lat = np.maximum(speeds, max(v0, 0.0))
+        with np.errstate(divide="ignore"):
+            d_lat = np.arctan(cfg.max_lat_accel_mps2 * lim.wheelbase_m / np.maximum(v_lat, 1e-6) ** 2)
+        d_lat = np.minimum(d_lat, lim.max_steer_rad)
+        reach = lim.max_steer_rate_radps * tw
+        lo = np.maximum(-d_lat, delta0 - reach)
+        hi = np.minimum(d_lat, delta0 + reach)
+        empty = lo > hi  # current steering beyond the lateral bound: steer back toward it
+        nearest = np.clip(delta0, -d_lat, d_lat)
+        lo = np.where(empty, nearest, lo)
+        hi = np.where(empty, nearest, hi)
+        frac = np.linspace(0.0, 1.0, cfg.n_steer) if cfg.n_steer > 1 else np.array([0.5])
+        steers = lo[:, None] + (hi - lo)[:, None] * frac[None, :]
+        return np.stack([np.repeat(speeds, len(frac)), steers.reshape(-1)], axis=-1)
+
+    def _simulate(self, start: np.ndarray, delta0: float, samples: np.ndarray):
+        """Roll out every sample: (S, T + 1, 4) states and (S, T + 1) steering."""
+        lim, t = self.limits, self._t_rel
+        dt = self.config.dt_s
+        v, dist = ramp(start[2], samples[:, 0], t, lim.max_accel_mps2, lim.max_decel_mps2)
+        # Steering at the step boundaries and at mid-step, in one call.
+        both, _ = ramp(delta0, samples[:, 1], np.concatenate([t, t[:-1] + dt / 2]),
+                       lim.max_steer_rate_radps, lim.max_steer_rate_radps)
+        delta, delta_mid = both[:, :len(t)], both[:, len(t):]
+        ds = np.diff(dist, axis=-1)
+        kappa = np.tan(delta_mid) / lim.wheelbase_m  # mid-step curvature of the steering ramp
+        return arc_rollout(start, ds, kappa, v), delta
+
+    def _clearance(self, states: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> np.ndarray:
+        """(S, T + 1) smallest disc clearance (distance to obstacles minus the disc radius)."""
+        c, s = np.cos(states[..., 3]), np.sin(states[..., 3])
+        off = self.disc_offsets_m
+        xy = np.stack([states[..., 0, None] + c[..., None] * off,
+                       states[..., 1, None] + s[..., None] * off], axis=-1)  # (S, T+1, D, 2)
+        i0, i1, w = frame_weights(ft, t0_s + self._t_rel)
+        d = sample_fields(fields, self.grid_spec, xy, i0, i1, w)
+        return d.min(axis=-1) - self.disc_radius_m
+
+    def _cost_terms(self, start, delta0, samples, states, path: ReferencePath, v_pref, min_clear,
+                    t0_s, prior) -> dict:
+        cfg = self.config
+        n_t = states.shape[1] - 1
+        idx = np.unique(np.r_[np.arange(cfg.path_eval_stride, n_t + 1, cfg.path_eval_stride), n_t])
+        s0 = path.project(start[:2])
+        reach = max(start[2], samples[:, 0].max()) * cfg.sim_time_s + 2 * cfg.path_spacing_m
+        # The ego drives forward: the path behind the start and beyond its reach is irrelevant.
+        d_path = path.distance(states[:, idx, :2], s0 - 2 * cfg.path_spacing_m, s0 + reach)
+        goal = path.point_at(s0 + cfg.lookahead_m)
+        end = states[:, -1, :2]
+        terms = {
+            "path": np.minimum(d_path, cfg.path_cost_cap_m).mean(axis=1),
+            "goal": np.hypot(end[:, 0] - goal[0], end[:, 1] - goal[1]),
+            "speed": np.abs(states[:, :, 2] - v_pref).mean(axis=1),
+            "obstacle": np.clip(1.0 - (min_clear - cfg.collision_margin_m) / cfg.clearance_scale_m, 0.0, 1.0),
+            "steer": np.abs(samples[:, 1] - delta0),
+        }
+        if prior is not None:
+            tp = np.asarray(prior.t_s, dtype=np.float64).reshape(-1)
+            xy = np.asarray(prior.xy, dtype=np.float64).reshape(-1, 2)
+            k = np.round((tp - t0_s) / cfg.dt_s)
+            use = (k >= 0) & (k <= n_t) & np.all(np.isfinite(xy), axis=1)
+            if use.any():
+                k = k[use].astype(np.int64)
+                d = np.hypot(states[:, k, 0] - xy[use, 0], states[:, k, 1] - xy[use, 1])
+                terms["prior"] = d.mean(axis=1)
+            else:
+                terms["prior"] = np.zeros(len(samples))
+        return terms

@@ -1,0 +1,225 @@
+"""The temporal state trajectory planner of eqs. 7-8: DWA run frame by frame along the
+predicted observations, each step starting where the previous one ended.
+
+Everything is in the ego frame at the planning time t (the frame of the predicted grids).
+Frames: the memory's grids ``I^{<t - tau_i .. t>}`` at times <= 0 and the predicted grids
+``Î^{<t+1 .. t+K>}`` at ``k * frame_dt_s``, k = 1..K.
+
+Eq. 7, ``z^{<t+k>} = f(Î^{<t-tau_i, t+k>}, z^{<t+k-1>})``: step k runs the DWA from the state
+``z^{<t+k-1>}`` that step k-1 reached (step 1 from the measured state), at time
+``(k-1) frame_dt_s``, over its usual ``sim_time_s``. Every candidate state at time
+``t + tau`` is checked against the obstacle field for ``t + tau``, linearly interpolated
+between the two nearest frames (``DWAPlanner.plan_in_time``): a candidate is rejected if it
+would meet an obstacle where the obstacle will be, not where it is now. The chosen candidate
+is followed for one frame, ``frame_dt_s``, which gives ``z^{<t+k>}`` and the steering there.
+
+Eq. 8, what each sum contributes here:
+
+- ``sum_{t=-tau_i}^{0} DWA(I^{<t>}, z^{<t>})`` (observed frames):
+  * the newest observed grid (time <= 0) is the first frame of the space-time field, so the
+    segment before ``t + frame_dt_s`` is checked against what is observed now, blended toward
+    ``Î^{<t+1>}``; with no predicted frames at all, the planner is plain DWA on it;
+  * the older frames, warped into the ego frame at t, supply a static layer: a cell occupied
+    in every observed frame (``static_min_frames`` of them at least) is a static obstacle seen
+    persistently (moving objects occupy different cells of the world-fixed frame from frame to
+    frame), and it is OR-ed into every predicted frame, because a blurry or under-confident
+    prediction must not erase a wall or a parked car;
+  * the observed states give the current steering angle when the caller does not know it
+    (``delta = atan(L dphi / ds)`` over the last two states).
+  The history itself is not re-planned: planning again from a past state can only reproduce
+  what was executed, and the NMPC needs ``z_d`` for t+1 .. t+K only.
+- ``sum_{t=1}^{tau_o} DWA(Î^{<t>}, ẑ^{<t>})`` (predicted frames): the K steps above. The
+  network's predicted states ẑ (the most probable future states, learned from the expert;
+  EKF-smoothed by the caller unless ablated) enter step k as a soft prior:
+  ``prior_weight_per_m`` times the mean distance between the candidate's positions at
+  ``t + j frame_dt_s`` and ẑ^{<t+j>}, for the j >= k within the candidate's span. The
+  obstacle check and the path cost stay in charge (see ``TemporalConfig``).
+
+"Integrate into z_d": the chosen segments, ``[(k-1) dt_f, k dt_f]`` for k = 1..K, are joined
+into one trajectory sampled every ``dwa.dt_s`` from t to ``t + K dt_f`` (``desired``), and
+``frames`` holds z_d^{<t+1 .. t+K>}. A step with no feasible candidate contributes the DWA's
+braking fallback and is counted in ``n_fallback``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dwa import DWAPlanner, DWAResult, ReferencePath, StatePrior, obstacle_distance_field
+from .trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class TemporalConfig:
+    """Temporal planner parameters (the DWA's own are in its ``DWAConfig``)."""
+
+    # Predicted grids are MSE-regressed probabilities: a car with two equally likely futures is
+    # drawn at ~0.5 in each, with three at ~0.33; 0.3 keeps such cells occupied.
+    predicted_occupied_threshold: float = 0.3
+    static_memory: bool = True  # OR cells occupied in every observed frame into the predictions
+    static_min_frames: int = 2  # a single frame cannot tell static from moving
+    # ẑ is a second, softer reference: 0.5 per metre of mean distance to the predicted states
+    # within a candidate's span, half the path's 1 per metre, so in free space the route wins
+    # and ẑ decides between near-equal options (which side to pass, swerve or slow down);
+    # obstacles are never traded against it (infeasible candidates are discarded first).
+    prior_weight_per_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.predicted_occupied_threshold < 1.0:
+            raise ValueError("TemporalConfig.predicted_occupied_threshold must lie in [0, 1), got "
+                             f"{self.predicted_occupied_threshold!r}")
+        if not (isinstance(self.static_min_frames, int) and self.static_min_frames >= 1):
+            raise ValueError(f"TemporalConfig.static_min_frames must be an integer >= 1, got {self.static_min_frames!r}")
+        if not (math.isfinite(self.prior_weight_per_m) and self.prior_weight_per_m >= 0):
+            raise ValueError(f"TemporalConfig.prior_weight_per_m must be >= 0, got {self.prior_weight_per_m!r}")
+
+
+@dataclass(frozen=True)
+class TemporalResult:
+    """desired: z_d from t to t + K frame_dt_s every ``dwa.dt_s`` (ego frame at t, with
+    steering). frames: (K, 4) z_d^{<t+1 .. t+K>}; frame_delta_rad: (K,) steering there.
+    steps: the K per-step DWA results (candidates for plots). n_fallback: steps whose DWA found
+    nothing feasible. frame_times_s: (F,) times of the obstacle fields used."""
+
+    desired: Trajectory
+    frames: np.ndarray
+    frame_delta_rad: np.ndarray
+    steps: tuple[DWAResult, ...]
+    n_fallback: int
+    frame_times_s: np.ndarray
+
+
+def steering_from_states(states: np.ndarray, wheelbase_m: float, max_steer_rad: float) -> float:
+    """Steering angle implied by the last two states (N, 4), N >= 2 (eq. 2 inverted:
+    ``tan(delta) = L dphi / ds``); 0 when the ego barely moved."""
+    z = np.asarray(states, dtype=np.float64)
+    if len(z) < 2 or not np.all(np.isfinite(z[-2:])):
+        return 0.0
+    ds = float(np.hypot(*(z[-1, :2] - z[-2, :2])))
+    if ds < 0.2:  # below ~ a grid cell / 4 the heading change is noise
+        return 0.0
+    dphi = float((z[-1, 3] - z[-2, 3] + np.pi) % (2 * np.pi) - np.pi)
+    return float(np.clip(math.atan(wheelbase_m * dphi / ds), -max_steer_rad, max_steer_rad))
+
+
+class TemporalPlanner:
+    """Eqs. 7-8 over a ``DWAPlanner`` (see the module docstring)."""
+
+    def __init__(self, config: TemporalConfig | None = None, dwa: DWAPlanner | None = None):
+        self.config = config or TemporalConfig()
+        self.dwa = dwa or DWAPlanner()
+
+    def plan(self, predicted_grids: np.ndarray, path_xy, frame_dt_s: float, *,
+             state=None, delta_rad: float | None = None, past_grids: np.ndarray | None = None,
+             past_states: np.ndarray | None = None, past_times_s=None,
+             predicted_states: np.ndarray | None = None,
+             target_speed_mps: float | None = None) -> TemporalResult:
+        """Plan z_d^{<t+1 .. t+K>}.
+
+        predicted_grids: (K, H, W) Î^{<t+k>} (probabilities) at ``k * frame_dt_s``, k = 1..K
+          (K = 0 allowed: then plain DWA on the newest observed grid).
+        path_xy: (M, 2) reference path, ego frame at t (or a ``ReferencePath``).
+        state: (4,) [x, y, v, phi] at t in the ego frame at t, or a speed (the ego at the
+          origin); default ``past_states[-1]``.
+        delta_rad: current steering; default estimated from ``past_states``, else 0.
+        past_grids: (P, H, W) observed grids, oldest first, warped into the ego frame at t
+          (``AugmentedMemory.frames_in``); the last is the newest (at time <= 0).
+        past_states: (P, 4) the states at those frames, ego frame at t.
+        past_times_s: (P,) their times (s, <= 0); default ``-(P-1-i) * frame_dt_s``.
+        predicted_states: (K, 4) ẑ^{<t+k>} in the ego frame at t (NaN rows are ignored).
+        """
+        dwa, cfg = self.dwa, self.config
+        spec, lim = dwa.grid_spec, dwa.limits
+        pred = np.zeros((0,) + spec.shape, np.float32) if predicted_grids is None else np.asarray(predicted_grids)
+        if pred.ndim != 3 or pred.shape[1:] != spec.shape:
+            raise ValueError(f"predicted_grids must be (K, {spec.shape[0]}, {spec.shape[1]}), got {pred.shape}")
+        n_pred = len(pred)
+        dt_f = float(frame_dt_s)
+        if not (math.isfinite(dt_f) and dt_f > 0):
+            raise ValueError(f"frame_dt_s must be > 0, got {frame_dt_s!r}")
+        if dt_f > dwa.config.sim_time_s:
+            raise ValueError(f"frame_dt_s ({dt_f} s) must not exceed the DWA's sim_time_s "
+                             f"({dwa.config.sim_time_s} s): each step follows its plan for one frame")
+
+        past = None if past_grids is None else np.asarray(past_grids)
+        if past is not None:
+            if past.ndim == 2:
+                past = past[None]
+            if past.ndim != 3 or past.shape[1:] != spec.shape:
+                raise ValueError(f"past_grids must be (P, {spec.shape[0]}, {spec.shape[1]}), got {past.shape}")
+            if len(past) == 0:
+                past = None
+        if past is None and n_pred == 0:
+            raise ValueError("the temporal planner needs at least one observed or predicted grid")
+        if past is not None:
+            p_t = (-(len(past) - 1 - np.arange(len(past))) * dt_f if past_times_s is None
+                   else np.asarray(past_times_s, dtype=np.float64).reshape(-1))
+            if p_t.shape != (len(past),) or np.any(p_t > 1e-9) or np.any(np.diff(p_t) <= 0):
+                raise ValueError("past_times_s must be (P,) increasing times <= 0")
+
+        # Start state and steering.
+        if state is None:
+            if past_states is None:
+                raise ValueError("give the current state or past_states")
+            state = np.asarray(past_states, dtype=np.float64)[-1]
+        start = dwa._start(state)
+        if delta_rad is None:
+            delta_rad = (steering_from_states(past_states, lim.wheelbase_m, lim.max_steer_rad)
+                         if past_states is not None else 0.0)
+
+        # Obstacle fields: observed frames (binary at the DWA threshold), then predictions.
+        thr_obs = dwa.config.occupied_threshold
+        occ_pred = np.nan_to_num(pred.astype(np.float32, copy=False), nan=1.0) > cfg.predicted_occupied_threshold
+        fields, times = [], []
+        if past is not None:
+            occ_past = np.nan_to_num(past.astype(np.float32, copy=False), nan=1.0) > thr_obs
+            if cfg.static_memory and len(past) >= cfg.static_min_frames:
+                occ_pred = occ_pred | occ_past.all(axis=0)[None]
+            # The newest observed frame anchors the field at its time; older ones only feed the
+            # static layer (candidate times are >= 0, so they would never be interpolated).
+            fields.append(obstacle_distance_field(occ_past[-1].astype(np.uint8), spec, 0.5))
+            times.append(float(p_t[-1]))
+        for k in range(n_pred):
+            fields.append(obstacle_distance_field(occ_pred[k].astype(np.uint8), spec, 0.5))
+            times.append((k + 1) * dt_f)
+        fields = np.stack(fields)
+        times = np.asarray(times)
+
+        path = path_xy if isinstance(path_xy, ReferencePath) else ReferencePath(path_xy, dwa.config.path_spacing_m)
+        zhat = None if predicted_states is None else np.asarray(predicted_states, dtype=np.float64).reshape(-1, 4)
+        if zhat is not None and len(zhat) != n_pred:
+            raise ValueError(f"predicted_states must be ({n_pred}, 4), got {zhat.shape}")
+        prior_t = (np.arange(n_pred) + 1) * dt_f
+
+        # Eq. 7: step k from the state step k-1 reached, at time (k-1) dt_f.
+        n_steps = max(n_pred, 1)
+        z, delta = start, float(delta_rad)
+        steps, segments, seg_delta, seg_t = [], [], [], []
+        frames, frame_delta = np.empty((n_steps, 4)), np.empty(n_steps)
+        dt = dwa.config.dt_s
+        for k in range(n_steps):
+            t0 = k * dt_f
+            prior = None
+            if zhat is not None and cfg.prior_weight_per_m > 0:  # ẑ^{<t+k..t+K>}
+                prior = StatePrior(prior_t[k:], zhat[k:, :2], cfg.prior_weight_per_m)
+            res = dwa.plan_in_time(z, fields, times, path, delta_rad=delta, t0_s=t0,
+                                   target_speed_mps=target_speed_mps, prior=prior)
+            steps.append(res)
+            # Follow the chosen candidate for one frame.
+            t_seg = t0 + np.arange(int(math.ceil(dt_f / dt - 1e-9))) * dt
+            seg = res.trajectory.sample(t_seg)
+            end = res.trajectory.sample([t0 + dt_f])
+            segments.append(seg.states)
+            seg_delta.append(seg.delta_rad)
+            seg_t.append(t_seg)
+            z, delta = end.states[0].copy(), float(end.delta_rad[0])
+            frames[k], frame_delta[k] = z, delta
+        t_all = np.concatenate(seg_t + [[n_steps * dt_f]])
+        desired = Trajectory(t_all, np.concatenate(segments + [frames[-1:]]),
+                             np.concatenate(seg_delta + [frame_delta[-1:]]), "ego")
+        return TemporalResult(desired=desired, frames=frames, frame_delta_rad=frame_delta,
+                              steps=tuple(steps), n_fallback=sum(r.fallback for r in steps),
+                              frame_times_s=times)

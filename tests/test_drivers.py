@@ -1,0 +1,89 @@
+"""The closed-loop drivers in the PyBullet world: DWA + NMPC, ObserveNet Control (with an
+untrained network: the pipeline, not its skill), the next-state ablation and the oracle."""
+
+import math
+
+import numpy as np
+import pytest
+
+from observenet.data.generate import perception_ray_region
+from observenet.drivers import DWADriver, NextStateDriver, ObserveNetDriver, OracleDriver, path_in_ego_frame
+from observenet.model import ObserveNetModule
+from observenet.perception import PerceptionConfig
+from sim_pybullet import scenarios
+from sim_pybullet.lidar import LidarConfig
+from sim_pybullet.runner import run_episode
+from sim_pybullet.scenarios.base import empty_road
+
+LIDAR = LidarConfig(region=perception_ray_region(PerceptionConfig()))
+
+
+def drive(scenario, driver, ticks):
+    with scenario as sc:
+        log = run_episode(sc, driver, lidar_config=LIDAR, lidar_rng=np.random.default_rng(0), max_ticks=ticks)
+        return log, log.arrays()
+
+
+def assert_commands_within_limits(arrays, driver):
+    lim = driver.limits
+    v_cmd, delta_cmd = arrays["command"].T
+    assert np.all(v_cmd >= lim.min_speed_mps - 1e-9) and np.all(v_cmd <= lim.max_speed_mps + 1e-9)
+    assert np.all(np.abs(delta_cmd) <= lim.max_steer_rad + 1e-9)
+
+
+def test_dwa_driver_follows_an_empty_road():
+    driver = DWADriver()
+    log, a = drive(empty_road(episode_s=10.0), driver, 100)
+    assert log.collisions == 0 and log.end_reason in ("truncated", "timeout", "route_completed")
+    # the straight road runs along +x and the ego starts on its lane centre: it stays there
+    x, y, v = a["ego"][:, 0], a["ego"][:, 1], a["ego"][:, 2]  # EgoState: x, y, v, phi, yaw rate
+    assert np.max(np.abs(y - y[0])) < 0.3
+    assert np.all(np.abs(v[10:60] - 10.0) < 1.0) and x[-1] > 90.0  # the reference speed
+    assert_commands_within_limits(a, driver)
+    assert driver.stats.counters.get("nmpc_fallbacks", 0) == 0
+
+
+def test_path_in_ego_frame_starts_at_the_ego():
+    with empty_road() as sc:
+        ego = sc.ego.state()
+        path = path_in_ego_frame(sc.route, ego)
+    assert np.min(np.hypot(*path.T)) < 2.0  # the route passes under the ego
+    assert path[-1, 0] > 50.0 and np.all(np.abs(path[:, 1]) < 0.5)  # straight ahead
+
+
+def test_observenet_driver_runs_the_whole_pipeline_with_an_untrained_network():
+    driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0))
+    log, a = drive(scenarios.build("overtake", 0), driver, 40)
+    s = driver.stats
+    assert s.counters["warmup_ticks"] == 20  # (tau_i - 1) * frame_dt_s of history first
+    for stage in ("perception", "predict", "ekf", "temporal", "profile", "nmpc", "tick"):
+        assert len(s.stage_ms[stage]) > 0, stage
+    assert len(s.stage_ms["predict"]) == 20
+    grids, states = driver.last_prediction
+    assert grids.shape == (4, 128, 128) and states.shape == (4, 4)
+    assert_commands_within_limits(a, driver)
+
+
+def test_no_kalman_ablation_skips_the_ekf():
+    driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0), kalman=False)
+    drive(scenarios.build("overtake", 0), driver, 25)
+    assert driver.name == "no_kalman" and "ekf" not in driver.stats.stage_ms
+    assert len(driver.stats.stage_ms["temporal"]) == 5
+
+
+def test_next_state_driver_tracks_the_predicted_next_state():
+    driver = NextStateDriver(ObserveNetModule(next_state_only=True))
+    log, a = drive(scenarios.build("overtake", 0), driver, 25)
+    assert len(driver.stats.stage_ms["predict"]) == 5 and "temporal" not in driver.stats.stage_ms
+    plan = driver.last_plan
+    assert plan.t_s.tolist() == [0.0, 0.5]
+    assert_commands_within_limits(a, driver)
+
+
+@pytest.mark.slow
+def test_oracle_completes_the_overtake_without_collision():
+    driver = OracleDriver()
+    log, a = drive(scenarios.build("overtake", 0), driver, 400)
+    assert log.collisions == 0
+    assert log.end_reason == "route_completed"
+    assert math.isfinite(log.min_gap_m) and log.min_gap_m > 0.5

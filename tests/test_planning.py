@@ -1,0 +1,445 @@
+"""Planning: the Ackermann model, trajectories, DWA, the temporal planner, the EKF and TOPP-RA
+profiles. Physics and numbers; the whole file runs in well under 30 s."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from observenet.dynamics import VehicleLimits, ackermann_step, arc_rollout, ramp, rollout
+from observenet.perception.grid import GridSpec, rasterise_footprints
+from observenet.planning.dwa import DWAConfig, DWAPlanner, footprint_discs, obstacle_distance_field
+from observenet.planning.ekf import AckermannEKF, EKFConfig
+from observenet.planning.profile import ProfileConfig, SpeedProfiler
+from observenet.planning.temporal import TemporalPlanner, steering_from_states
+from observenet.planning.trajectory import Trajectory
+
+LIM = VehicleLimits()
+SPEC = GridSpec()
+
+
+# -- helpers ------------------------------------------------------------------------------------
+def box(x_m: float, y_m: float, phi_rad: float, length_m: float = 4.5, width_m: float = 2.32,
+        centre_offset_m: float = 1.3) -> np.ndarray:
+    """(4, 2) corners of a vehicle body whose rear axle is at (x, y) heading phi."""
+    c, s = math.cos(phi_rad), math.sin(phi_rad)
+    hl, hw = length_m / 2, width_m / 2
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]]) + [centre_offset_m, 0.0]
+    return np.array([x_m, y_m]) + local @ np.array([[c, s], [-s, c]])
+
+
+def overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test of two convex (4, 2) rectangles."""
+    for poly in (a, b):
+        for i in range(4):
+            edge = poly[(i + 1) % 4] - poly[i]
+            axis = np.array([-edge[1], edge[0]])
+            pa, pb = a @ axis, b @ axis
+            if pa.max() < pb.min() or pb.max() < pa.min():
+                return False
+    return True
+
+
+def ego_boxes(traj: Trajectory) -> list[np.ndarray]:
+    return [box(x, y, phi) for x, y, _, phi in traj.states]
+
+
+def straight_path(length_m: float = 80.0, y_m: float = 0.0) -> np.ndarray:
+    x = np.arange(-10.0, length_m, 0.5)
+    return np.stack([x, np.full_like(x, y_m)], -1)
+
+
+def check_dynamics(traj: Trajectory, tol: float = 1e-6) -> None:
+    """Speed, acceleration, steering and steering rate of a planned trajectory within LIM."""
+    dt = np.diff(traj.t_s)
+    acc = np.diff(traj.v_mps) / dt
+    assert acc.max() <= LIM.max_accel_mps2 + tol
+    assert acc.min() >= -LIM.max_decel_mps2 - tol
+    assert traj.delta_rad is not None
+    assert np.abs(traj.delta_rad).max() <= LIM.max_steer_rad + tol
+    assert np.abs(np.diff(traj.delta_rad) / dt).max() <= LIM.max_steer_rate_radps + tol
+
+
+# -- dynamics -----------------------------------------------------------------------------------
+def test_vehicle_limits_defaults_match_sim_vehicle():
+    from sim_pybullet.vehicle import VehicleParams
+
+    a, b = VehicleLimits(), VehicleLimits.from_params(VehicleParams())
+    for name in a.__dataclass_fields__:
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-12), name
+
+
+def test_rk4_step_drives_the_analytic_circle():
+    delta, v, L = 0.3, 7.0, LIM.wheelbase_m
+    radius = L / math.tan(delta)
+    n = 400
+    period = 2 * math.pi * radius / v
+    z = rollout(np.array([0.0, 0.0, v, 0.0]), np.zeros(n), np.full(n, delta), period / n, L)
+    # A left turn from the origin heading +x circles the centre (0, R).
+    r = np.hypot(z[:, 0], z[:, 1] - radius)
+    assert np.abs(r - radius).max() < 1e-6 * radius
+    assert np.allclose(z[:, 2], v)
+    assert z[-1, 3] == pytest.approx(2 * math.pi, rel=1e-9)
+    assert np.hypot(*z[-1, :2]) < 1e-6  # back at the start after one period
+
+
+def test_step_straight_line_with_acceleration_and_batch_shapes():
+    states = np.zeros((5, 3, 4))
+    states[..., 2] = 4.0
+    states[..., 3] = 0.7
+    out = states
+    for _ in range(20):
+        out = ackermann_step(out, 1.5, 0.0, 0.1, LIM.wheelbase_m)
+    t = 2.0
+    dist = 4.0 * t + 0.5 * 1.5 * t ** 2
+    assert out.shape == (5, 3, 4)
+    assert np.allclose(out[..., 0], dist * math.cos(0.7))
+    assert np.allclose(out[..., 1], dist * math.sin(0.7))
+    assert np.allclose(out[..., 2], 4.0 + 1.5 * t)
+    assert np.allclose(out[..., 3], 0.7)
+
+
+def test_arc_rollout_matches_rk4_for_piecewise_constant_inputs():
+    rng = np.random.default_rng(3)
+    dt = 0.1
+    delta = np.repeat(rng.uniform(-0.4, 0.4, 6), 5)
+    accel = np.repeat(rng.uniform(-2.0, 2.0, 6), 5)
+    z0 = np.array([1.0, -2.0, 8.0, 0.4])
+    ref = rollout(z0, accel, delta, dt, LIM.wheelbase_m, substeps=20)
+    v = np.concatenate([[8.0], 8.0 + np.cumsum(accel * dt)])
+    ds = v[:-1] * dt + 0.5 * accel * dt ** 2
+    arc = arc_rollout(z0, ds, np.tan(delta) / LIM.wheelbase_m, v)
+    assert np.abs(arc - ref).max() < 1e-6
+
+
+def test_ramp_speed_and_distance_closed_form():
+    t = np.linspace(0.0, 3.0, 31)
+    v, s = ramp(10.0, np.array([4.0, 13.0]), t, 3.0, 6.0)
+    assert v[0, 10] == pytest.approx(4.0) and v[0, 5] == pytest.approx(7.0)
+    assert v[1, 10] == pytest.approx(13.0) and v[1, -1] == pytest.approx(13.0)
+    # Distance = trapezoid integral of the piecewise-linear speed.
+    trap = np.concatenate([np.zeros((2, 1)), np.cumsum((v[:, 1:] + v[:, :-1]) / 2 * 0.1, axis=1)], axis=1)
+    assert np.allclose(s, trap)
+
+
+# -- trajectory ---------------------------------------------------------------------------------
+def test_trajectory_frames_round_trip_and_unwrapped_sampling():
+    t = np.array([0.0, 1.0, 2.0])
+    z = np.array([[0.0, 0.0, 5.0, 3.0], [5.0, 0.5, 5.0, -3.0], [10.0, 1.0, 5.0, -2.9]])
+    tr = Trajectory(t, z, np.array([0.0, 0.1, 0.2]))
+    pose = (10.0, -4.0, 1.2)
+    world = tr.to_world(pose)
+    assert world.frame == "world"
+    back = world.to_frame(pose)
+    assert np.allclose(back.states, tr.states)
+    # Heading 3.0 -> -3.0 rad is a 0.28 rad turn through pi, not 6 rad the other way.
+    mid = tr.sample([0.5])
+    assert abs(mid.phi_rad[0] - (3.0 + (2 * math.pi - 6.0) / 2)) < 1e-9
+    assert mid.delta_rad[0] == pytest.approx(0.05)
+    held = tr.sample([-1.0, 5.0])
+    assert np.allclose(held.xy, [[0.0, 0.0], [10.0, 1.0]])
+    with pytest.raises(ValueError):
+        Trajectory(np.array([0.0, 0.0]), z[:2])
+
+
+# -- DWA ----------------------------------------------------------------------------------------
+def test_footprint_discs_cover_the_body():
+    offsets, radius = footprint_discs(LIM, 3)
+    corners = box(0.0, 0.0, 0.0)
+    xs = np.linspace(corners[:, 0].min(), corners[:, 0].max(), 60)
+    ys = np.linspace(corners[:, 1].min(), corners[:, 1].max(), 30)
+    px, py = np.meshgrid(xs, ys)
+    d = np.min(np.hypot(px[..., None] - offsets, py[..., None]), axis=-1)
+    assert d.max() <= radius + 1e-9
+
+
+def test_distance_field_measures_to_the_cell_edge():
+    grid = np.zeros(SPEC.shape, np.uint8)
+    grid[40, 70] = 1
+    d = obstacle_distance_field(grid, SPEC)
+    assert d[40, 70] == pytest.approx(-0.4)
+    assert d[40, 73] == pytest.approx(3 * 0.8 - 0.4, abs=1e-4)
+    assert obstacle_distance_field(np.zeros(SPEC.shape), SPEC).min() > 100
+
+
+def test_dwa_goes_straight_on_an_empty_grid():
+    res = DWAPlanner().plan(10.0, np.zeros(SPEC.shape, np.uint8), straight_path())
+    assert not res.fallback and res.n_feasible == len(res.samples)
+    assert abs(res.delta_target_rad) < 0.02
+    assert np.abs(res.trajectory.states[:, 1]).max() < 0.1
+    assert res.v_target_mps == pytest.approx(10.0)
+    assert res.candidates.shape == (len(res.samples), DWAConfig().n_steps + 1, 4)
+    check_dynamics(res.trajectory)
+
+
+@pytest.mark.parametrize("v0", [6.0, 10.0, 14.0])
+def test_dwa_avoids_a_static_box_on_the_path(v0):
+    obstacle = box(20.0, 0.0, 0.0)
+    grid = rasterise_footprints(obstacle[None], (0.0, 0.0, 0.0), SPEC)
+    res = DWAPlanner().plan(v0, grid, straight_path())
+    assert not any(overlap(b, obstacle) for b in ego_boxes(res.trajectory))
+    # It did something about it: swerved by at least a body width or stopped short.
+    swerved = np.abs(res.trajectory.states[:, 1]).max() > 2.0
+    stopped = res.trajectory.v_mps[-1] < 0.1
+    assert swerved or stopped
+    # ... and the straight, constant-speed candidate was rejected.
+    straight = np.flatnonzero((np.abs(res.samples[:, 1]) < 1e-9) & (np.abs(res.samples[:, 0] - v0) < 1e-9))
+    assert len(straight) == 1 and not res.feasible[straight[0]]
+    check_dynamics(res.trajectory)
+
+
+def test_dwa_brakes_with_steering_held_when_nothing_is_feasible():
+    grid = np.zeros(SPEC.shape, np.uint8)
+    rows, _ = SPEC.xy_to_cell(np.array([[7.0, 0.0]]))
+    grid[rows[0], :] = 1  # a wall across the whole grid 7 m ahead, at 15 m/s: no way out
+    res = DWAPlanner().plan(15.0, grid, straight_path(), delta_rad=0.1)
+    assert res.fallback and res.n_feasible == 0
+    assert np.all(np.isinf(res.costs))
+    v = res.trajectory.v_mps
+    assert np.allclose(np.diff(v[v > 0]) / 0.1, -LIM.max_decel_mps2)
+    assert np.allclose(res.trajectory.delta_rad, 0.1)
+
+
+def test_dwa_space_time_check_uses_the_field_at_the_candidates_time():
+    planner = DWAPlanner()
+    path = straight_path()
+    obstacle = box(20.0, 0.0, 0.0)
+    blocked = planner.distance_field(rasterise_footprints(obstacle[None], (0, 0, 0), SPEC))
+    free = planner.distance_field(np.zeros(SPEC.shape))
+    # The box is there only from t = 5 s on: at 10 m/s the ego is far past it by then.
+    late = planner.plan_in_time(10.0, np.stack([free, free, blocked]), [0.0, 4.9, 5.0], path)
+    assert abs(late.delta_target_rad) < 0.02 and late.v_target_mps == pytest.approx(10.0)
+    # There from t = 1 s on: the ego meets it at t ~ 1.7 s.
+    early = planner.plan_in_time(10.0, np.stack([free, blocked]), [0.0, 1.0], path)
+    assert not any(overlap(b, obstacle) for b in ego_boxes(early.trajectory))
+    assert abs(early.delta_target_rad) > 0.02 or early.v_target_mps < 10.0
+
+
+# -- temporal planner ---------------------------------------------------------------------------
+def crossing_car(t_s: float) -> np.ndarray:
+    """A car crossing the path from the left 25 m ahead at 5 m/s, on the path at t = 2 s."""
+    return box(25.0, 12.0 - 5.0 * t_s, -math.pi / 2)
+
+
+def collides_with_crossing_car(traj: Trajectory) -> bool:
+    dense = traj.sample(np.arange(0.0, traj.t_s[-1] + 1e-9, 0.05))
+    return any(overlap(box(x, y, phi), crossing_car(t)) for t, (x, y, _, phi) in zip(dense.t_s, dense.states))
+
+
+def test_temporal_planner_reacts_to_an_obstacle_only_the_predictions_contain():
+    frame_dt, k = 0.5, 10
+    current = rasterise_footprints(crossing_car(0.0)[None], (0, 0, 0), SPEC)
+    predicted = np.stack([rasterise_footprints(crossing_car(frame_dt * i)[None], (0, 0, 0), SPEC)
+                          for i in range(1, k + 1)]).astype(np.float32)
+    path = straight_path()
+    dwa = DWAPlanner()
+    plain = dwa.plan(10.0, current, path)
+    # Plain DWA sees a car beside the road and keeps going: into the car's path at t ~ 2-2.7 s.
+    assert abs(plain.delta_target_rad) < 0.02 and plain.v_target_mps == pytest.approx(10.0)
+    assert collides_with_crossing_car(plain.trajectory)
+
+    res = TemporalPlanner(dwa=dwa).plan(predicted, path, frame_dt, state=10.0, delta_rad=0.0,
+                                        past_grids=current[None])
+    assert res.frames.shape == (k, 4) and res.n_fallback == 0
+    assert res.desired.t_s[0] == 0.0 and res.desired.t_s[-1] == pytest.approx(k * frame_dt)
+    assert np.allclose(res.desired.sample(frame_dt * np.arange(1, k + 1)).states, res.frames)
+    assert not collides_with_crossing_car(res.desired)
+    at_2s = res.desired.sample([2.0])
+    slowed = at_2s.v_mps[0] < 9.0
+    swerved = np.abs(res.desired.states[:, 1]).max() > 1.0
+    assert slowed or swerved
+    check_dynamics(res.desired)
+
+
+def test_temporal_planner_keeps_static_obstacles_the_predictions_lost():
+    obstacle = box(20.0, 0.0, 0.0)
+    seen = rasterise_footprints(obstacle[None], (0, 0, 0), SPEC)
+    past = np.stack([seen] * 3)
+    predicted = np.zeros((4,) + SPEC.shape, np.float32)  # an over-smoothed prediction
+    res = TemporalPlanner().plan(predicted, straight_path(), 0.5, state=10.0, past_grids=past)
+    assert not any(overlap(b, obstacle) for b in ego_boxes(res.desired))
+    # The static layer is what saved it: without it the planner drives straight into the box.
+    from observenet.planning.temporal import TemporalConfig
+
+    blind = TemporalPlanner(TemporalConfig(static_memory=False)).plan(
+        predicted, straight_path(), 0.5, state=10.0, past_grids=past)
+    assert np.abs(blind.desired.states[:, 1]).max() < 0.1
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_predicted_states_decide_which_side_to_pass(side):
+    obstacle = box(20.0, 0.0, 0.0)
+    seen = rasterise_footprints(obstacle[None], (0, 0, 0), SPEC)
+    predicted = np.stack([seen] * 10).astype(np.float32)
+    k = np.arange(1, 11)
+    zhat = np.column_stack([5.0 * k, side * np.minimum(3.5, 3.5 * k / 3), np.full(10, 10.0), np.zeros(10)])
+    res = TemporalPlanner().plan(predicted, straight_path(), 0.5, state=10.0, delta_rad=0.0,
+                                 past_grids=np.stack([seen, seen]), predicted_states=zhat)
+    assert not any(overlap(b, obstacle) for b in ego_boxes(res.desired))
+    assert (side * res.frames[:, 1]).max() > 2.0
+    assert np.all(side * res.frames[:, 1] > -0.1)  # never on the other side
+
+
+def test_temporal_planner_without_predictions_is_plain_dwa():
+    obstacle = box(20.0, 0.0, 0.0)
+    grid = rasterise_footprints(obstacle[None], (0, 0, 0), SPEC)
+    dwa = DWAPlanner()
+    res = TemporalPlanner(dwa=dwa).plan(None, straight_path(), 0.5, state=10.0, past_grids=grid[None])
+    plain = dwa.plan(10.0, grid, straight_path())
+    assert np.allclose(res.frames[0], plain.trajectory.sample([0.5]).states[0])
+
+
+def test_steering_estimate_from_past_states():
+    radius = LIM.wheelbase_m / math.tan(0.2)
+    ang = np.array([0.0, 0.4]) / radius * 10
+    states = np.stack([radius * np.sin(ang), radius * (1 - np.cos(ang)), np.full(2, 8.0), ang], -1)
+    assert steering_from_states(states, LIM.wheelbase_m, LIM.max_steer_rad) == pytest.approx(0.2, abs=1e-3)
+
+
+# -- EKF ----------------------------------------------------------------------------------------
+def test_ekf_reduces_the_error_of_noisy_states_on_a_circle():
+    dt, k, delta, v = 0.5, 10, 0.15, 8.0
+    z0 = np.array([0.0, 0.0, v, 0.0])
+    truth = rollout(z0, np.zeros(k * 10), np.full(k * 10, delta), dt / 10, LIM.wheelbase_m)[10::10]
+    rng = np.random.default_rng(7)
+    ekf = AckermannEKF()
+    raw, smoothed, raw_phi, smoothed_phi = [], [], [], []
+    for _ in range(30):
+        meas = truth + rng.normal(size=truth.shape) * [0.5, 0.5, 0.5, 0.05]
+        out = ekf.smooth(meas, dt, z0)
+        assert out.shape == (k, 4)
+        raw.append(np.sum((meas - truth)[:, :2] ** 2, axis=1))
+        smoothed.append(np.sum((out - truth)[:, :2] ** 2, axis=1))
+        raw_phi.append((meas - truth)[:, 3] ** 2)
+        smoothed_phi.append((out - truth)[:, 3] ** 2)
+    assert math.sqrt(np.mean(smoothed)) < 0.6 * math.sqrt(np.mean(raw))
+    assert math.sqrt(np.mean(smoothed_phi)) < 0.8 * math.sqrt(np.mean(raw_phi))
+    # Noise-free measurements of a model trajectory stay put.
+    assert np.abs(ekf.smooth(truth, dt, z0, initial_delta_rad=delta) - truth).max() < 0.05
+    # The no_kalman ablation: bypassed.
+    meas = truth + 0.3
+    assert np.array_equal(AckermannEKF(EKFConfig(enabled=False)).smooth(meas, dt, z0), meas)
+
+
+# -- TOPP-RA profiles ---------------------------------------------------------------------------
+def bend(n: int = 50, radius_m: float = 15.0) -> np.ndarray:
+    """A straight 15 m, then a left arc of the given radius; n points over 40 m."""
+    s = np.linspace(0.0, 40.0, n)
+    arc = np.stack([15 + radius_m * np.sin((s - 15) / radius_m), radius_m * (1 - np.cos((s - 15) / radius_m))], -1)
+    return np.where(s[:, None] < 15, np.stack([s, np.zeros_like(s)], -1), arc)
+
+
+def check_profile(pr, v_max: float, a_lat: float, tol: float = 1e-3) -> None:
+    assert pr.v_mps.max() <= v_max * (1 + tol)
+    assert np.all(pr.v_mps ** 2 * np.abs(pr.kappa_1pm) <= a_lat * (1 + tol))
+    a = (pr.v_mps[1:] ** 2 - pr.v_mps[:-1] ** 2) / (2 * np.diff(pr.s_m))
+    assert a.max() <= LIM.max_accel_mps2 * (1 + tol) and a.min() >= -LIM.max_decel_mps2 * (1 + tol)
+    assert np.all(np.diff(pr.t_s) > 0)
+
+
+@pytest.mark.parametrize("v0", [0.0, 5.0, 9.0, 12.0])
+def test_profile_respects_speed_lateral_and_longitudinal_limits(v0):
+    cfg = ProfileConfig(max_speed_mps=12.0, max_lat_accel_mps2=4.0)
+    pr = SpeedProfiler(cfg).profile(bend(), v0)
+    assert pr.feasible and not pr.fallback
+    check_profile(pr, 12.0, 4.0)
+    assert pr.v_mps[0] == pytest.approx(v0)
+    # Time-optimal: the arc is driven at its lateral bound sqrt(4 * 15) = 7.75 m/s...
+    assert pr.v_mps[-1] == pytest.approx(math.sqrt(4.0 * 15.0), rel=1e-2)
+    # ... and the end speed is free (the plan continues beyond its end).
+    assert pr.v_mps[-1] > 1.0
+    traj = pr.to_trajectory()
+    assert np.allclose(traj.xy, pr.xy) and len(traj) == len(pr.t_s)
+
+
+def test_profile_honours_a_speed_cap_and_accelerates_at_the_limit():
+    xy = np.stack([np.linspace(0, 40, 50), np.zeros(50)], -1)
+    pr = SpeedProfiler().profile(xy, 0.0)
+    # From rest at 3 m/s^2: v^2 = 2 a s until v_max (20 m/s needs 66 m: not reached).
+    assert np.allclose(pr.v_mps, np.sqrt(2 * 3.0 * pr.s_m), rtol=2e-2, atol=0.2)
+    cap = np.full(50, 6.0)
+    capped = SpeedProfiler().profile(xy, 0.0, v_cap_mps=cap)
+    assert capped.feasible and capped.v_mps.max() <= 6.0 * (1 + 1e-3)
+
+
+def test_profile_falls_back_when_the_bend_comes_too_fast():
+    pr = SpeedProfiler().profile(bend(), 20.0)  # 20 m/s cannot brake to 7.75 m/s in 15 m
+    assert not pr.feasible and pr.fallback
+    assert pr.v_mps[0] == pytest.approx(20.0)
+    assert np.all(np.diff(pr.v_mps) <= 1e-9)  # braking, then the safe speed held
+    assert pr.v_mps[-1] == pytest.approx(math.sqrt(4.0 * 15.0), rel=2e-2)
+    a = (pr.v_mps[1:] ** 2 - pr.v_mps[:-1] ** 2) / (2 * np.diff(pr.s_m))
+    assert a.min() >= -LIM.max_decel_mps2 * (1 + 1e-6)
+
+
+def test_profile_of_a_stopped_plan():
+    pr = SpeedProfiler().profile(np.zeros((20, 2)), 0.0)
+    assert pr.feasible and len(pr.t_s) == 1 and pr.v_mps[0] == 0.0
+
+
+# -- robustness (hypothesis) --------------------------------------------------------------------
+_PLANNER = DWAPlanner()
+_TEMPORAL = TemporalPlanner(dwa=_PLANNER)
+
+
+def random_grid(seed: int, density: float, soft: bool) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    if soft:
+        return rng.random(SPEC.shape).astype(np.float32) * (rng.random(SPEC.shape) < 4 * density)
+    return (rng.random(SPEC.shape) < density).astype(np.uint8)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2 ** 31 - 1), density=st.floats(0.0, 0.3), soft=st.booleans(),
+       v0=st.floats(0.0, 20.0), delta0=st.floats(-0.5, 0.5), offset=st.floats(-20.0, 20.0),
+       heading=st.floats(-math.pi, math.pi), target=st.floats(0.0, 25.0))
+def test_dwa_never_crashes_and_commands_stay_in_limits(seed, density, soft, v0, delta0, offset, heading, target):
+    grid = random_grid(seed, density, soft)
+    s = np.arange(-20.0, 60.0, 0.5)
+    path = np.stack([s * math.cos(heading), offset + s * math.sin(heading)], -1)
+    res = _PLANNER.plan(v0, grid, path, delta_rad=delta0, target_speed_mps=target)
+    assert LIM.min_speed_mps <= res.v_target_mps <= LIM.max_speed_mps
+    assert abs(res.delta_target_rad) <= LIM.max_steer_rad
+    assert np.all(np.isfinite(res.trajectory.states))
+    check_dynamics(res.trajectory)
+    assert res.n_feasible == int(res.feasible.sum())
+    assert res.fallback == (res.n_feasible == 0)
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2 ** 31 - 1), density=st.floats(0.0, 0.2), v0=st.floats(0.0, 20.0),
+       delta0=st.floats(-0.5, 0.5), k=st.integers(0, 4))
+def test_temporal_planner_never_crashes_and_stays_in_limits(seed, density, v0, delta0, k):
+    past = np.stack([random_grid(seed + i, density, False) for i in range(2)])
+    pred = np.stack([random_grid(seed + 10 + i, density, True) for i in range(k)]) if k else None
+    zhat = np.column_stack([np.arange(1, k + 1) * 5.0, np.zeros((k, 3))]) if k else None
+    res = _TEMPORAL.plan(pred, straight_path(), 0.5, state=v0, delta_rad=delta0, past_grids=past,
+                         predicted_states=zhat)
+    assert res.frames.shape == (max(k, 1), 4)
+    assert np.all(np.isfinite(res.desired.states))
+    assert np.all((res.frames[:, 2] >= -1e-9) & (res.frames[:, 2] <= max(v0, LIM.max_speed_mps) + 1e-9))
+    check_dynamics(res.desired)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), n=st.integers(2, 60), v0=st.floats(0.0, 20.0),
+       spacing=st.floats(0.0, 2.0), kappa_max=st.floats(0.0, 0.3))
+def test_profile_never_crashes_and_respects_limits_when_feasible(seed, n, v0, spacing, kappa_max):
+    # A drivable path: random piecewise-constant curvature; spacing 0 is a stopped plan.
+    rng = np.random.default_rng(seed)
+    kappa = np.repeat(rng.uniform(-kappa_max, kappa_max, n // 5 + 1), 5)[:n - 1]
+    phi = np.concatenate([[0.0], np.cumsum(kappa * spacing)])
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(spacing * np.stack([np.cos(phi[:-1]), np.sin(phi[:-1])], -1), axis=0)])
+    pr = SpeedProfiler().profile(xy, v0)
+    assert np.all(np.isfinite(pr.v_mps)) and np.all(np.isfinite(pr.t_s))
+    assert pr.feasible != pr.fallback
+    assert pr.v_mps[0] == pytest.approx(v0) or len(pr.t_s) == 1
+    if pr.feasible and len(pr.t_s) > 1:
+        check_profile(pr, LIM.max_speed_mps, ProfileConfig().max_lat_accel_mps2)
+    elif pr.fallback:  # the stated conservative profile: monotone ramp at the limits
+        a = (pr.v_mps[1:] ** 2 - pr.v_mps[:-1] ** 2) / (2 * np.diff(pr.s_m))
+        assert a.max() <= LIM.max_accel_mps2 * (1 + 1e-6) and a.min() >= -LIM.max_decel_mps2 * (1 + 1e-6)
