@@ -31,6 +31,7 @@ workers: 2
 shard_index: 0
 num_shards: 1
 lidar_noise_std_m: 0.02  # Gaussian range noise, m
+lidar_culling: true      # cast only the rays that can give a point passing the perception filters (identical grids, half the rays)
 grid:                    # observenet.perception.GridSpec
   size_m: 102.4          # 128 x 128 cells of 0.8 m: a car 50 m ahead is inside
   resolution_m: 0.8

@@ -25,6 +25,7 @@ class GenerateConfig:
     shard_index: int = 0  # this job's share of the shards: k % num_shards == shard_index
     num_shards: int = 1
     lidar_noise_std_m: float = 0.02
+    lidar_culling: bool = True  # cast only the rays that can pass the perception filters (same grids)
     grid: Dict[str, Any] = field(default_factory=dict)  # GridSpec fields (size_m, resolution_m, ...)
     perception: Dict[str, Any] = field(default_factory=dict)  # PerceptionConfig fields
 
