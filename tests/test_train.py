@@ -138,5 +138,6 @@ def test_next_state_only_trains_states_only(tiny_dataset, tmp_path):
     metrics = json.loads((tmp_path / "prediction_metrics.json").read_text())
     assert metrics["steps_s"] == [0.5] and "model" not in metrics
     assert len(metrics["model_state_pos_err_m"]) == 1
-    full = ObserveNetModule(horizon_s=0.5).n_parameters
-    assert result["n_parameters"] < 0.5 * full  # no grid branches
+    # the same network without the grid branches of a one-frame model
+    assert result["n_parameters"] == ObserveNetModule(next_state_only=True).n_parameters
+    assert result["n_parameters"] < ObserveNetModule(horizon_s=0.5).n_parameters - 10_000

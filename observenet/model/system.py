@@ -219,7 +219,7 @@ class ObserveNetModule(L.LightningModule):
         return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
 
     # -- the closed loop -------------------------------------------------------------------
-    @torch.no_grad()
+    @torch.inference_mode()  # no autograd bookkeeping at all: ~1 ms of the ~11 ms forward
     def predict(self, memory, route_xy_world) -> tuple[np.ndarray | None, np.ndarray]:
         """One prediction from an ``AugmentedMemory`` holding ``tau_i`` frames.
 
