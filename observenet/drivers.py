@@ -40,6 +40,7 @@ import numpy as np
 from sim_pybullet.state import Command
 
 from .control import NMPC, NMPCConfig
+from .data.dataset import to_frame
 from .dynamics import VehicleLimits
 from .memory import AugmentedMemory
 from .perception import GridSpec, Perception, PerceptionConfig, rasterise_footprints, sensor_to_ego, world_to_ego
@@ -223,7 +224,7 @@ class ObserveNetDriver(_ClosedLoopDriver):
         ego = obs.ego
         path = path_in_ego_frame(obs.route, ego)
         memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
-        if memory is None:  # history not full yet
+        if memory is None:  # history not full yet: plain DWA
             self.stats.counters["warmup_ticks"] += 1
             return self.track(obs, self.plain_dwa(obs, grid, path))
         with _Timer(self.stats, "predict"):
@@ -237,9 +238,8 @@ class ObserveNetDriver(_ClosedLoopDriver):
         if pred_states is not None and self.kalman:
             with _Timer(self.stats, "ekf"):
                 pred_states = self.ekf.smooth(pred_states, self.frame_dt_s, start, obs.steering_rad)
-        grids_w, states_w, times = memory.frames()
+        _, states_w, times = memory.frames()
         past_grids = memory.frames_in(spec=self.grid)
-        from .data.dataset import to_frame
         past_states = to_frame(np.asarray(states_w, np.float64), ego_pose(ego))
         with _Timer(self.stats, "temporal"):
             res = self.temporal.plan(pred_grids, path, self.frame_dt_s, state=start, delta_rad=obs.steering_rad,
@@ -262,15 +262,8 @@ class NextStateDriver(ObserveNetDriver):
 
     name = "next_state_only"
 
-    def _act(self, obs) -> Command:
-        grid = self.perceive(obs)
+    def plan_and_track(self, obs, memory, path, pred_grids, pred_states) -> Command:
         ego = obs.ego
-        memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
-        if memory is None:
-            self.stats.counters["warmup_ticks"] += 1
-            return self.track(obs, self.plain_dwa(obs, grid, path_in_ego_frame(obs.route, ego)))
-        with _Timer(self.stats, "predict"):
-            _, pred_states = self.module.predict(memory, obs.route.points)
         nxt = np.asarray(pred_states[0], np.float64)
         plan = Trajectory(t_s=np.array([0.0, self.frame_dt_s]),
                           states=np.stack([np.array([0.0, 0.0, ego.v_mps, 0.0]), nxt]))
@@ -292,15 +285,15 @@ class _GroundTruthFuture:
         _, states, times = memory.frames()
         t_now, pose = float(times[-1]), np.asarray(states[-1], np.float64)[[0, 1, 3]]
         taus = t_now + self.hparams.frame_dt_s * np.arange(1, self.k + 1)
-        out = np.zeros((self.k,) + self.grid.shape, np.float32)
-        for agent in self.scenario.traffic:
+        corners = np.zeros((self.k, 0, 4, 2))  # (K, agents, 4, 2) world-frame footprints
+        for agent in self.scenario.traffic:  # a handful of agents
             st = agent.vehicle.state()
             shift = agent.route.project(np.array([st.x_m, st.y_m])).s_m - float(agent.profile.distance(t_now))
             pts = agent.planned_xy(taus, s0_m=shift)
             heads = agent.route.heading_at(shift + agent.profile.distance(taus))
-            for k in range(self.k):  # a handful of agents x K frames: fillPoly per footprint
-                fp = agent.vehicle.params.footprint(pts[k, 0], pts[k, 1], float(heads[k]))
-                out[k] = np.maximum(out[k], rasterise_footprints(fp, pose, self.grid))
+            fp = np.stack([agent.vehicle.params.footprint(x, y, float(h)) for (x, y), h in zip(pts, heads)])
+            corners = np.concatenate([corners, fp[:, None]], 1)
+        out = np.stack([rasterise_footprints(c, pose, self.grid) for c in corners]).astype(np.float32)
         return out, None
 
 

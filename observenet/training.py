@@ -20,7 +20,6 @@ import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressBar
 
 from .data.dataset import frame_stride, horizon_frames
-from .data.format import DatasetError
 from .model.system import GRID_LOSSES, ObserveNetModule
 from .perception import GridSpec, PerceptionConfig
 
@@ -200,10 +199,7 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         log_every_n_steps=t["log_every_n_steps"], gradient_clip_val=t["gradient_clip_val"],
         fast_dev_run=t["fast_dev_run"], deterministic=t["deterministic"], callbacks=callbacks, logger=logger,
         enable_progress_bar=c["callbacks"]["progress_bar"], **t.get("extra", {}))
-    try:
-        trainer.fit(module, datamodule=datamodule, ckpt_path=_resolve_ckpt(c["ckpt_path"], ckpt_dir))
-    except DatasetError:
-        raise
+    trainer.fit(module, datamodule=datamodule, ckpt_path=_resolve_ckpt(c["ckpt_path"], ckpt_dir))
     fit_metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     best = checkpoint.best_model_path or None
     test_metrics: dict[str, float] = {}

@@ -444,3 +444,14 @@ def test_warp_matrix_maps_cell_centres_between_frames():
     xy_src = world_to_ego(ego_to_world(xy_dst, b), a)
     uv = np.c_[xy_src, np.ones(3)] @ SPEC.ego_to_pixel()[:2].T
     np.testing.assert_allclose(src, uv, atol=1e-9)
+
+
+def test_overlapping_footprints_fill_their_union():
+    """Two overlapping 10 m squares: every cell of either is occupied (fillPoly given both at
+    once would leave their overlap empty)."""
+    spec = GridSpec()
+    a = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    b = a + 5.0
+    both = rasterise_footprints(np.stack([a, b]), np.zeros(3), spec)
+    union = np.maximum(rasterise_footprints(a, np.zeros(3), spec), rasterise_footprints(b, np.zeros(3), spec))
+    assert np.array_equal(both, union) and both.sum() > rasterise_footprints(a, np.zeros(3), spec).sum()

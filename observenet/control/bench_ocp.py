@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from .nmpc import NMPC, NMPCConfig, ackermann_rk4
+from ..dynamics import ackermann_step
+from .nmpc import NMPC, NMPCConfig
 
 
 def circle_reference(n_steps: int, dt_s: float, radius_m: float = 30.0,
@@ -67,7 +68,7 @@ def python_control_ratio(n_solves: int = 3, config: NMPCConfig | None = None) ->
 
     # python-control, same problem.
     def update(t: float, x: np.ndarray, u: np.ndarray, params: dict) -> np.ndarray:
-        z_next = ackermann_rk4(x[:4], u, dt, lim.wheelbase_m)
+        z_next = ackermann_step(x[:4], u[0], u[1], dt, lim.wheelbase_m)
         return np.concatenate([z_next, u, [x[6] + 1.0]])
 
     sys = ct.nlsys(update, None, inputs=2, outputs=7, states=7, dt=dt, name="ackermann_aug")

@@ -56,14 +56,10 @@ import numpy as np
 
 from sim_pybullet.state import Command, EgoState
 
-# Defaults = sim_pybullet.vehicle.VehicleParams() (not imported: that module imports pybullet).
-DEFAULT_WHEELBASE_M = 2.6
-DEFAULT_MAX_SPEED_MPS = 20.0
-DEFAULT_MIN_SPEED_MPS = 0.0
-DEFAULT_MAX_STEER_RAD = 0.5
-DEFAULT_MAX_ACCEL_MPS2 = 3.0
-DEFAULT_MAX_DECEL_MPS2 = 6.0
-DEFAULT_MAX_STEER_RATE_RADPS = 0.7
+from ..dynamics import VehicleLimits, ackermann_step
+
+# Defaults: observenet.dynamics.VehicleLimits(), itself equal to sim_pybullet's VehicleParams()
+_DEFAULTS = VehicleLimits()
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 N_STATES = 4
@@ -152,13 +148,13 @@ class NMPCConfig:
 class NMPCLimits:
     """The vehicle limits the NMPC enforces (resolved from keywords / a limits object)."""
 
-    wheelbase_m: float = DEFAULT_WHEELBASE_M
-    max_speed_mps: float = DEFAULT_MAX_SPEED_MPS
-    min_speed_mps: float = DEFAULT_MIN_SPEED_MPS
-    max_steer_rad: float = DEFAULT_MAX_STEER_RAD
-    max_accel_mps2: float = DEFAULT_MAX_ACCEL_MPS2
-    max_decel_mps2: float = DEFAULT_MAX_DECEL_MPS2
-    max_steer_rate_radps: float = DEFAULT_MAX_STEER_RATE_RADPS
+    wheelbase_m: float = _DEFAULTS.wheelbase_m
+    max_speed_mps: float = _DEFAULTS.max_speed_mps
+    min_speed_mps: float = _DEFAULTS.min_speed_mps
+    max_steer_rad: float = _DEFAULTS.max_steer_rad
+    max_accel_mps2: float = _DEFAULTS.max_accel_mps2
+    max_decel_mps2: float = _DEFAULTS.max_decel_mps2
+    max_steer_rate_radps: float = _DEFAULTS.max_steer_rate_radps
 
     def __post_init__(self) -> None:
         for name in ("wheelbase_m", "max_speed_mps", "max_steer_rad", "max_accel_mps2",
@@ -198,23 +194,6 @@ class NMPCResult:
     @property
     def success(self) -> bool:
         return self.fallback is None
-
-
-def ackermann_rhs(z: np.ndarray, u: np.ndarray, wheelbase_m: float) -> np.ndarray:
-    """Kinematic Ackermann model, numpy: d/dt [x, y, v, phi] for inputs [a, delta]."""
-    v, phi = z[2], z[3]
-    return np.array([v * math.cos(phi), v * math.sin(phi), u[0],
-                     v * math.tan(u[1]) / wheelbase_m])
-
-
-def ackermann_rk4(z: np.ndarray, u: np.ndarray, dt_s: float, wheelbase_m: float) -> np.ndarray:
-    """One RK4 step of ``ackermann_rhs`` (the NMPC's discretisation), numpy."""
-    z = np.asarray(z, dtype=float)
-    k1 = ackermann_rhs(z, u, wheelbase_m)
-    k2 = ackermann_rhs(z + 0.5 * dt_s * k1, u, wheelbase_m)
-    k3 = ackermann_rhs(z + 0.5 * dt_s * k2, u, wheelbase_m)
-    k4 = ackermann_rhs(z + dt_s * k3, u, wheelbase_m)
-    return z + dt_s / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def _resolve_limits(limits: Any, overrides: dict[str, float | None]) -> NMPCLimits:
@@ -516,7 +495,8 @@ class NMPC:
         states = np.empty((self.horizon_steps + 1, N_STATES))
         states[0] = z0
         for k in range(self.horizon_steps):
-            states[k + 1] = ackermann_rk4(states[k], inputs[k], self.dt_s, self.limits.wheelbase_m)
+            states[k + 1] = ackermann_step(states[k], inputs[k, 0], inputs[k, 1], self.dt_s,
+                                           self.limits.wheelbase_m)
         params = np.concatenate([z0, [current_delta_rad, applied_accel_mps2], ref.ravel()])
         return float(self._cost_fn(self._pack(states, inputs), params))
 
@@ -552,7 +532,7 @@ class NMPC:
             v = states[k, 2]
             used[k, 0] = min(max(used[k, 0], (lim.min_speed_mps - v) / self.dt_s),
                              (lim.max_speed_mps - v) / self.dt_s)
-            states[k + 1] = ackermann_rk4(states[k], used[k], self.dt_s, lim.wheelbase_m)
+            states[k + 1] = ackermann_step(states[k], used[k, 0], used[k, 1], self.dt_s, lim.wheelbase_m)
         return states, used
 
     def _brake_inputs(self, count: int, delta: float) -> np.ndarray:
@@ -593,7 +573,7 @@ class NMPC:
     def _store_warm_start(self, states: np.ndarray, inputs: np.ndarray,
                           lam_x: np.ndarray | None, lam_g: np.ndarray | None) -> None:
         """Keep the plan shifted by one step as the next initial guess."""
-        z_last = ackermann_rk4(states[-1], inputs[-1], self.dt_s, self.limits.wheelbase_m)
+        z_last = ackermann_step(states[-1], inputs[-1, 0], inputs[-1, 1], self.dt_s, self.limits.wheelbase_m)
         z_last[2] = min(max(z_last[2], self.limits.min_speed_mps), self.limits.max_speed_mps)
         s_shift = np.vstack([states[1:], z_last[None, :]])
         u_shift = np.vstack([inputs[1:], inputs[-1:]])

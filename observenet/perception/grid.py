@@ -213,5 +213,8 @@ def rasterise_footprints(corners_world: np.ndarray, pose, spec: GridSpec) -> np.
     uv = np.clip(np.nan_to_num(uv, nan=-_MAX_PIXEL), -_MAX_PIXEL, _MAX_PIXEL)
     pts = np.round(uv * (1 << _FILL_SHIFT)).astype(np.int32).reshape(m, k, 1, 2)
     out = np.zeros(spec.shape, dtype=np.uint8)
-    cv2.fillPoly(out, list(pts), 1, cv2.LINE_8, _FILL_SHIFT)
+    # one fillPoly per vehicle: given several polygons at once, fillPoly fills by even-odd
+    # crossings, so the overlap of two footprints would come out empty
+    for poly in pts:
+        cv2.fillPoly(out, [poly], 1, cv2.LINE_8, _FILL_SHIFT)
     return out
