@@ -9,6 +9,7 @@ from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 
+from sim_pybullet.config import ScenarioConfig
 from sim_pybullet.scenarios import SCENARIOS
 
 
@@ -126,6 +127,42 @@ class AblationConfig:
     next_state_only: bool = False
 
 
+# -- closed loop: python -m observenet.evaluate, and the training callback ------------------------
+
+@dataclass
+class EvaluateConfig:
+    """``python -m observenet.evaluate``: drivers x scenarios x seeds in closed loop."""
+
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)  # conf/scenario/<name>.yaml
+    drivers: List[str] = field(default_factory=lambda: ["dwa", "observenet"])
+    ckpt: Optional[str] = None  # needed only by the learned drivers (observenet, no_kalman, next_state_only)
+    seeds: int = 20  # per scenario: first_seed, first_seed + 1, ...
+    first_seed: int = 0
+    out_dir: Optional[str] = None  # null: Hydra's run dir
+    workers: int = 1  # episodes in parallel processes
+    video: bool = False  # an MP4 per episode
+    max_ticks: Optional[int] = None  # cut episodes short (smoke tests)
+    lidar_noise_std_m: float = 0.02
+    oracle_horizon_s: Optional[float] = None  # null: the checkpoint's horizon, else 5 s
+
+
+@dataclass
+class ClosedLoopConfig:
+    """The ``ClosedLoopEvaluation`` callback of ``train.py``: at the end of fit (and every
+    ``every_n_epochs``), drive ``scenarios`` (``[]``: ``eval_scenarios``, or all six if that is
+    empty too) with ``drivers``; ``observenet`` stands for the run's ablation driver."""
+
+    enabled: bool = False
+    scenarios: List[str] = field(default_factory=list)
+    drivers: List[str] = field(default_factory=lambda: ["dwa", "observenet"])
+    seeds: int = 20
+    first_seed: int = 0
+    every_n_epochs: Optional[int] = None  # null: only at the end of fit
+    workers: int = 1
+    video: bool = False
+    max_ticks: Optional[int] = None
+
+
 @dataclass
 class TrainConfig:
     """``python train.py``: generate/reuse the dataset, train ObserveNet, test its predictions."""
@@ -144,6 +181,7 @@ class TrainConfig:
     run_test: bool = True  # prediction metrics on the test split after fit
     eval_scenarios: List[str] = field(default_factory=list)  # [] all; else the test windows of these
     run_dir: Optional[str] = None  # null: Hydra's output directory
+    closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
 
 
 def register_configs() -> None:
@@ -151,6 +189,7 @@ def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="generate_schema", node=GenerateConfig)
     cs.store(name="train_schema", node=TrainConfig)
+    cs.store(name="evaluate_schema", node=EvaluateConfig)
 
 
 register_configs()

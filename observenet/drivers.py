@@ -27,6 +27,14 @@ is full (the first ``(tau_i - 1) * frame_dt_s``) the learned drivers plan with p
 
 Per-stage wall times (ms) of every tick are kept in ``stage_ms``; NMPC and profile fallbacks and
 planner fallbacks are counted in ``counters``.
+
+After each ``act`` a driver holds what a video of the tick needs (``observenet.eval.video``),
+as references to what the tick computed anyway (no copies): ``last_grid`` (H, W) the current
+occupancy, ``last_path`` (M, 2) the ego-frame reference path, ``last_candidates`` (S, T+1, 4)
+the ego-frame candidate states of the DWA call that produced the plan (for the temporal
+planner, those of its first step; None when no DWA ran this tick), ``last_plan`` and
+``last_prediction`` (the learned drivers' ``(grids (K, H, W), states (K, 4) or None)``, kept
+from the last tick that predicted).
 """
 
 from __future__ import annotations
@@ -110,16 +118,21 @@ class _ClosedLoopDriver:
         self.nmpc = NMPC(nmpc, limits)
         self.stats = DriverStats()
         self.last_plan: Trajectory | None = None  # ego frame of the tick that made it
+        self.last_grid: np.ndarray | None = None  # (H, W) occupancy of the last tick
+        self.last_candidates: np.ndarray | None = None  # (S, T+1, 4) ego frame, the plan's DWA call
+        self.last_path: np.ndarray | None = None  # (M, 2) ego-frame reference path
 
     def reset(self, scenario) -> None:
         self.nmpc.reset()
         self.stats.reset()
         self.last_plan = None
+        self.last_grid = self.last_candidates = self.last_path = None
 
     def perceive(self, obs) -> np.ndarray:
         with _Timer(self.stats, "perception"):
             scan = obs.scan
-            return self.perception.occupancy(sensor_to_ego(scan.points, scan.mount_xyz))
+            self.last_grid = self.perception.occupancy(sensor_to_ego(scan.points, scan.mount_xyz))
+            return self.last_grid
 
     def track(self, obs, plan: Trajectory) -> Command:
         """NMPC on ``plan`` (ego frame of this tick), solved in the world frame."""
@@ -137,10 +150,12 @@ class _ClosedLoopDriver:
                                 target_speed_mps=obs.ref_speed_mps)
         if res.fallback:
             self.stats.counters["planner_fallbacks"] += 1
+        self.last_candidates, self.last_path = res.candidates, path
         return res.trajectory
 
     def act(self, obs) -> Command:
         t0 = time.perf_counter()
+        self.last_candidates = None  # set again by this tick's DWA call, if any
         command = self._act(obs)
         self.stats.stage_ms["tick"].append((time.perf_counter() - t0) * 1e3)
         return command
@@ -222,7 +237,7 @@ class ObserveNetDriver(_ClosedLoopDriver):
     def _act(self, obs) -> Command:
         grid = self.perceive(obs)
         ego = obs.ego
-        path = path_in_ego_frame(obs.route, ego)
+        path = self.last_path = path_in_ego_frame(obs.route, ego)
         memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
         if memory is None:  # history not full yet: plain DWA
             self.stats.counters["warmup_ticks"] += 1
@@ -247,6 +262,7 @@ class ObserveNetDriver(_ClosedLoopDriver):
                                      past_times_s=times - obs.t_s, predicted_states=pred_states,
                                      target_speed_mps=obs.ref_speed_mps)
         self.stats.counters["planner_fallbacks"] += int(res.n_fallback)
+        self.last_candidates = res.steps[0].candidates if res.steps else None
         desired = res.desired
         with _Timer(self.stats, "profile"):
             prof = self.profiler.profile(desired.states[:, :2], ego.v_mps, v_cap_mps=desired.states[:, 2])

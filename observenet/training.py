@@ -93,6 +93,33 @@ def check_config(c: dict) -> None:
     need(c["logger"]["name"] in LOGGERS, "logger.name", c["logger"]["name"], f"choose from {', '.join(LOGGERS)}")
     a = c["ablation"]
     need(a["name"] in ABLATIONS, "ablation.name", a["name"], f"choose from {', '.join(ABLATIONS)}")
+    cl = c.get("closed_loop") or {}
+    if cl.get("enabled"):
+        from .eval.closed_loop import EvalConfigError
+        try:
+            _closed_loop_spec(c).check(need_model=False)
+        except EvalConfigError as e:
+            raise ConfigError(f"closed_loop.{e}") from e
+        need(cl.get("every_n_epochs") is None or cl["every_n_epochs"] >= 1, "closed_loop.every_n_epochs",
+             cl.get("every_n_epochs"), "null or >= 1")
+
+
+# The closed-loop driver that stands for "observenet" under each ablation.
+LEARNED_DRIVER = {"none": "observenet", "no_kalman": "no_kalman", "next_state_only": "next_state_only"}
+
+
+def _closed_loop_spec(c: dict, out_dir: str = "closed_loop"):
+    """The ``EvalSpec`` of the ``closed_loop`` settings: scenarios default to ``eval_scenarios``
+    (all six if empty too); ``observenet`` among the drivers means the run's ablation driver."""
+    from .eval.closed_loop import EvalSpec, scenario_list
+    cl = c["closed_loop"]
+    learned = LEARNED_DRIVER.get(c["ablation"]["name"], "observenet")
+    drivers = tuple(dict.fromkeys(learned if d == "observenet" else d for d in cl["drivers"]))
+    if learned == "next_state_only":  # a one-branch network predicts no grids to plan on
+        drivers = tuple(d for d in drivers if d not in ("observenet", "no_kalman"))
+    return EvalSpec(scenarios=scenario_list(cl["scenarios"] or c["eval_scenarios"] or "all"), drivers=drivers,
+                    seeds=cl["seeds"], first_seed=cl["first_seed"], out_dir=out_dir, workers=cl["workers"],
+                    video=cl["video"], max_ticks=cl["max_ticks"])
 
 
 def _generation_spec(d: dict):
@@ -144,7 +171,8 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
     """Train and test ObserveNet as ``cfg`` says; returns a dict of metrics.
 
     Returned keys: run_dir, n_parameters, best_checkpoint, fit (the last logged values),
-    test (logged test metrics), prediction_metrics (the per-step table), timing (per epoch).
+    test (logged test metrics), closed_loop (the closed-loop table's rows with
+    ``closed_loop.enabled``, else None), prediction_metrics (the per-step table), timing (per epoch).
     """
     c = _container(cfg)
     check_config(c)
@@ -185,6 +213,16 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
     callbacks = [checkpoint, rolling, throughput]
     if c["callbacks"]["progress_bar"]:
         callbacks.append(TQDMProgressBar(refresh_rate=10))
+    closed_loop = None
+    if (c.get("closed_loop") or {}).get("enabled"):
+        from .eval.callback import ClosedLoopEvaluation
+        spec = _closed_loop_spec(c)
+        closed_loop = ClosedLoopEvaluation(
+            scenarios=spec.scenarios, drivers=spec.drivers, seeds=spec.seeds, first_seed=spec.first_seed,
+            out_dir=run_dir / "closed_loop", every_n_epochs=c["closed_loop"]["every_n_epochs"],
+            workers=spec.workers, video=spec.video, max_ticks=spec.max_ticks,
+            progress=c["callbacks"]["progress_bar"])
+        callbacks.append(closed_loop)
     if c["logger"]["name"] == "tensorboard":
         from lightning.pytorch.loggers import TensorBoardLogger
         logger = TensorBoardLogger(save_dir=str(run_dir), name="logs")
@@ -209,8 +247,10 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
             module.run_dir = run_dir
         out = trainer.test(module, datamodule=datamodule, verbose=False)
         test_metrics = {k: float(v) for k, v in (out[0] if out else {}).items()}
+    final = closed_loop.results.get("final") if closed_loop is not None else None
     return {"run_dir": str(run_dir), "n_parameters": module.n_parameters, "best_checkpoint": best,
             "fit": fit_metrics, "test": test_metrics,
+            "closed_loop": final["results"] if final else None,
             "prediction_metrics": getattr(module, "prediction_metrics", None), "timing": throughput.epochs}
 
 

@@ -70,13 +70,25 @@ def _one_line(error: str | None) -> str:
     return "" if not error else error.strip().splitlines()[0]
 
 
-class EpisodeCsv:
-    """``episodes.csv``, appended one flushed row at a time."""
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a last line without its newline (a run killed mid-write), so that the next row
+    starts on a line of its own instead of being glued to the torn one."""
+    data = path.read_bytes()
+    if not data.endswith(b"\n"):
+        with path.open("r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
 
-    def __init__(self, path: Path):
+
+class EpisodeCsv:
+    """``episodes.csv``, appended one flushed row at a time; ``columns`` of a new file (an
+    existing file keeps its own)."""
+
+    def __init__(self, path: Path, columns: tuple[str, ...] = COLUMNS):
         self.path = path
         self.done: set[tuple[str, int, str]] = set()
-        self.columns: tuple[str, ...] = COLUMNS
+        self.columns: tuple[str, ...] = tuple(columns)
+        if path.exists() and path.stat().st_size > 0:
+            _drop_torn_tail(path)
         if path.exists() and path.stat().st_size > 0:
             with path.open(newline="") as f:
                 reader = csv.DictReader(f)
@@ -93,7 +105,7 @@ class EpisodeCsv:
                         continue
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
-            self._write(dict(zip(COLUMNS, COLUMNS)))
+            self._write(dict(zip(self.columns, self.columns)))
 
     def _write(self, row: dict[str, Any]) -> None:
         buf = io.StringIO()

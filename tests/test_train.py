@@ -8,28 +8,17 @@ import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
-
 import observenet.config  # noqa: F401  (registers the schemas)
-from observenet.data.generate import generate
 from observenet.model import ObserveNetModule
-from observenet.training import ConfigError, check_config, train, _generation_spec
+from observenet.training import ConfigError, check_config, train
 from sim_pybullet.config import CONF_DIR
+
+from conftest import as_dict, compose_train, tiny_cfg
 
 ROOT = Path(__file__).resolve().parents[1]
 GROUPS = {g: sorted(p.stem for p in (CONF_DIR / g).glob("*.yaml"))
-          for g in ("data", "model", "trainer", "callbacks", "logger", "horizon", "ablation")}
+          for g in ("data", "model", "trainer", "callbacks", "logger", "horizon", "ablation", "study")}
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
-
-
-def compose_train(overrides):
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose("train", overrides=overrides)
-
-
-def as_dict(cfg):
-    return OmegaConf.to_container(cfg, resolve=True)
 
 
 def test_groups_hold_what_the_design_asks_for():
@@ -93,19 +82,6 @@ def test_train_py_exits_non_zero_with_the_key_before_any_work(tmp_path):
     assert r.returncode == 2
     assert "frame_dt_s=0.33" in r.stderr and "multiple of the 0.1 s" in r.stderr
     assert not (tmp_path / "checkpoints").exists()
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    c = as_dict(compose_train(["data=tiny"]))
-    root = tmp_path_factory.mktemp("tinyds")
-    generate(_generation_spec(c["data"]), root, workers=1, progress=False)
-    return root
-
-
-def tiny_cfg(data_dir, run_dir, *extra):
-    return as_dict(compose_train(["data=tiny", f"data.data_dir={data_dir}", "horizon=2s", f"run_dir={run_dir}",
-                                  "callbacks.progress_bar=false", *extra]))
 
 
 def test_fast_dev_run_of_train(tiny_dataset, tmp_path):

@@ -1,4 +1,6 @@
 # @package _global_
 # Train on the full dataset and report on the overtake scenario: the prediction metrics of its
-# test episodes (and, with the closed-loop evaluation, its driving table).
+# test episodes, then its closed-loop table: DWA and ObserveNet Control over 20 seeds.
 eval_scenarios: [overtake]
+closed_loop:
+  enabled: true  # then DWA and ObserveNet Control drive it: closed_loop/final/results.md

@@ -1,0 +1,29 @@
+# Closed-loop evaluation: python -m observenet.evaluate [overrides]
+#   python -m observenet.evaluate ckpt=outputs/train/RUN/checkpoints/last.ckpt scenario=overtake seeds=20
+#   python -m observenet.evaluate scenario=all drivers=[dwa,oracle] seeds=20 workers=2   (no checkpoint needed)
+# Writes out_dir/episodes.csv (one row per scenario, seed and driver, appended as each finishes;
+# a re-run with the same out_dir skips those already there), results.csv and results.md (the
+# paper's Table I), fig8_<scenario>.png, trajectories_<scenario>.png and, with video=true,
+# videos/<scenario>_<driver>_seed<NNN>.mp4. Schema: observenet/config.py (EvaluateConfig).
+defaults:
+  - evaluate_schema
+  - scenario: all          # conf/scenario/<name>.yaml: one scenario or all six
+  - _self_
+
+drivers: [dwa, observenet] # dwa, observenet, no_kalman, next_state_only, oracle, reference
+ckpt: null                 # a Lightning checkpoint of ObserveNetModule; only the learned drivers need it
+seeds: 20                  # per scenario
+first_seed: 0
+out_dir: null              # null: Hydra's run dir below
+workers: 1                 # parallel episode processes (each loads the checkpoint once)
+video: false               # an MP4 per episode: grid, predictions, candidates, plan, reference
+max_ticks: null            # cut every episode after this many 0.1 s ticks (smoke tests)
+lidar_noise_std_m: 0.02    # m, as in the dataset
+oracle_horizon_s: null     # s; null: the checkpoint's horizon, or 5 s without one
+
+hydra:
+  run:
+    dir: ${first_not_none:${out_dir},outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}}
+  sweep:
+    dir: multirun/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}

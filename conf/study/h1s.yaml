@@ -1,0 +1,5 @@
+# @package _global_
+# Ablation study point: ObserveNet Control with a 1 s horizon (with and without the EKF).
+defaults:
+  - override /horizon: 1s
+  - override /ablation: none

@@ -1,0 +1,297 @@
+"""The closed-loop evaluation: every driver on the same scenarios and seeds, one row per episode.
+
+``evaluate(EvalSpec(...))`` is what ``python -m observenet.evaluate`` and the
+``ClosedLoopEvaluation`` Lightning callback call. For each (scenario, seed, driver) it builds the
+scenario, wraps the driver (and, with ``video=True``, an ``EpisodeVideo``), runs
+``sim_pybullet.runner.run_episode``, and writes
+
+  out_dir/episodes.csv                 one row per episode, appended as each finishes (the
+                                       metrics of ``observenet.eval.metrics``); a re-run skips the
+                                       (scenario, seed, driver) rows already there
+  out_dir/series/<stem>.npz            the per-tick series (Fig. 8) and traces (top-view plot)
+  out_dir/videos/<stem>.mp4            with video=True
+  out_dir/results.csv, results.md, fig8_<scenario>.png, trajectories_<scenario>.png  (report)
+
+An exception while building or running one episode is recorded in its row (``error``, the
+traceback in ``<stem>.error.txt``) and the evaluation goes on. Episodes run in ``workers``
+processes (spawned: PyBullet and torch do not survive a fork well); each process loads the
+checkpoint once.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim_pybullet.rollout import EpisodeCsv, episode_stem
+
+# The drivers the evaluation can build, and whether each needs a trained ObserveNet.
+LEARNED_DRIVERS = ("observenet", "no_kalman", "next_state_only")
+DRIVERS = ("dwa", *LEARNED_DRIVERS, "oracle", "reference")
+CSV_COLUMNS_LEAD = ("scenario", "seed", "driver")
+CSV_COLUMNS_TAIL = ("end_reason", "duration_s", "wall_s", "video", "error")
+
+
+class EvalConfigError(ValueError):
+    """A bad evaluation setting; the message names the key, the value and what is allowed."""
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """What to evaluate. ``ckpt`` (a Lightning checkpoint of ``ObserveNetModule``) is needed only
+    for the learned drivers; ``module`` passes one already in memory instead (in-process runs,
+    ``workers=1``, e.g. the training callback). ``max_ticks`` cuts episodes short (tests)."""
+
+    scenarios: tuple[str, ...]
+    drivers: tuple[str, ...] = ("dwa", "observenet")
+    seeds: int = 20
+    first_seed: int = 0
+    out_dir: str = "outputs/evaluate"
+    ckpt: str | None = None
+    workers: int = 1
+    video: bool = False
+    max_ticks: int | None = None
+    lidar_noise_std_m: float = 0.02  # m, as in the dataset
+    oracle_horizon_s: float | None = None  # None: the checkpoint's horizon, else 5 s
+    scenario_params: dict[str, Any] = field(default_factory=dict)  # builder keyword overrides
+    module: Any = None
+
+    def check(self, *, need_model: bool = True) -> None:
+        """Every value, before any episode; ``need_model=False`` skips the checkpoint check (the
+        training callback checks its settings before the model exists)."""
+        from sim_pybullet.scenarios import SCENARIOS
+
+        def need(ok: bool, key: str, value, allowed: str) -> None:
+            if not ok:
+                raise EvalConfigError(f"{key}={value!r}: {allowed}")
+
+        bad = [s for s in self.scenarios if s not in SCENARIOS]
+        need(bool(self.scenarios) and not bad, "scenario", list(self.scenarios),
+             f"choose 'all' or one of {', '.join(SCENARIOS)}")
+        bad = [d for d in self.drivers if d not in DRIVERS]
+        need(bool(self.drivers) and not bad, "drivers", list(self.drivers), f"choose from {', '.join(DRIVERS)}")
+        need(len(set(self.drivers)) == len(self.drivers), "drivers", list(self.drivers), "each driver once")
+        need(isinstance(self.seeds, int) and self.seeds >= 1, "seeds", self.seeds, "an integer >= 1")
+        need(isinstance(self.first_seed, int) and self.first_seed >= 0, "first_seed", self.first_seed, "an integer >= 0")
+        need(isinstance(self.workers, int) and self.workers >= 1, "workers", self.workers, "an integer >= 1")
+        need(self.max_ticks is None or self.max_ticks >= 1, "max_ticks", self.max_ticks, "null or >= 1")
+        need(self.lidar_noise_std_m >= 0, "lidar_noise_std_m", self.lidar_noise_std_m, "must be >= 0 m")
+        need(self.oracle_horizon_s is None or self.oracle_horizon_s > 0, "oracle_horizon_s",
+             self.oracle_horizon_s, "null or > 0 s")
+        learned = [d for d in self.drivers if d in LEARNED_DRIVERS]
+        if learned and self.module is None and need_model:
+            need(self.ckpt is not None, "ckpt", self.ckpt,
+                 f"drivers {learned} need a trained checkpoint: ckpt=<run dir>/checkpoints/last.ckpt "
+                 f"(or evaluate drivers=[dwa,oracle] without one)")
+            need(Path(self.ckpt).is_file(), "ckpt", self.ckpt, "no such file")
+        need(self.module is None or self.workers == 1, "workers", self.workers,
+             "an in-memory module runs in this process: workers=1 (or pass ckpt=)")
+
+
+def _episodes(spec: EvalSpec) -> list[tuple[str, int, str]]:
+    return [(s, seed, d) for s in spec.scenarios for seed in range(spec.first_seed, spec.first_seed + spec.seeds)
+            for d in spec.drivers]
+
+
+@lru_cache(maxsize=2)  # per process: each worker loads the checkpoint once
+def _load_module(ckpt: str):
+    from observenet.model import ObserveNetModule
+
+    module = ObserveNetModule.load(ckpt)
+    module.eval()
+    return module
+
+
+def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None):
+    """A fresh driver by registry name; ``module`` is the trained ObserveNetModule of the learned
+    drivers (its grid, history and frame spacing set the drivers' own)."""
+    from observenet import drivers as d
+    from sim_pybullet.runner import ReferenceDriver
+
+    grid = module.grid if module is not None else None
+    kw = {"grid": grid} if grid is not None else {}
+    if name == "dwa":
+        return d.DWADriver(**kw)
+    if name == "reference":
+        return ReferenceDriver()
+    if name == "oracle":
+        hp = module.hparams if module is not None else None
+        horizon = oracle_horizon_s or (float(hp.horizon_s) if hp is not None and not hp.next_state_only else 5.0)
+        extra = {} if hp is None else {"tau_i": int(hp.tau_i), "frame_dt_s": float(hp.frame_dt_s)}
+        return d.OracleDriver(horizon_s=horizon, **extra, **kw)
+    if module is None:
+        raise EvalConfigError(f"driver {name!r} needs a trained ObserveNet checkpoint (ckpt=)")
+    if name == "observenet":
+        return d.ObserveNetDriver(module, kalman=True, **kw)
+    if name == "no_kalman":
+        return d.ObserveNetDriver(module, kalman=False, **kw)
+    if name == "next_state_only":
+        return d.NextStateDriver(module, **kw)
+    raise EvalConfigError(f"driver={name!r} is unknown; valid drivers: {', '.join(DRIVERS)}")
+
+
+def _episode_seed_rng(scenario: str, seed: int) -> np.random.Generator:
+    # The lidar noise depends on the episode, not on the driver or the worker: every driver
+    # sees the same noise stream for the same (scenario, seed).
+    from sim_pybullet.scenarios import SCENARIOS
+
+    return np.random.default_rng([seed, list(SCENARIOS).index(scenario), 7])
+
+
+def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> dict[str, Any]:
+    """One episode -> its CSV row (metrics, or an ``error``); writes its series npz (and video)."""
+    from observenet.data.generate import perception_ray_region
+    from observenet.perception import PerceptionConfig
+    from sim_pybullet import scenarios
+    from sim_pybullet.lidar import LidarConfig
+    from sim_pybullet.runner import run_episode
+
+    from .metrics import episode_metrics, series
+
+    out = Path(spec.out_dir)
+    stem = episode_stem(scenario_name, driver_name, seed)
+    row: dict[str, Any] = {"scenario": scenario_name, "seed": seed, "driver": driver_name}
+    t0 = time.perf_counter()
+    errors: list[str] = []
+    try:
+        module = spec.module
+        if module is None and driver_name in LEARNED_DRIVERS + ("oracle",) and spec.ckpt:
+            module = _load_module(str(spec.ckpt))
+        driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s)
+        lidar = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
+                            region=perception_ray_region(PerceptionConfig()))
+        video = None
+        if spec.video:
+            from .video import EpisodeVideo
+
+            (out / "videos").mkdir(parents=True, exist_ok=True)
+            video = EpisodeVideo(driver, out / "videos" / f"{stem}.mp4", driver.grid)
+        with scenarios.build(scenario_name, seed, **spec.scenario_params) as sc:
+            try:
+                log = run_episode(sc, video or driver, lidar_config=lidar,
+                                  lidar_rng=_episode_seed_rng(scenario_name, seed), max_ticks=spec.max_ticks)
+            finally:
+                if video is not None:
+                    video.close()
+                    row["video"] = f"videos/{stem}.mp4"
+        stats = driver.stats.summary() if hasattr(driver, "stats") else {}
+        row.update(episode_metrics(log, stats))
+        # the driver's own tick time: the runner's includes a video frame's rendering
+        row.update({k: stats[k] for k in ("tick_ms_median", "tick_ms_p95") if k in stats})
+        row.update(end_reason=log.end_reason, duration_s=round(log.duration_s, 2))
+        if log.error:
+            errors.append(log.error)
+        s = series(log)
+        arrays = log.arrays()
+        (out / "series").mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(out / "series" / f"{stem}.npz", t_s=arrays["t_s"], ego=arrays["ego"],
+                            agents=arrays["agents"], route_xy=log.route_xy, **s)
+    except Exception as exc:  # noqa: BLE001 - recorded in the row; the evaluation goes on
+        errors.append(f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
+        row.setdefault("end_reason", "error")
+    if errors:
+        row["error"] = " | ".join(e.strip().splitlines()[0] for e in errors)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"{stem}.error.txt").write_text("\n\n".join(errors))
+    row["wall_s"] = round(time.perf_counter() - t0, 2)
+    return {k: _csv_value(v) for k, v in row.items()}
+
+
+def _csv_value(v):
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return "inf" if math.isinf(v) and v > 0 else ("-inf" if math.isinf(v) else ("nan" if math.isnan(v) else round(v, 6)))
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
+def _spawn_worker(args):
+    return run_one(*args)
+
+
+def _rss_mb() -> float:
+    """Resident memory of this process (Linux /proc), MB; nan elsewhere."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError):
+        return float("nan")
+
+
+def evaluate(spec: EvalSpec, *, progress: bool = True,
+             on_row: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Run the episodes of ``spec`` that ``out_dir/episodes.csv`` does not hold yet, then write
+    the report. Returns ``{"out_dir", "rows" (this call's), "results" (aggregate over every row
+    in episodes.csv), "report", "rss_mb": (start, end)}``."""
+    from tqdm import tqdm
+
+    from . import report
+    from .metrics import METRIC_KEYS
+
+    spec.check()
+    out = Path(spec.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    table = EpisodeCsv(out / "episodes.csv", columns=CSV_COLUMNS_LEAD + tuple(METRIC_KEYS) + CSV_COLUMNS_TAIL)
+    wanted = _episodes(spec)
+    todo = [e for e in wanted if e not in table.done]
+    if len(todo) < len(wanted):
+        print(f"evaluate: skipping {len(wanted) - len(todo)} of {len(wanted)} episodes already in {table.path}",
+              file=sys.stderr)
+    rss0 = _rss_mb()
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(total=len(todo), desc="closed loop", unit="ep", disable=not progress or not todo)
+
+    def done(row: dict[str, Any]) -> None:
+        table.append(row)
+        rows.append(row)
+        if on_row is not None:
+            on_row(row)
+        bar.set_postfix_str(f"{row['scenario']} {row['driver']} seed {row['seed']}: {row.get('end_reason')}")
+        bar.update(1)
+
+    if spec.workers == 1 or len(todo) <= 1:
+        for ep in todo:
+            done(run_one(*ep, spec))
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(spec.workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_spawn_worker, (*ep, spec)) for ep in todo]
+            for fut in as_completed(futures):
+                done(fut.result())
+    bar.close()
+    rss1 = _rss_mb()
+    written = report.write_report(out)
+    results = report.aggregate(report.read_episodes(out))
+    n_err = sum(1 for r in rows if r.get("error"))
+    print(f"evaluate: {len(rows)} episodes run ({n_err} with errors), RSS {rss0:.0f} -> {rss1:.0f} MB; "
+          f"report in {out / 'results.md'}", file=sys.stderr)
+    return {"out_dir": str(out), "rows": rows, "results": results, "report": written, "rss_mb": (rss0, rss1)}
+
+
+def scenario_list(name_or_names: str | Sequence[str]) -> tuple[str, ...]:
+    """'all', one name, or a list of names -> the scenario names."""
+    from sim_pybullet.scenarios import SCENARIOS
+
+    if isinstance(name_or_names, str):
+        return tuple(SCENARIOS) if name_or_names == "all" else (name_or_names,)
+    names = list(name_or_names)
+    return tuple(SCENARIOS) if names == ["all"] else tuple(names)
+
+
+__all__ = ["DRIVERS", "EvalConfigError", "EvalSpec", "LEARNED_DRIVERS", "evaluate", "make_driver",
+           "run_one", "scenario_list"]

@@ -1,0 +1,45 @@
+"""``python -m observenet.evaluate``: the closed-loop evaluation from the command line.
+
+Hydra stays here: ``main`` composes ``conf/evaluate.yaml`` and calls
+``observenet.eval.closed_loop.evaluate`` with a typed ``EvalSpec``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+import sim_pybullet.config  # noqa: F401 - registers the first_not_none resolver of the run dir
+
+from . import config  # noqa: F401 - registers evaluate_schema
+from .eval.closed_loop import EvalConfigError, EvalSpec, evaluate, scenario_list
+
+
+def spec_from_config(cfg) -> EvalSpec:
+    c = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    sc = c["scenario"]
+    return EvalSpec(scenarios=scenario_list(sc["name"]), drivers=tuple(c["drivers"]), seeds=c["seeds"],
+                    first_seed=c["first_seed"], out_dir=str(c["out_dir"]), ckpt=c["ckpt"], workers=c["workers"],
+                    video=c["video"], max_ticks=c["max_ticks"], lidar_noise_std_m=c["lidar_noise_std_m"],
+                    oracle_horizon_s=c["oracle_horizon_s"], scenario_params=dict(sc.get("params") or {}))
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    if cfg.out_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        cfg.out_dir = HydraConfig.get().runtime.output_dir
+    try:
+        spec = spec_from_config(cfg)
+        spec.check()
+    except EvalConfigError as exc:  # a bad value: the message, no traceback
+        print(f"Error in the evaluation config: {exc}", file=sys.stderr)
+        sys.exit(2)
+    evaluate(spec)
+
+
+if __name__ == "__main__":
+    main()

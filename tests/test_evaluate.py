@@ -1,0 +1,165 @@
+"""The closed-loop evaluation end to end on short episodes: every report file, resuming, recorded
+failures, worker processes, the command line and its errors, the training callback and a
+two-run local multirun with its summary."""
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from observenet.eval import closed_loop
+from observenet.eval.closed_loop import EvalConfigError, EvalSpec, evaluate
+from observenet.model import ObserveNetModule
+from observenet.training import train
+
+from conftest import tiny_cfg
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def read_rows(out: Path) -> list[dict]:
+    with (out / "episodes.csv").open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_two_episode_evaluation_writes_every_report_file(tmp_path):
+    spec = EvalSpec(scenarios=("overtake",), drivers=("dwa", "observenet"), seeds=1, out_dir=str(tmp_path),
+                    module=ObserveNetModule(horizon_s=2.0), video=True, max_ticks=30)
+    result = evaluate(spec, progress=False)
+    rows = read_rows(tmp_path)
+    assert [(r["scenario"], r["seed"], r["driver"]) for r in rows] == [("overtake", "0", "dwa"),
+                                                                       ("overtake", "0", "observenet")]
+    for r in rows:
+        assert r["error"] == "" and r["end_reason"] == "truncated", r
+        assert 0.0 <= float(r["e_ct_m"]) < 3.0 and int(r["collisions"]) == 0
+        assert 0.0 < float(r["completion_pct"]) < 100.0  # 3 s of a 270 m route
+        assert float(r["tick_ms_median"]) > 0
+        npz = np.load(tmp_path / "series" / f"overtake_{r['driver']}_seed000.npz")
+        assert npz["e_ct"].shape == (30,) and npz["ego"].shape == (30, 5)
+        cap = cv2.VideoCapture(str(tmp_path / r["video"]))
+        assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 30
+        cap.release()
+    for name in ("results.csv", "results.md", "fig8_overtake.png", "trajectories_overtake.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    md = (tmp_path / "results.md").read_text()
+    assert "overtake" in md and "dwa" in md and "observenet" in md
+    assert {(r["scenario"], r["driver"]) for r in result["results"]} == {("overtake", "dwa"), ("overtake", "observenet")}
+    # a re-run of the same evaluation finds every episode done
+    assert evaluate(spec, progress=False)["rows"] == []
+
+
+def test_an_interrupted_evaluation_runs_only_the_missing_episodes(tmp_path):
+    spec = EvalSpec(scenarios=("overtake",), drivers=("dwa",), seeds=1, out_dir=str(tmp_path), max_ticks=10)
+    evaluate(spec, progress=False)
+    with (tmp_path / "episodes.csv").open("a") as f:
+        f.write("overtake,1,dw")  # the torn last line of a killed run
+    more = evaluate(EvalSpec(**{**spec.__dict__, "seeds": 3}), progress=False)
+    assert [(r["seed"], r["driver"]) for r in more["rows"]] == [(1, "dwa"), (2, "dwa")]
+    done = {(r["seed"], r["driver"]) for r in read_rows(tmp_path)}
+    assert {("0", "dwa"), ("1", "dwa"), ("2", "dwa")} <= done
+
+
+def test_a_failing_episode_is_recorded_and_the_rest_runs(tmp_path, monkeypatch):
+    real = closed_loop.make_driver
+
+    def flaky(name, module=None, **kw):
+        driver = real(name, module, **kw)
+        if name == "dwa":
+            act, n = driver.act, [0]
+
+            def broken(obs):
+                n[0] += 1
+                if n[0] == 5:
+                    raise RuntimeError("solver exploded")
+                return act(obs)
+            driver.act = broken
+        return driver
+
+    monkeypatch.setattr(closed_loop, "make_driver", flaky)
+    evaluate(EvalSpec(scenarios=("overtake",), drivers=("dwa", "reference"), seeds=1, out_dir=str(tmp_path),
+                      max_ticks=20), progress=False)
+    rows = {r["driver"]: r for r in read_rows(tmp_path)}
+    assert rows["dwa"]["end_reason"] == "error" and "solver exploded" in rows["dwa"]["error"]
+    assert (tmp_path / "overtake_dwa_seed000.error.txt").exists()
+    assert rows["reference"]["error"] == "" and rows["reference"]["end_reason"] == "truncated"
+    assert "reference" in (tmp_path / "results.md").read_text()
+
+
+def test_the_same_seed_gives_the_same_metrics(tmp_path):
+    def once(d):
+        evaluate(EvalSpec(scenarios=("side_cutoff_left",), drivers=("dwa",), seeds=1, out_dir=str(d),
+                          max_ticks=40), progress=False)
+        row = read_rows(d)[0]
+        return {k: v for k, v in row.items() if not k.startswith("tick_ms") and k != "wall_s"}
+    assert once(tmp_path / "a") == once(tmp_path / "b")
+
+
+def test_episodes_run_in_worker_processes(tmp_path):
+    out = evaluate(EvalSpec(scenarios=("opposite",), drivers=("dwa", "oracle"), seeds=1, out_dir=str(tmp_path),
+                            workers=2, max_ticks=15), progress=False)
+    assert sorted(r["driver"] for r in out["rows"]) == ["dwa", "oracle"]
+    assert all(r.get("error", "") == "" for r in out["rows"])
+
+
+@pytest.mark.parametrize("kw,key", [
+    ({"drivers": ("dwa", "nope")}, "drivers"),
+    ({"drivers": ("observenet",)}, "ckpt"),
+    ({"drivers": ("observenet",), "ckpt": "/no/such.ckpt"}, "ckpt"),
+    ({"scenarios": ("nowhere",)}, "scenario"),
+    ({"seeds": 0}, "seeds"),
+    ({"workers": 0}, "workers"),
+])
+def test_bad_settings_fail_before_any_episode_naming_the_key(tmp_path, kw, key):
+    spec = EvalSpec(**{"scenarios": ("overtake",), "out_dir": str(tmp_path / "x"), **kw})
+    with pytest.raises(EvalConfigError) as e:
+        evaluate(spec, progress=False)
+    assert str(e.value).startswith(key + "=")
+    assert not (tmp_path / "x").exists()
+
+
+def run_cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "observenet.evaluate", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "HYDRA_FULL_ERROR": "0"})
+
+
+def test_the_command_line_writes_the_table_and_rejects_bad_input(tmp_path):
+    r = run_cli("scenario=overtake", "drivers=[dwa]", "seeds=1", "max_ticks=10", f"out_dir={tmp_path}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "| overtake" in (tmp_path / "results.md").read_text()
+    r = run_cli("drivers=[observenet]", f"out_dir={tmp_path / 'b'}")
+    assert r.returncode == 2 and "ckpt=None" in r.stderr and "checkpoint" in r.stderr
+    r = run_cli("seeds=abc", f"out_dir={tmp_path / 'c'}")
+    assert r.returncode != 0 and "seeds" in r.stderr
+
+
+def test_training_ends_with_the_closed_loop_table(tiny_dataset, tmp_path):
+    result = train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=1", "trainer.limit_train_batches=2",
+                            "trainer.limit_val_batches=1", "run_test=false", "closed_loop.enabled=true",
+                            "closed_loop.scenarios=[overtake]", "closed_loop.seeds=1", "closed_loop.max_ticks=25"))
+    assert {(r["scenario"], r["driver"]) for r in result["closed_loop"]} == {("overtake", "dwa"),
+                                                                            ("overtake", "observenet")}
+    final = tmp_path / "closed_loop" / "final"
+    assert (final / "results.md").exists() and len(read_rows(final)) == 2
+    logged = next((tmp_path / "logs").glob("version_*/metrics.csv")).read_text().splitlines()[0]
+    assert "closed_loop/overtake/dwa/collisions" in logged and "closed_loop/overtake/observenet/e_ct_m" in logged
+
+
+def test_a_local_multirun_writes_the_sweep_summary(tiny_dataset, tmp_path):
+    sweep = tmp_path / "sweep"
+    r = subprocess.run([sys.executable, "train.py", "-m", "hydra/launcher=local", "study=h1s,h2s", "data=tiny",
+                        f"data.data_dir={tiny_dataset}", f"hydra.sweep.dir={sweep}", "callbacks.progress_bar=false",
+                        "trainer.fast_dev_run=true", "closed_loop.enabled=true", "closed_loop.scenarios=[overtake]",
+                        "closed_loop.seeds=1", "closed_loop.max_ticks=20"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "HYDRA_FULL_ERROR": "1"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    with (sweep / "summary.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert sorted({float(x["horizon_s"]) for x in rows}) == [1.0, 2.0]
+    assert {x["driver"] for x in rows} == {"dwa", "observenet"}
+    assert (sweep / "summary.md").exists()
+    assert (sweep / "fig10_ect_vs_horizon.png").stat().st_size > 0
