@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from observenet.dynamics import VehicleLimits, ackermann_step, arc_rollout, ramp, rollout
 from observenet.perception.grid import GridSpec, rasterise_footprints
-from observenet.planning.dwa import DWAConfig, DWAPlanner, footprint_discs, obstacle_distance_field
+from observenet.planning.dwa import (DWAConfig, DWAPlanner, ReferencePath, footprint_discs, frame_weights,
+                                     obstacle_distance_field)
 from observenet.planning.ekf import AckermannEKF, EKFConfig
 from observenet.planning.profile import ProfileConfig, SpeedProfiler
 from observenet.planning.temporal import TemporalPlanner, steering_from_states
@@ -219,6 +220,71 @@ def test_dwa_space_time_check_uses_the_field_at_the_candidates_time():
     assert abs(early.delta_target_rad) > 0.02 or early.v_target_mps < 10.0
 
 
+def test_dwa_clearance_matches_a_float64_lookup_of_every_disc():
+    """The collision check (float32 headings, discs-first layout, one remap for both frames)
+    against the direct evaluation: float64 disc centres, one remap per frame, then the blend."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    planner = DWAPlanner()
+    grids = (rng.random((3,) + SPEC.shape) > 0.995).astype(np.uint8)
+    fields = np.stack([planner.distance_field(g) for g in grids])
+    ft = np.array([-0.1, 1.0, 2.5])
+    n_s, n_t = 40, planner.config.n_steps + 1
+    states = np.stack([rng.uniform(-10, 45, (n_s, n_t)), rng.uniform(-25, 25, (n_s, n_t)),
+                       rng.uniform(0, 15, (n_s, n_t)), rng.uniform(-4, 4, (n_s, n_t))], -1)
+    t0 = 0.7
+    got = planner._min_clearance(states, fields, ft, t0)
+
+    off = planner.disc_offsets_m
+    x = states[..., 0, None] + np.cos(states[..., 3])[..., None] * off  # (S, T + 1, D)
+    y = states[..., 1, None] + np.sin(states[..., 3])[..., None] * off
+    m = SPEC.ego_to_pixel()
+    u = np.clip(m[0, 1] * y + m[0, 2], 0, SPEC.shape[1] - 1).astype(np.float32).reshape(n_s, -1)
+    v = np.clip(m[1, 0] * x + m[1, 2], 0, SPEC.shape[0] - 1).astype(np.float32)
+    i0, i1, w = frame_weights(ft, t0 + planner._t_rel)
+    stacked = fields.reshape(-1, SPEC.shape[1])
+    look = [cv2.remap(stacked, u, (v + (i * SPEC.shape[0])[None, :, None]).astype(np.float32).reshape(n_s, -1),
+                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(x.shape) for i in (i0, i1)]
+    d = look[0] + w[None, :, None] * (look[1] - look[0])
+    want = d[:, 1:].min(axis=(1, 2)) - planner.disc_radius_m
+    assert np.abs(got - want).max() < 1e-3
+
+
+def test_path_distance_and_projection_match_a_per_segment_loop():
+    rng = np.random.default_rng(4)
+    s = np.linspace(0.0, 60.0, 200)
+    path = ReferencePath(np.stack([s, 8.0 * np.sin(s / 9.0)], -1), 2.0)
+    pts = np.stack([rng.uniform(-5, 65, 300), rng.uniform(-15, 15, 300)], -1)
+
+    def brute(p, lo, hi):
+        best = (np.inf, 0.0)
+        for j in range(lo, hi - 1):
+            a, b = path.points[j], path.points[j + 1]
+            t = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0.0, 1.0)
+            d = float(np.hypot(*(p - a - t * (b - a))))
+            if d < best[0]:
+                best = (d, path.s[j] + t * np.hypot(*(b - a)))
+        return best
+
+    n = len(path.points)
+    want = np.array([brute(p, 0, n) for p in pts])
+    assert np.abs(path.distance(pts) - want[:, 0]).max() < 2e-5  # float32 distances (the path cost)
+    assert np.allclose([path.project(p) for p in pts[:20]], want[:20, 1], atol=1e-9)
+    # A window of the path: the segments covering [10 m, 30 m] of arc length.
+    lo, hi = int(np.searchsorted(path.s, 10.0, side="right")) - 1, int(np.searchsorted(path.s, 30.0)) + 1
+    win = np.array([brute(p, lo, hi)[0] for p in pts])
+    assert np.abs(path.distance(pts.reshape(30, 10, 2), 10.0, 30.0) - win.reshape(30, 10)).max() < 2e-5
+
+
+def test_dwa_steering_is_the_rate_limited_ramp():
+    planner = DWAPlanner()
+    res = planner.plan(8.0, np.zeros(SPEC.shape, np.uint8), straight_path(), delta_rad=0.1)
+    rate = LIM.max_steer_rate_radps
+    want, _ = ramp(0.1, res.samples[:, 1], planner._t_rel, rate, rate)
+    assert np.allclose(res.candidate_delta, want, atol=1e-12)
+
+
 # -- temporal planner ---------------------------------------------------------------------------
 def crossing_car(t_s: float) -> np.ndarray:
     """A car crossing the path from the left 25 m ahead at 5 m/s, on the path at t = 2 s."""
@@ -291,6 +357,20 @@ def test_temporal_planner_without_predictions_is_plain_dwa():
     res = TemporalPlanner(dwa=dwa).plan(None, straight_path(), 0.5, state=10.0, past_grids=grid[None])
     plain = dwa.plan(10.0, grid, straight_path())
     assert np.allclose(res.frames[0], plain.trajectory.sample([0.5]).states[0])
+
+
+def test_temporal_planner_reuses_the_field_of_an_unchanged_frame(monkeypatch):
+    import observenet.planning.temporal as temporal
+
+    calls = []
+    real = temporal.free_distance_field
+    monkeypatch.setattr(temporal, "free_distance_field", lambda free, spec: calls.append(1) or real(free, spec))
+    grid = rasterise_footprints(box(20.0, 6.0, 0.0)[None], (0, 0, 0), SPEC).astype(np.float32)
+    moved = rasterise_footprints(box(20.0, -6.0, 0.0)[None], (0, 0, 0), SPEC).astype(np.float32)
+    pred = np.stack([grid] * 4 + [moved] * 6)
+    res = TemporalPlanner().plan(pred, straight_path(), 0.5, state=10.0, past_grids=grid[None])
+    assert len(calls) == 2  # the observed frame (= the first 4 predictions) and the moved box
+    assert res.frames.shape == (10, 4) and res.n_fallback == 0
 
 
 def test_steering_estimate_from_past_states():

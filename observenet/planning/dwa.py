@@ -156,14 +156,21 @@ def obstacle_distance_field(grid: np.ndarray, spec: GridSpec, occupied_threshold
     g = np.asarray(grid)
     if g.shape != spec.shape:
         raise ValueError(f"grid must have shape {spec.shape}, got {g.shape}")
-    g = np.nan_to_num(g.astype(np.float32, copy=False), nan=1.0)
-    free = (g <= occupied_threshold).astype(np.uint8)
+    return free_distance_field(g <= occupied_threshold, spec)  # NaN <= thr is False: occupied
+
+
+def free_distance_field(free: np.ndarray, spec: GridSpec) -> np.ndarray:
+    """``obstacle_distance_field`` of a boolean (H, W) free-cell mask (callers that threshold
+    many grids at once skip the per-grid conversions)."""
     res = spec.resolution_m
     cap = spec.size_m * math.sqrt(2.0)
     if free.all():
         return np.full(spec.shape, cap, np.float32)
-    d = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.minimum(d * np.float32(res) - np.float32(res / 2), np.float32(cap))
+    d = cv2.distanceTransform(np.ascontiguousarray(free, dtype=np.bool_).view(np.uint8), cv2.DIST_L2,
+                              cv2.DIST_MASK_PRECISE)
+    d *= np.float32(res)
+    d -= np.float32(res / 2)
+    return np.minimum(d, np.float32(cap), out=d)
 
 
 def frame_weights(frame_times_s: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -174,40 +181,62 @@ def frame_weights(frame_times_s: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarra
     if len(ft) == 1:
         z = np.zeros(len(t), np.int64)
         return z, z, np.zeros(len(t))
-    i1 = np.clip(np.searchsorted(ft, t, side="right"), 1, len(ft) - 1)
+    # np.minimum / np.maximum: np.clip's dispatch costs more than the work on T ~ 30 times.
+    i1 = np.minimum(np.maximum(np.searchsorted(ft, t, side="right"), 1), len(ft) - 1)
     i0 = i1 - 1
-    w = np.clip((t - ft[i0]) / (ft[i1] - ft[i0]), 0.0, 1.0)
+    w = np.minimum(np.maximum((t - ft[i0]) / (ft[i1] - ft[i0]), 0.0), 1.0)
     return i0, i1, w
 
 
 def sample_fields(fields: np.ndarray, spec: GridSpec, xy: np.ndarray, i0, i1, w) -> np.ndarray:
     """Bilinear lookup of the (F, H, W) float32 fields at ego-frame points xy (S, T, D, 2),
     blended in time between frames i0 and i1 (T,) with weight w (T,) of frame i1. Points
-    outside the grid take the nearest border value. Returns (S, T, D).
+    outside the grid take the nearest border value. Returns (S, T, D)."""
+    m = spec.ego_to_pixel()
+    u = m[0, 1] * xy[..., 1] + m[0, 2]
+    v = m[1, 0] * xy[..., 0] + m[1, 2]
+    return np.moveaxis(sample_fields_px(fields, np.moveaxis(u, 1, -1), np.moveaxis(v, 1, -1), i0, i1, w), -1, 1)
+
+
+def sample_fields_px(fields: np.ndarray, u: np.ndarray, v: np.ndarray, i0, i1, w) -> np.ndarray:
+    """``sample_fields`` at continuous pixel coordinates u (column), v (row), both (..., T):
+    time on the last axis, so that every elementwise step below runs along long rows (numpy
+    is slow when the innermost axis is a handful of discs).
 
     The frames are stacked into one (F * H, W) image and each time step's row coordinate is
-    offset into its frame, so two ``cv2.remap`` calls (frames i0, frames i1) do every lookup;
-    remap's fixed-point weights resolve 1/32 cell (2.5 cm on the default grid). Coordinates
-    are clamped into their own frame first, so a lookup never bleeds into the next one.
+    offset into its frame, so one ``cv2.remap`` call does every lookup in both frames i0 and
+    i1 (the two maps stacked, frame slot first); remap's interpolation weights resolve 1/32
+    cell or finer (2.5 cm on the default grid). Coordinates are clamped into their own frame
+    first, so a lookup never bleeds into the next one.
     """
     n_f, h, w_cells = fields.shape
-    m = spec.ego_to_pixel()
-    u = np.clip(m[0, 1] * xy[..., 1] + m[0, 2], 0.0, w_cells - 1.0).astype(np.float32)
-    v = np.clip(m[1, 0] * xy[..., 0] + m[1, 2], 0.0, h - 1.0).astype(np.float32)
+    shape = u.shape
     stacked = np.ascontiguousarray(fields, dtype=np.float32).reshape(n_f * h, w_cells)
-    n_s, n_t, n_d = xy.shape[:3]
-    u = u.reshape(n_s, n_t * n_d)
-    v = v.reshape(n_s, n_t, n_d)
-    i0 = np.asarray(i0, dtype=np.float32)
-    i1 = np.asarray(i1, dtype=np.float32)
     w = np.asarray(w, dtype=np.float32)
-    off0 = (v + (i0 * h)[None, :, None]).reshape(n_s, n_t * n_d)
-    out = cv2.remap(stacked, u, off0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(n_s, n_t, n_d)
-    if np.any(w > 0):
-        off1 = (v + (i1 * h)[None, :, None]).reshape(n_s, n_t * n_d)
-        val1 = cv2.remap(stacked, u, off1, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(n_s, n_t, n_d)
-        out = out + w[None, :, None] * (val1 - out)
-    return out
+    n_slots = 2 if (w > 0).any() else 1  # with every weight 0 frame i1 is never needed
+    mu = np.empty((n_slots,) + shape, np.float32)
+    mv = np.empty((n_slots,) + shape, np.float32)
+    # Clamp (np.maximum / np.minimum: np.clip's Python-level dispatch costs more here).
+    np.minimum(np.maximum(u, 0.0, out=mu[0], casting="unsafe"), w_cells - 1.0, out=mu[0])
+    np.minimum(np.maximum(v, 0.0, out=mv[0], casting="unsafe"), h - 1.0, out=mv[0])
+    if n_slots == 2:
+        mu[1] = mu[0]
+        np.add(mv[0], np.asarray(i1, dtype=np.float32) * h, out=mv[1])
+    mv[0] += np.asarray(i0, dtype=np.float32) * h
+    # remap is elementwise in its maps, so any 2-D view of them works; rows of a few thousand
+    # points run ~2x faster than rows of T = 30 (remap needs fewer than 32767 columns).
+    row = math.prod(shape[-2:])
+    if row >= 32767:
+        row = shape[-1]
+    out = cv2.remap(stacked, mu.reshape(-1, row), mv.reshape(-1, row), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE).reshape((n_slots,) + shape)
+    if n_slots == 1:
+        return out[0]
+    val0, val1 = out[0], out[1]
+    val1 -= val0  # val0 + w (val1 - val0), in place
+    val1 *= w
+    val1 += val0
+    return val1
 
 
 # -- reference path -------------------------------------------------------------------------------
@@ -231,29 +260,49 @@ class ReferencePath:
         seg = np.diff(pts, axis=0)
         self._seg = seg
         self._seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
-        self.s = np.concatenate([[0.0], np.cumsum(np.sqrt(self._seg_len2))]) if len(seg) else np.zeros(1)
+        self._seg_len = np.sqrt(self._seg_len2)
+        self._seg_scaled = seg / self._seg_len2[:, None]  # projection parameter per unit offset
+        self.s = np.concatenate([[0.0], np.cumsum(self._seg_len)]) if len(seg) else np.zeros(1)
 
     @property
     def length_m(self) -> float:
         return float(self.s[-1])
 
-    def _closest(self, p: np.ndarray, lo: int = 0, hi: int | None = None):
+    def _closest(self, p: np.ndarray, lo: int = 0, hi: int | None = None, arc: bool = True):
         """Distances (N,) of points p (N, 2) to the segments between path points lo .. hi - 1,
-        and the arc length of the closest point."""
+        and (if ``arc``) the arc length of the closest point, else None (then the distances
+        are computed in float32, see below).
+
+        Every segment against every point in (M, N) arrays, points on the inner axis: numpy
+        runs the elementwise steps along rows of N (~700 points per DWA call) instead of
+        M (~25 segments), and the minimum over segments is an elementwise minimum of rows;
+        temporaries are updated in place."""
         if len(self._seg) == 0:
             d = np.hypot(p[:, 0] - self.points[0, 0], p[:, 1] - self.points[0, 1])
-            return d, np.zeros(len(p))
+            return d, (np.zeros(len(p)) if arc else None)
         hi = len(self.points) if hi is None else hi
-        a, seg, l2 = self.points[lo:hi - 1], self._seg[lo:hi - 1], self._seg_len2[lo:hi - 1]
-        dx = p[:, None, 0] - a[None, :, 0]
-        dy = p[:, None, 1] - a[None, :, 1]
-        t = np.clip((dx * seg[:, 0] + dy * seg[:, 1]) / l2, 0.0, 1.0)
-        ex = dx - t * seg[:, 0]
-        ey = dy - t * seg[:, 1]
-        d2 = ex * ex + ey * ey
-        j = np.argmin(d2, axis=1)
-        rows = np.arange(len(p))
-        return np.sqrt(d2[rows, j]), self.s[lo + j] + t[rows, j] * np.sqrt(l2[j])
+        a, seg, sc = self.points[lo:hi - 1], self._seg[lo:hi - 1], self._seg_scaled[lo:hi - 1]
+        px, py = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
+        if not arc:
+            # Distances only (the DWA's path cost, a capped mean): float32 runs the passes below
+            # ~1.6x faster; its error, ~1e-5 m at ego-frame coordinates up to ~100 m, is below
+            # the float32 noise the obstacle cost already carries. Arc lengths stay float64.
+            px, py, a, seg, sc = (x.astype(np.float32) for x in (px, py, a, seg, sc))
+        dx = px[None, :] - a[:, 0, None]  # (M, N) offsets from each segment's start
+        dy = py[None, :] - a[:, 1, None]
+        t = dx * sc[:, 0, None]  # t = clip(offset . seg / |seg|^2, 0, 1): the closest point's fraction
+        t += dy * sc[:, 1, None]
+        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)  # clip to the segment
+        dx -= t * seg[:, 0, None]  # offsets from each segment's closest point
+        dy -= t * seg[:, 1, None]
+        dx *= dx
+        dy *= dy
+        dx += dy  # squared distances
+        if not arc:
+            return np.sqrt(dx.min(axis=0)).astype(np.float64), None
+        j = np.argmin(dx, axis=0)
+        cols = np.arange(len(p))
+        return np.sqrt(dx[j, cols]), self.s[lo + j] + t[j, cols] * self._seg_len[lo + j]
 
     def project(self, xy) -> float:
         """Arc length (m) of the path point closest to xy (2,)."""
@@ -266,14 +315,14 @@ class ReferencePath:
     def distance(self, xy: np.ndarray, s_lo_m: float = -np.inf, s_hi_m: float = np.inf) -> np.ndarray:
         """Distance (m) of points xy (..., 2) to the part of the path with arc length in
         [s_lo, s_hi] (the part a plan can reach; points far from it get a larger distance, which
-        the cost saturates anyway). Returns (...)."""
+        the cost saturates anyway). Returns (...), computed in float32 (~1e-5 m)."""
         p = np.asarray(xy, dtype=np.float64)
         n = len(self.s)
         lo = max(0, int(np.searchsorted(self.s, s_lo_m, side="right")) - 1)
         hi = min(n, int(np.searchsorted(self.s, s_hi_m, side="left")) + 1)
         if hi - lo < 2:  # the window misses the path: use the whole of it
             lo, hi = 0, n
-        return self._closest(p.reshape(-1, 2), lo, hi)[0].reshape(p.shape[:-1])
+        return self._closest(p.reshape(-1, 2), lo, hi, arc=False)[0].reshape(p.shape[:-1])
 
 
 @dataclass(frozen=True)
@@ -297,7 +346,15 @@ class DWAPlanner:
         self.limits = limits or VehicleLimits()
         self.grid_spec = grid_spec or GridSpec()
         self.disc_offsets_m, self.disc_radius_m = footprint_discs(self.limits, self.config.n_discs)
-        self._t_rel = np.arange(self.config.n_steps + 1) * self.config.dt_s
+        cfg, lim = self.config, self.limits
+        self._t_rel = np.arange(cfg.n_steps + 1) * cfg.dt_s
+        # Per-call constants, computed once: the steering ramp's reach at the step boundaries
+        # and mid-steps, the steps where the path distance is evaluated, the steering fractions.
+        self._steer_reach = lim.max_steer_rate_radps * np.concatenate([self._t_rel, self._t_rel[:-1] + cfg.dt_s / 2])
+        n_t = cfg.n_steps
+        self._path_idx = np.unique(np.r_[np.arange(cfg.path_eval_stride, n_t + 1, cfg.path_eval_stride), n_t])
+        self._steer_frac = np.linspace(0.0, 1.0, cfg.n_steer) if cfg.n_steer > 1 else np.array([0.5])
+        self._ego_to_pixel = self.grid_spec.ego_to_pixel()
 
     # -- public API ----------------------------------------------------------------------------
     def distance_field(self, grid: np.ndarray, occupied_threshold: float | None = None) -> np.ndarray:
@@ -340,18 +397,20 @@ class DWAPlanner:
             raise ValueError(f"obstacle_distance must be (F, {self.grid_spec.shape[0]}, "
                              f"{self.grid_spec.shape[1]}) with F = len(frame_times_s), got "
                              f"{fields.shape} and {ft.shape}")
-        if np.any(np.diff(ft) <= 0) or not np.all(np.isfinite(ft)):
+        if (ft[1:] <= ft[:-1]).any() or not np.isfinite(ft).all():
             raise ValueError("frame_times_s must be finite and strictly increasing")
         path = path_xy if isinstance(path_xy, ReferencePath) else ReferencePath(path_xy, cfg.path_spacing_m)
-        delta0 = float(np.clip(np.nan_to_num(float(delta_rad)), -lim.max_steer_rad, lim.max_steer_rad))
-        v_pref = float(np.clip(cfg.target_speed_mps if target_speed_mps is None else target_speed_mps,
-                               lim.min_speed_mps, lim.max_speed_mps))
+        # Scalar clamps in plain Python (np.clip on a scalar costs ~5 us); NaN steering -> 0,
+        # +-inf -> the limit, as np.clip(np.nan_to_num(.)) would.
+        delta0 = float(delta_rad)
+        delta0 = 0.0 if math.isnan(delta0) else min(max(delta0, -lim.max_steer_rad), lim.max_steer_rad)
+        v_pref = float(cfg.target_speed_mps if target_speed_mps is None else target_speed_mps)
+        v_pref = min(max(v_pref, lim.min_speed_mps), lim.max_speed_mps)
 
         samples = self._window(start[2], delta0)
         samples = np.concatenate([samples, [[lim.min_speed_mps, delta0]]])  # the fallback, last
         states, deltas = self._simulate(start, delta0, samples)
-        clearance = self._clearance(states, fields, ft, t0_s)  # (S, T + 1)
-        min_clear = clearance[:, 1:].min(axis=1)  # the start state cannot be changed
+        min_clear = self._min_clearance(states, fields, ft, t0_s)  # (S,)
         feasible = min_clear >= cfg.collision_margin_m
         terms = self._cost_terms(start, delta0, samples, states, path, v_pref, min_clear, t0_s, prior)
         weights = {"path": cfg.path_weight_per_m, "goal": cfg.goal_weight_per_m,
@@ -378,7 +437,7 @@ class DWAPlanner:
         s = np.asarray(state, dtype=np.float64).reshape(-1)
         if s.shape == (1,):
             s = np.array([0.0, 0.0, s[0], 0.0])
-        if s.shape != (4,) or not np.all(np.isfinite(s)):
+        if s.shape != (4,) or not np.isfinite(s).all():
             raise ValueError(f"state must be a speed or a finite [x, y, v, phi], got {state!r}")
         return s
 
@@ -386,8 +445,9 @@ class DWAPlanner:
         """(S, 2) [v_target, delta_target] samples of the dynamic window."""
         cfg, lim = self.config, self.limits
         tw = cfg.window_s
-        v_lo = float(np.clip(v0 - lim.max_decel_mps2 * tw, lim.min_speed_mps, lim.max_speed_mps))
-        v_hi = float(np.clip(v0 + lim.max_accel_mps2 * tw, lim.min_speed_mps, lim.max_speed_mps))
+        v0 = float(v0)  # finite (checked by _start); plain-Python clamps, as in plan_in_time
+        v_lo = min(max(v0 - lim.max_decel_mps2 * tw, lim.min_speed_mps), lim.max_speed_mps)
+        v_hi = min(max(v0 + lim.max_accel_mps2 * tw, lim.min_speed_mps), lim.max_speed_mps)
         speeds = np.linspace(v_lo, v_hi, cfg.n_speed)
         if cfg.include_stop:
             speeds = np.concatenate([speeds, [lim.min_speed_mps]])
@@ -395,48 +455,70 @@ class DWAPlanner:
         # Lateral acceleration bound at the larger of the current and the target speed: the
         # steering ramps while the speed does, so the bound must hold at both ends.
         v_lat = np.maximum(speeds, max(v0, 0.0))
-        with np.errstate(divide="ignore"):
-            d_lat = np.arctan(cfg.max_lat_accel_mps2 * lim.wheelbase_m / np.maximum(v_lat, 1e-6) ** 2)
+        d_lat = np.arctan(cfg.max_lat_accel_mps2 * lim.wheelbase_m / np.maximum(v_lat, 1e-6) ** 2)
         d_lat = np.minimum(d_lat, lim.max_steer_rad)
         reach = lim.max_steer_rate_radps * tw
         lo = np.maximum(-d_lat, delta0 - reach)
         hi = np.minimum(d_lat, delta0 + reach)
         empty = lo > hi  # current steering beyond the lateral bound: steer back toward it
-        nearest = np.clip(delta0, -d_lat, d_lat)
-        lo = np.where(empty, nearest, lo)
-        hi = np.where(empty, nearest, hi)
-        frac = np.linspace(0.0, 1.0, cfg.n_steer) if cfg.n_steer > 1 else np.array([0.5])
-        steers = lo[:, None] + (hi - lo)[:, None] * frac[None, :]
-        return np.stack([np.repeat(speeds, len(frac)), steers.reshape(-1)], axis=-1)
+        if empty.any():  # rare; skipping the np.where's otherwise changes nothing
+            nearest = np.minimum(np.maximum(delta0, -d_lat), d_lat)  # np.clip, at half the cost
+            lo = np.where(empty, nearest, lo)
+            hi = np.where(empty, nearest, hi)
+        frac = self._steer_frac
+        out = np.empty((len(speeds) * len(frac), 2))
+        out[:, 0] = np.repeat(speeds, len(frac))
+        out[:, 1] = (lo[:, None] + (hi - lo)[:, None] * frac[None, :]).reshape(-1)
+        return out
 
     def _simulate(self, start: np.ndarray, delta0: float, samples: np.ndarray):
         """Roll out every sample: (S, T + 1, 4) states and (S, T + 1) steering."""
         lim, t = self.limits, self._t_rel
-        dt = self.config.dt_s
         v, dist = ramp(start[2], samples[:, 0], t, lim.max_accel_mps2, lim.max_decel_mps2)
-        # Steering at the step boundaries and at mid-step, in one call.
-        both, _ = ramp(delta0, samples[:, 1], np.concatenate([t, t[:-1] + dt / 2]),
-                       lim.max_steer_rate_radps, lim.max_steer_rate_radps)
+        # Steering at the step boundaries and at mid-step, in one go. Its rate limit is the same
+        # both ways, so ``ramp`` reduces to clamping the change to +- rate * t (no integral
+        # needed): 3 array operations instead of ~12.
+        reach = self._steer_reach
+        both = np.maximum(samples[:, 1, None] - delta0, -reach)
+        np.minimum(both, reach, out=both)
+        both += delta0
         delta, delta_mid = both[:, :len(t)], both[:, len(t):]
-        ds = np.diff(dist, axis=-1)
+        ds = dist[:, 1:] - dist[:, :-1]  # = np.diff, without its Python-level wrapper
         kappa = np.tan(delta_mid) / lim.wheelbase_m  # mid-step curvature of the steering ramp
         return arc_rollout(start, ds, kappa, v), delta
 
-    def _clearance(self, states: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> np.ndarray:
-        """(S, T + 1) smallest disc clearance (distance to obstacles minus the disc radius)."""
-        c, s = np.cos(states[..., 3]), np.sin(states[..., 3])
-        off = self.disc_offsets_m
-        xy = np.stack([states[..., 0, None] + c[..., None] * off,
-                       states[..., 1, None] + s[..., None] * off], axis=-1)  # (S, T+1, D, 2)
-        i0, i1, w = frame_weights(ft, t0_s + self._t_rel)
-        d = sample_fields(fields, self.grid_spec, xy, i0, i1, w)
-        return d.min(axis=-1) - self.disc_radius_m
+    def _min_clearance(self, states: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> np.ndarray:
+        """(S,) smallest disc clearance (distance to obstacles minus the disc radius) over steps
+        1..T (the start state cannot be changed).
+
+        The disc centres go straight to pixel coordinates: u = m01 (y + sin(phi) off) + m02,
+        v = m10 (x + cos(phi) off) + m12. The heading's cos / sin are taken in float32 (about
+        10x faster than float64 here): the lookup coordinates are float32 anyway (1e-4 cell
+        steps at the ~1400 rows of the stacked frames), far coarser than the 1e-7 rad of
+        float32 phi times a 3.5 m offset. Clearances agree with a float64 evaluation to ~1e-4 m.
+        """
+        z = states[:, 1:]
+        phi = z[..., 3].astype(np.float32)
+        m = self._ego_to_pixel
+        u_axle = (m[0, 1] * z[..., 1] + m[0, 2]).astype(np.float32)  # (S, T)
+        v_axle = (m[1, 0] * z[..., 0] + m[1, 2]).astype(np.float32)
+        u_step = np.float32(m[0, 1]) * np.sin(phi)  # pixels per metre of offset along the heading
+        v_step = np.float32(m[1, 0]) * np.cos(phi)
+        # (D, S, T): discs first, time last (see sample_fields_px).
+        off = self.disc_offsets_m.astype(np.float32)[:, None, None]
+        u = off * u_step
+        u += u_axle
+        v = off * v_step
+        v += v_axle
+        i0, i1, w = frame_weights(ft, t0_s + self._t_rel[1:])
+        d = sample_fields_px(fields, u, v, i0, i1, w)  # (D, S, T)
+        return np.minimum.reduce(d, axis=0).min(axis=1) - self.disc_radius_m
 
     def _cost_terms(self, start, delta0, samples, states, path: ReferencePath, v_pref, min_clear,
                     t0_s, prior) -> dict:
         cfg = self.config
         n_t = states.shape[1] - 1
-        idx = np.unique(np.r_[np.arange(cfg.path_eval_stride, n_t + 1, cfg.path_eval_stride), n_t])
+        idx = self._path_idx
         s0 = path.project(start[:2])
         reach = max(start[2], samples[:, 0].max()) * cfg.sim_time_s + 2 * cfg.path_spacing_m
         # The ego drives forward: the path behind the start and beyond its reach is irrelevant.
@@ -444,10 +526,12 @@ class DWAPlanner:
         goal = path.point_at(s0 + cfg.lookahead_m)
         end = states[:, -1, :2]
         terms = {
-            "path": np.minimum(d_path, cfg.path_cost_cap_m).mean(axis=1),
+            # Means as sum / n (what ndarray.mean computes, without its Python-level wrapper).
+            "path": np.minimum(d_path, cfg.path_cost_cap_m).sum(axis=1) / d_path.shape[1],
             "goal": np.hypot(end[:, 0] - goal[0], end[:, 1] - goal[1]),
-            "speed": np.abs(states[:, :, 2] - v_pref).mean(axis=1),
-            "obstacle": np.clip(1.0 - (min_clear - cfg.collision_margin_m) / cfg.clearance_scale_m, 0.0, 1.0),
+            "speed": np.abs(states[:, :, 2] - v_pref).sum(axis=1) / states.shape[1],
+            "obstacle": np.minimum(np.maximum(
+                1.0 - (min_clear - cfg.collision_margin_m) / cfg.clearance_scale_m, 0.0), 1.0),
             "steer": np.abs(samples[:, 1] - delta0),
         }
         if prior is not None:
@@ -458,7 +542,7 @@ class DWAPlanner:
             if use.any():
                 k = k[use].astype(np.int64)
                 d = np.hypot(states[:, k, 0] - xy[use, 0], states[:, k, 1] - xy[use, 1])
-                terms["prior"] = d.mean(axis=1)
+                terms["prior"] = d.sum(axis=1) / d.shape[1]
             else:
                 terms["prior"] = np.zeros(len(samples))
         return terms

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dwa import DWAPlanner, DWAResult, ReferencePath, StatePrior, obstacle_distance_field
+from .dwa import DWAPlanner, DWAResult, ReferencePath, StatePrior, free_distance_field
 from .trajectory import Trajectory
 
 
@@ -170,22 +170,28 @@ class TemporalPlanner:
             delta_rad = (steering_from_states(past_states, lim.wheelbase_m, lim.max_steer_rad)
                          if past_states is not None else 0.0)
 
-        # Obstacle fields: observed frames (binary at the DWA threshold), then predictions.
+        # Obstacle fields: observed frames (binary at the DWA threshold), then predictions. Free
+        # cells are those <= the threshold, so NaN (unknown) counts as occupied.
         thr_obs = dwa.config.occupied_threshold
-        occ_pred = np.nan_to_num(pred.astype(np.float32, copy=False), nan=1.0) > cfg.predicted_occupied_threshold
-        fields, times = [], []
+        free_pred = pred.astype(np.float32, copy=False) <= cfg.predicted_occupied_threshold
+        free = []
+        times = []
         if past is not None:
-            occ_past = np.nan_to_num(past.astype(np.float32, copy=False), nan=1.0) > thr_obs
+            free_past = past.astype(np.float32, copy=False) <= thr_obs
             if cfg.static_memory and len(past) >= cfg.static_min_frames:
-                occ_pred = occ_pred | occ_past.all(axis=0)[None]
+                free_pred &= free_past.any(axis=0)  # occupied in every observed frame: static
             # The newest observed frame anchors the field at its time; older ones only feed the
             # static layer (candidate times are >= 0, so they would never be interpolated).
-            fields.append(obstacle_distance_field(occ_past[-1].astype(np.uint8), spec, 0.5))
+            free.append(free_past[-1])
             times.append(float(p_t[-1]))
-        for k in range(n_pred):
-            fields.append(obstacle_distance_field(occ_pred[k].astype(np.uint8), spec, 0.5))
-            times.append((k + 1) * dt_f)
-        fields = np.stack(fields)
+        free.extend(free_pred)
+        times.extend((k + 1) * dt_f for k in range(n_pred))
+        fields = np.empty((len(free),) + spec.shape, np.float32)
+        for i, f in enumerate(free):
+            if i > 0 and np.array_equal(f, free[i - 1]):
+                fields[i] = fields[i - 1]  # nothing moved between the frames: same field
+            else:
+                fields[i] = free_distance_field(f, spec)
         times = np.asarray(times)
 
         path = path_xy if isinstance(path_xy, ReferencePath) else ReferencePath(path_xy, dwa.config.path_spacing_m)
@@ -200,6 +206,7 @@ class TemporalPlanner:
         steps, segments, seg_delta, seg_t = [], [], [], []
         frames, frame_delta = np.empty((n_steps, 4)), np.empty(n_steps)
         dt = dwa.config.dt_s
+        t_seg_rel = np.arange(int(math.ceil(dt_f / dt - 1e-9))) * dt  # a segment's sample times
         for k in range(n_steps):
             t0 = k * dt_f
             prior = None
@@ -208,14 +215,14 @@ class TemporalPlanner:
             res = dwa.plan_in_time(z, fields, times, path, delta_rad=delta, t0_s=t0,
                                    target_speed_mps=target_speed_mps, prior=prior)
             steps.append(res)
-            # Follow the chosen candidate for one frame.
-            t_seg = t0 + np.arange(int(math.ceil(dt_f / dt - 1e-9))) * dt
-            seg = res.trajectory.sample(t_seg)
-            end = res.trajectory.sample([t0 + dt_f])
-            segments.append(seg.states)
-            seg_delta.append(seg.delta_rad)
+            # Follow the chosen candidate for one frame: its samples in [t0, t0 + dt_f) and the
+            # end state at t0 + dt_f, in one interpolation.
+            t_seg = t0 + t_seg_rel
+            seg = res.trajectory.sample(np.append(t_seg, t0 + dt_f))
+            segments.append(seg.states[:-1])
+            seg_delta.append(seg.delta_rad[:-1])
             seg_t.append(t_seg)
-            z, delta = end.states[0].copy(), float(end.delta_rad[0])
+            z, delta = seg.states[-1].copy(), float(seg.delta_rad[-1])
             frames[k], frame_delta[k] = z, delta
         t_all = np.concatenate(seg_t + [[n_steps * dt_f]])
         desired = Trajectory(t_all, np.concatenate(segments + [frames[-1:]]),

@@ -115,13 +115,19 @@ class Trajectory:
         first, so a trajectory through phi = +-pi interpolates the short way. Outside
         ``[t_s[0], t_s[-1]]`` the end states are held (no extrapolation)."""
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
-        z = self.states.copy()
-        z[:, 3] = np.unwrap(z[:, 3])
+        z = self.states
+        # np.unwrap changes nothing (bit for bit) when no step exceeds pi, the usual case; the
+        # check is ~4x cheaper than the unwrap on a planner's 31 states.
+        if len(z) > 1 and not np.abs(z[1:, 3] - z[:-1, 3]).max() < np.pi:
+            z = z.copy()
+            z[:, 3] = np.unwrap(z[:, 3])
         if len(self.t_s) == 1:
             out = np.repeat(z, len(t), axis=0)
             delta = None if self.delta_rad is None else np.repeat(self.delta_rad, len(t))
         else:
-            out = np.stack([np.interp(t, self.t_s, z[:, j]) for j in range(4)], axis=-1)
+            out = np.empty((len(t), 4))
+            for j in range(4):
+                out[:, j] = np.interp(t, self.t_s, z[:, j])
             delta = None if self.delta_rad is None else np.interp(t, self.t_s, self.delta_rad)
         return Trajectory(t, out, delta, self.frame)
 
