@@ -163,3 +163,17 @@ def test_a_local_multirun_writes_the_sweep_summary(tiny_dataset, tmp_path):
     assert {x["driver"] for x in rows} == {"dwa", "observenet"}
     assert (sweep / "summary.md").exists()
     assert (sweep / "fig10_ect_vs_horizon.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("launcher,target", [("local", "joblib"), ("slurm", "submitit")])
+def test_the_ablation_sweep_composes_with_both_launchers(launcher, target):
+    from hydra import compose, initialize_config_dir
+
+    from sim_pybullet.config import CONF_DIR
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["+experiment=ablation_study", f"hydra/launcher={launcher}"],
+                      return_hydra_config=True)
+    assert target in cfg.hydra.launcher._target_.lower()
+    assert cfg.hydra.sweeper.params.study == "h1s,h2s,h5s,h10s,h20s,next_state_only"
+    assert cfg.hydra.callbacks.sweep_summary._target_ == "observenet.eval.sweep.SweepSummary"

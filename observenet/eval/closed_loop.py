@@ -40,7 +40,7 @@ from sim_pybullet.rollout import EpisodeCsv, episode_stem
 LEARNED_DRIVERS = ("observenet", "no_kalman", "next_state_only")
 DRIVERS = ("dwa", *LEARNED_DRIVERS, "oracle", "reference")
 CSV_COLUMNS_LEAD = ("scenario", "seed", "driver")
-CSV_COLUMNS_TAIL = ("end_reason", "duration_s", "wall_s", "video", "error")
+CSV_COLUMNS_TAIL = ("end_reason", "duration_s", "wall_s", "rss_mb", "video", "error")
 
 
 class EvalConfigError(ValueError):
@@ -205,6 +205,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         out.mkdir(parents=True, exist_ok=True)
         (out / f"{stem}.error.txt").write_text("\n\n".join(errors))
     row["wall_s"] = round(time.perf_counter() - t0, 2)
+    row["rss_mb"] = round(_rss_mb(), 1)  # of the process that ran it: a leak shows as a steady climb
     return {k: _csv_value(v) for k, v in row.items()}
 
 

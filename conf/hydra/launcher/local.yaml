@@ -1,6 +1,9 @@
-# Local parallel fan-out of the dataset generation (hydra-joblib-launcher:
-# pip install -e '.[cluster]'): each share of the shards is a separate job in a joblib process,
-# exactly as a cluster would run them, so a single machine can test a fan-out:
+# Local parallel multirun (hydra-joblib-launcher: pip install -e '.[cluster]'): each job runs in a
+# joblib process, as a cluster would run them, so a single machine can test a fan-out. Sweeps:
+#
+#   python train.py -m +experiment=ablation_study hydra/launcher=local
+#
+# and the dataset generation's shards:
 #
 #   python -m observenet.data.generate -m hydra/launcher=local \
 #       shard_index=0,1 num_shards=2 workers=1 out_dir=outputs/datasets/fanout

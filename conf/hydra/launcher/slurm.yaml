@@ -1,5 +1,11 @@
-# SLURM fan-out of the dataset generation (hydra-submitit-launcher: pip install -e '.[cluster]').
-# One array task per share of the shards; every task is an independent, resumable job:
+# SLURM fan-out (hydra-submitit-launcher: pip install -e '.[cluster]'). Training sweeps, one job
+# per run (each resumable with ckpt_path=last):
+#
+#   python train.py -m +experiment=ablation_study hydra/launcher=slurm \
+#       hydra.launcher.partition=gpu trainer=gpu hydra.launcher.gpus_per_node=1
+#
+# Dataset generation, one array task per share of the shards; every task is an independent,
+# resumable job:
 #
 #   python -m observenet.data.generate -m hydra/launcher=slurm \
 #       shard_index='range(0,30)' num_shards=30 out_dir=/shared/datasets/ds90k \
@@ -22,4 +28,4 @@ mem_gb: 4
 nodes: 1
 tasks_per_node: 1
 array_parallelism: 64    # tasks running at once
-name: observenet-generate
+name: observenet
