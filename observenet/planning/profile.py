@@ -28,6 +28,7 @@ them. That profile may exceed the lateral bound while it brakes: nothing else ca
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -38,6 +39,10 @@ import toppra.constraint as tc
 
 from ..dynamics import VehicleLimits
 from .trajectory import Trajectory
+
+# toppra logs a WARNING per infeasible start ("initial velocity is not controllable"); the
+# profiler handles those cases itself and counts them as fallbacks, so only errors get through.
+logging.getLogger("toppra").setLevel(logging.ERROR)
 
 _MIN_SPEED_BOUND_MPS = 1e-2  # toppra needs a positive velocity bound everywhere
 
