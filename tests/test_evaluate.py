@@ -95,7 +95,7 @@ def test_the_same_seed_gives_the_same_metrics(tmp_path):
         evaluate(EvalSpec(scenarios=("side_cutoff_left",), drivers=("dwa",), seeds=1, out_dir=str(d),
                           max_ticks=40), progress=False)
         row = read_rows(d)[0]
-        return {k: v for k, v in row.items() if not k.startswith("tick_ms") and k != "wall_s"}
+        return {k: v for k, v in row.items() if not k.startswith("tick_ms") and k not in ("wall_s", "rss_mb")}
     assert once(tmp_path / "a") == once(tmp_path / "b")
 
 
