@@ -91,6 +91,19 @@ def check_config(c: dict) -> None:
         need(m[key] >= 1, f"model.{key}", m[key], "must be >= 1")
     need(t["max_epochs"] >= 1 or t["max_epochs"] == -1, "trainer.max_epochs", t["max_epochs"], "must be >= 1 (or -1)")
     need(c["logger"]["name"] in LOGGERS, "logger.name", c["logger"]["name"], f"choose from {', '.join(LOGGERS)}")
+    ck = c["callbacks"]["checkpoint"]
+    need(ck["save_top_k"] >= -1, "callbacks.checkpoint.save_top_k", ck["save_top_k"],
+         "must be >= -1 (-1 keeps every checkpoint, 0 none)")
+    need(ck["every_n_train_steps"] is None or ck["every_n_train_steps"] >= 0,
+         "callbacks.checkpoint.every_n_train_steps", ck["every_n_train_steps"], "null, 0 (off) or >= 1")
+    ckpt_path = c.get("ckpt_path")
+    if ckpt_path not in (None, "last") and Path(ckpt_path).is_file():
+        # a corrupt file fails here, not in Lightning's restore after the dataset is prepared
+        from .model.system import CheckpointMismatch, read_checkpoint_hparams
+        try:
+            read_checkpoint_hparams(ckpt_path)
+        except CheckpointMismatch as e:
+            raise ConfigError(f"ckpt_path={ckpt_path!r}: {e}") from e
     a = c["ablation"]
     need(a["name"] in ABLATIONS, "ablation.name", a["name"], f"choose from {', '.join(ABLATIONS)}")
     cl = c.get("closed_loop") or {}
@@ -99,7 +112,9 @@ def check_config(c: dict) -> None:
         try:
             _closed_loop_spec(c).check(need_model=False)
         except EvalConfigError as e:
-            raise ConfigError(f"closed_loop.{e}") from e
+            msg = str(e)  # EvalSpec names evaluate's key, scenario; here it is closed_loop.scenarios
+            msg = "scenarios=" + msg[len("scenario="):] if msg.startswith("scenario=") else msg
+            raise ConfigError(f"closed_loop.{msg}") from e
         need(cl.get("every_n_epochs") is None or cl["every_n_epochs"] >= 1, "closed_loop.every_n_epochs",
              cl.get("every_n_epochs"), "null or >= 1")
 

@@ -95,6 +95,13 @@ class EvalSpec:
                  f"drivers {learned} need a trained checkpoint: ckpt=<run dir>/checkpoints/last.ckpt "
                  f"(or evaluate drivers=[dwa,oracle] without one)")
             need(Path(self.ckpt).is_file(), "ckpt", self.ckpt, "no such file")
+        if self.ckpt is not None and self.module is None and need_model and (learned or "oracle" in self.drivers):
+            # a corrupt or truncated file fails here, not as an error row in every episode
+            from observenet.model.system import CheckpointMismatch, read_checkpoint_hparams
+            try:
+                read_checkpoint_hparams(self.ckpt)
+            except (CheckpointMismatch, FileNotFoundError) as exc:
+                raise EvalConfigError(f"ckpt={self.ckpt!r}: {exc}") from exc
         need(self.module is None or self.workers == 1, "workers", self.workers,
              "an in-memory module runs in this process: workers=1 (or pass ckpt=)")
 
