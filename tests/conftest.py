@@ -13,6 +13,15 @@ def compose_train(overrides):
         return compose("train", overrides=overrides)
 
 
+def message_chain(exc: BaseException) -> str:
+    """An exception's message with those of its causes, one per line."""
+    parts = []
+    while exc is not None:
+        parts.append(str(exc))
+        exc = exc.__cause__ or exc.__context__
+    return "\n".join(parts)
+
+
 def as_dict(cfg):
     return OmegaConf.to_container(cfg, resolve=True)
 

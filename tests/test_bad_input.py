@@ -38,7 +38,7 @@ from sim_pybullet import rollout as rollout_mod
 from sim_pybullet.config import CONF_DIR
 from sim_pybullet.scenarios import SCENARIOS
 
-from conftest import as_dict, compose_train, tiny_cfg
+from conftest import as_dict, compose_train, message_chain, tiny_cfg
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,14 +46,6 @@ ROOT = Path(__file__).resolve().parents[1]
 def compose_conf(name: str, overrides: list[str]):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose(name, overrides=overrides)
-
-
-def message_chain(exc: BaseException) -> str:
-    parts = []
-    while exc is not None:
-        parts.append(str(exc))
-        exc = exc.__cause__ or exc.__context__
-    return "\n".join(parts)
 
 
 class WorkStarted(AssertionError):

@@ -17,20 +17,14 @@ from sim_pybullet.config import CONF_DIR, ConfigError, make_config, validate
 from sim_pybullet.rollout import DRIVERS, rollout
 from sim_pybullet.scenarios import SCENARIOS
 
+from conftest import message_chain
+
 OPTIONS = ("all", *SCENARIOS)
 
 
 def compose_rollout(overrides: list[str], hydra_config: bool = False):
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose("rollout", overrides=overrides, return_hydra_config=hydra_config)
-
-
-def message_chain(exc: BaseException) -> str:
-    parts = []
-    while exc is not None:
-        parts.append(str(exc))
-        exc = exc.__cause__ or exc.__context__
-    return "\n".join(parts)
 
 
 def test_scenario_group_matches_the_scenarios():
