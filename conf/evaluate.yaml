@@ -20,6 +20,7 @@ video: false               # an MP4 per episode: grid, predictions, candidates, 
 max_ticks: null            # cut every episode after this many 0.1 s ticks (smoke tests)
 lidar_noise_std_m: 0.02    # m, as in the dataset
 oracle_horizon_s: null     # s; null: the checkpoint's horizon, or 5 s without one
+real_time: false           # true: NMPC solves also cut at 50 ms of wall/CPU time, as on a car (results then depend on load)
 
 hydra:
   run:

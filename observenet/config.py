@@ -144,6 +144,7 @@ class EvaluateConfig:
     max_ticks: Optional[int] = None  # cut episodes short (smoke tests)
     lidar_noise_std_m: float = 0.02
     oracle_horizon_s: Optional[float] = None  # null: the checkpoint's horizon, else 5 s
+    real_time: bool = False  # true: NMPC solves also bounded by wall/CPU time (results then depend on load)
 
 
 @dataclass

@@ -177,3 +177,10 @@ def test_the_ablation_sweep_composes_with_both_launchers(launcher, target):
     assert target in cfg.hydra.launcher._target_.lower()
     assert cfg.hydra.sweeper.params.study == "h1s,h2s,h5s,h10s,h20s,next_state_only"
     assert cfg.hydra.callbacks.sweep_summary._target_ == "observenet.eval.sweep.SweepSummary"
+
+
+def test_evaluation_nmpc_is_bounded_by_iterations_unless_real_time():
+    # a wall-clock limit turns a slow solve on a loaded machine into a fallback: not reproducible
+    assert closed_loop.make_driver("dwa").nmpc.config.max_solve_time_s is None
+    assert closed_loop.make_driver("oracle").nmpc.config.max_solve_time_s is None
+    assert closed_loop.make_driver("dwa", real_time=True).nmpc.config.max_solve_time_s == 0.05

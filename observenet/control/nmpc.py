@@ -111,7 +111,7 @@ class NMPCConfig:
     w_steer_rate_per_radps2: float = 1.0
     terminal_factor: float = 3.0
     max_iter: int = 100
-    max_solve_time_s: float = 0.05
+    max_solve_time_s: float | None = 0.05  # None: bounded by max_iter only (reproducible)
     tol: float = 1e-6
     acceptable_tol: float = 1e-4
     warm_start_duals: bool = True
@@ -135,6 +135,8 @@ class NMPCConfig:
         if int(self.max_iter) != self.max_iter or self.max_iter < 0:
             raise ValueError(f"NMPCConfig.max_iter must be an integer >= 0, got {self.max_iter}")
         for name in ("max_solve_time_s", "tol", "acceptable_tol"):
+            if name == "max_solve_time_s" and self.max_solve_time_s is None:
+                continue
             if not getattr(self, name) > 0:
                 raise ValueError(f"NMPCConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.solver not in ("ipopt", "sqpmethod"):
@@ -294,11 +296,12 @@ class NMPC:
                 "print_time": False, "error_on_fail": False, "record_time": True,
                 "ipopt.print_level": 0, "ipopt.sb": "yes",
                 "ipopt.max_iter": int(cfg.max_iter),
-                "ipopt.max_cpu_time": float(cfg.max_solve_time_s),
-                "ipopt.max_wall_time": float(cfg.max_solve_time_s),
                 "ipopt.tol": float(cfg.tol), "ipopt.acceptable_tol": float(cfg.acceptable_tol),
                 "ipopt.acceptable_iter": 5,
             }
+            if cfg.max_solve_time_s is not None:
+                opts.update({"ipopt.max_cpu_time": float(cfg.max_solve_time_s),
+                             "ipopt.max_wall_time": float(cfg.max_solve_time_s)})
             if cfg.warm_start_duals:
                 opts.update({"ipopt.warm_start_init_point": "yes",
                              "ipopt.warm_start_bound_push": 1e-6,

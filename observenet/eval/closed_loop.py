@@ -65,6 +65,10 @@ class EvalSpec:
     lidar_noise_std_m: float = 0.02  # m, as in the dataset
     oracle_horizon_s: float | None = None  # None: the checkpoint's horizon, else 5 s
     scenario_params: dict[str, Any] = field(default_factory=dict)  # builder keyword overrides
+    # False: NMPC solves bounded by their iteration count only, so a loaded machine cannot
+    # change the metrics (IPOPT's time limit turns a slow solve into a fallback); True: also by
+    # NMPCConfig.max_solve_time_s of wall and CPU time, as a car's controller would be.
+    real_time: bool = False
     module: Any = None
 
     def check(self, *, need_model: bool = True) -> None:
@@ -120,14 +124,17 @@ def _load_module(ckpt: str):
     return module
 
 
-def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None):
+def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False):
     """A fresh driver by registry name; ``module`` is the trained ObserveNetModule of the learned
-    drivers (its grid, history and frame spacing set the drivers' own)."""
+    drivers (its grid, history and frame spacing set the drivers' own); ``real_time``: see
+    ``EvalSpec.real_time``."""
     from observenet import drivers as d
+    from observenet.control import NMPCConfig
     from sim_pybullet.runner import ReferenceDriver
 
-    grid = module.grid if module is not None else None
-    kw = {"grid": grid} if grid is not None else {}
+    kw: dict[str, Any] = {} if real_time else {"nmpc": NMPCConfig(max_solve_time_s=None)}
+    if module is not None:
+        kw["grid"] = module.grid
     if name == "dwa":
         return d.DWADriver(**kw)
     if name == "reference":
@@ -175,7 +182,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         module = spec.module
         if module is None and driver_name in LEARNED_DRIVERS + ("oracle",) and spec.ckpt:
             module = _load_module(str(spec.ckpt))
-        driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s)
+        driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time)
         lidar = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
                             region=perception_ray_region(PerceptionConfig()))
         video = None
