@@ -234,10 +234,6 @@ def _csv_value(v):
     return v
 
 
-def _spawn_worker(args):
-    return run_one(*args)
-
-
 def _rss_mb() -> float:
     """Resident memory of this process (Linux /proc), MB; nan elsewhere."""
     try:
@@ -285,7 +281,7 @@ def evaluate(spec: EvalSpec, *, progress: bool = True,
         import multiprocessing as mp
 
         with ProcessPoolExecutor(spec.workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(_spawn_worker, (*ep, spec)) for ep in todo]
+            futures = [pool.submit(run_one, *ep, spec) for ep in todo]
             for fut in as_completed(futures):
                 done(fut.result())
     bar.close()

@@ -30,15 +30,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-# --------------------------------------------------------------------------- columns
+from .metrics import FALLBACK_KEYS, METRIC_KEYS
 
-# The spec's metric keys (observenet.eval.metrics.METRIC_KEYS), used when metrics.py is absent.
-_FALLBACK_METRIC_KEYS: tuple[str, ...] = (
-    "collisions", "e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2", "e_delta_rad",
-    "completion_pct", "route_completed", "min_gap_m", "min_ttc_s",
-    "nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks", "tick_ms_median", "tick_ms_p95",
-)
-_FALLBACK_SERIES_KEYS: tuple[str, ...] = ("e_ct", "e_phi", "e_a", "e_delta")
+# --------------------------------------------------------------------------- columns
 
 INT_COLUMNS = frozenset({"seed", "collisions", "nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks"})
 BOOL_COLUMNS = frozenset({"route_completed"})
@@ -49,28 +43,10 @@ FLOAT_COLUMNS = frozenset({"e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2", "
 META_COLUMNS = ("scenario", "seed", "driver", "end_reason", "video", "error")
 EXTRA_NUMERIC = ("duration_s", "wall_s")  # aggregated like metrics
 TICK_KEYS = ("tick_ms_median", "tick_ms_p95")  # aggregated as a median over episodes
-FALLBACK_KEYS = ("nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks")
 DRIVER_ORDER = ("dwa", "observenet", "no_kalman", "next_state_only", "oracle")
 DRIVER_COLOURS = {"dwa": "#d62728", "observenet": "#1f5fbf", "no_kalman": "#ff7f0e",
                   "next_state_only": "#9467bd", "oracle": "#2ca02c", "reference": "#7f7f7f"}
 _OTHER_COLOURS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#393b79", "#637939")
-
-
-def metric_keys() -> tuple[str, ...]:
-    """``observenet.eval.metrics.METRIC_KEYS`` if importable, else the spec's list."""
-    try:
-        from .metrics import METRIC_KEYS  # noqa: PLC0415 (lazy: metrics.py may not exist yet)
-        return tuple(METRIC_KEYS)
-    except Exception:  # noqa: BLE001
-        return _FALLBACK_METRIC_KEYS
-
-
-def series_keys() -> tuple[str, ...]:
-    try:
-        from .metrics import SERIES_KEYS  # noqa: PLC0415
-        return tuple(SERIES_KEYS)
-    except Exception:  # noqa: BLE001
-        return _FALLBACK_SERIES_KEYS
 
 
 def _parse_generic(text: str) -> Any:
@@ -219,7 +195,7 @@ def _seed_text(seeds: Iterable[int]) -> str:
 def _metric_columns(rows: Sequence[dict]) -> list[str]:
     """The metric columns to aggregate: the metric keys, duration/wall time, and any other numeric
     column the rows have."""
-    keys = [k for k in metric_keys()]
+    keys = list(METRIC_KEYS)
     keys += [k for k in EXTRA_NUMERIC if k not in keys]
     seen = set(keys) | set(META_COLUMNS)
     for r in rows:
@@ -935,6 +911,6 @@ def _summary_markdown(rows: Sequence[dict], override_keys: Sequence[str]) -> str
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["aggregate", "fmt_mean_std", "fmt_num", "metric_keys", "parse_horizon", "plot_fig8",
-           "plot_trajectories", "read_episodes", "results_markdown", "series_keys", "series_path",
+__all__ = ["aggregate", "fmt_mean_std", "fmt_num", "parse_horizon", "plot_fig8",
+           "plot_trajectories", "read_episodes", "results_markdown", "series_path",
            "summarise_sweep", "write_report", "write_results"]
