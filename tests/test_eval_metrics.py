@@ -226,6 +226,7 @@ def test_collisions_and_counters():
     m = M.episode_metrics(log, {"nmpc_fallbacks": 3, "profile_fallbacks": 1.0})
     assert tuple(m) == M.METRIC_KEYS
     assert m["collisions"] == 3 and isinstance(m["collisions"], int)
+    assert m["static_collisions"] == 1  # the cone: counted apart from N_C
     assert m["completion_pct"] == pytest.approx(80.0)
     assert m["route_completed"] is False
     assert m["min_gap_m"] == 0.0
@@ -240,8 +241,8 @@ def test_collisions_and_counters():
 
 def test_metric_keys_follow_the_spec():
     assert M.METRIC_KEYS == (
-        "collisions", "e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2", "e_delta_rad",
-        "completion_pct", "route_completed", "min_gap_m", "min_ttc_s", "nmpc_fallbacks",
+        "collisions", "static_collisions", "e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2",
+        "e_delta_rad", "completion_pct", "route_completed", "min_gap_m", "min_ttc_s", "nmpc_fallbacks",
         "planner_fallbacks", "profile_fallbacks", "tick_ms_median", "tick_ms_p95")
     assert M.SERIES_KEYS == ("e_ct", "e_phi", "e_a", "e_delta")
 

@@ -10,7 +10,7 @@ import pytest
 
 from observenet.eval import report
 
-COLUMNS = ["scenario", "seed", "driver", "collisions", "e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2",
+COLUMNS = ["scenario", "seed", "driver", "collisions", "static_collisions", "e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2",
            "e_delta_rad", "completion_pct", "route_completed", "min_gap_m", "min_ttc_s", "nmpc_fallbacks",
            "planner_fallbacks", "profile_fallbacks", "tick_ms_median", "tick_ms_p95", "end_reason",
            "duration_s", "wall_s", "video", "error"]
@@ -29,7 +29,7 @@ EPISODES = [
 
 
 def _row(sc, seed, drv, nc, ect, ephi, ea, ed, comp, gap, ttc, fb, tick, error=""):
-    r = dict(scenario=sc, seed=seed, driver=drv, collisions=nc, e_ct_m=ect, e_phi_rad=ephi,
+    r = dict(scenario=sc, seed=seed, driver=drv, collisions=nc, static_collisions=seed % 2, e_ct_m=ect, e_phi_rad=ephi,
              e_heading_rad=ephi / 2, e_a_mps2=ea, e_delta_rad=ed, completion_pct=comp,
              route_completed=comp == 100.0, min_gap_m=gap, min_ttc_s=ttc, nmpc_fallbacks=fb,
              planner_fallbacks=0, profile_fallbacks=0, tick_ms_median=tick, tick_ms_p95=2 * tick,
@@ -131,6 +131,7 @@ def test_aggregate_numbers(tmp_path):
     assert ob["min_gap_m_mean"] == pytest.approx(3.0) and ob["min_gap_m_min"] == pytest.approx(2.0)
     dwa = _by(agg, "overtake", "dwa")
     assert dwa["collisions"] == 3 and dwa["episodes_with_collision"] == 2 and dwa["errors"] == 0
+    assert dwa["static_collisions"] == 1  # summed apart from N_C
     assert dwa["completion_pct_mean"] == pytest.approx(70.0)
     assert dwa["completion_pct_std"] == pytest.approx(np.std([40.0, 100.0, 70.0]))
     assert dwa["route_completed_mean"] == pytest.approx(1 / 3)
@@ -188,7 +189,7 @@ def test_write_results_csv_and_md(tmp_path):
     assert "**0.0020 ± 0.00082** / 0.0030 ± 0.00082" in ob
     assert "0.0070 ± 0.0016 / **0.0020 ± 0.00082**" in dwa
     assert "| **100 ± 0** |" in ob and "| 70.0 ± 24.5 |" in dwa
-    assert "| 2/3 |" in dwa and "| 0/3 |" in ob  # collided episodes
+    assert "| 2/3 | 1 |" in dwa and "| 0/3 | 1 |" in ob  # collided episodes, static hits (seed 1)
     assert "| 3.0 (2.0) |" in ob  # min gap mean (worst)
     assert "| 12.0 (p95 24.0) |" in ob  # tick ms
     # opposite: both completed 100 %: nothing bold in C_100%

@@ -30,8 +30,8 @@ DEFAULT_TTC_RADIUS_M = _DEFAULT_PARAMS.width_m / 2.0
 # The state is the rear axle; the disc sits on the body centre, this far ahead of it.
 DEFAULT_CENTRE_OFFSET_M = _DEFAULT_PARAMS.centre_offset_m
 
-METRIC_KEYS = ("collisions", "e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2", "e_delta_rad",
-               "completion_pct", "route_completed", "min_gap_m", "min_ttc_s",
+METRIC_KEYS = ("collisions", "static_collisions", "e_ct_m", "e_phi_rad", "e_heading_rad",
+               "e_a_mps2", "e_delta_rad", "completion_pct", "route_completed", "min_gap_m", "min_ttc_s",
                "nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks",
                "tick_ms_median", "tick_ms_p95")
 SERIES_KEYS = ("e_ct", "e_phi", "e_a", "e_delta")
@@ -240,6 +240,7 @@ def episode_metrics(log: EpisodeLog, stats: Mapping[str, float] | None = None, *
     tick_ms = np.asarray(log.tick_s, dtype=float) * 1e3
     out: dict[str, float | int | bool] = {
         "collisions": int(log.collisions),
+        "static_collisions": int(log.static_collisions),  # barriers, buildings, parked cars
         "e_ct_m": _mean_abs(ser["e_ct"]),
         "e_phi_rad": _mean_abs(ser["e_phi"]),
         "e_heading_rad": _mean_abs(ser["e_heading"]),

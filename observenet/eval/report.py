@@ -34,7 +34,7 @@ from .metrics import FALLBACK_KEYS, METRIC_KEYS
 
 # --------------------------------------------------------------------------- columns
 
-INT_COLUMNS = frozenset({"seed", "collisions", "nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks"})
+INT_COLUMNS = frozenset({"seed", "collisions", "static_collisions", "nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks"})
 BOOL_COLUMNS = frozenset({"route_completed"})
 STR_COLUMNS = frozenset({"scenario", "driver", "end_reason", "video", "error", "job", "job_dir", "status",
                          "overrides", "ablation", "horizon", "seeds", "source"})
@@ -241,8 +241,10 @@ def aggregate(rows: Sequence[dict]) -> list[dict[str, Any]]:
         coll = _values(ok, "collisions")
         agg["collisions"] = int(sum(coll))
         agg["episodes_with_collision"] = int(sum(1 for c in coll if c > 0))
+        if "static_collisions" in metrics:  # absent from episodes.csv files of older versions
+            agg["static_collisions"] = int(sum(_values(ok, "static_collisions")))
         for key in metrics:
-            if key == "collisions":
+            if key in ("collisions", "static_collisions"):
                 continue
             vals = _values(ok, key)
             if key in TICK_KEYS:
@@ -374,7 +376,7 @@ def results_markdown(agg: Sequence[dict]) -> str:
     best = _best_sets(agg)
     lines = ["# Closed-loop evaluation (Table I)", "", _seeds_header(agg), ""]
     head = ["Scenario", "Algorithm", "N_C", "e_ct [m]", "e_phi [rad]", "e_a [m/s²] / e_delta [rad]",
-            "C_100% [%]", "min gap [m] mean (min)", "collided episodes", "fallbacks", "tick ms",
+            "C_100% [%]", "min gap [m] mean (min)", "collided episodes", "static hits", "fallbacks", "tick ms",
             "episodes"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "|".join([":---", ":---"] + ["---:"] * (len(head) - 2)) + "|")
@@ -394,6 +396,8 @@ def results_markdown(agg: Sequence[dict]) -> str:
         if gap != "–":
             gap = f"{gap} ({fmt_num(r.get('min_gap_m_min'))})"
         collided = "–" if none else f"{r.get('episodes_with_collision', 0)}/{r.get('valid', 0)}"
+        st = r.get("static_collisions")
+        st = "–" if st is None or none else str(st)
         fb = r.get("fallbacks_total")
         fb = "–" if fb is None or none else str(fb)
         tick = fmt_num(r.get("tick_ms_median"), sig=3)
@@ -404,13 +408,14 @@ def results_markdown(agg: Sequence[dict]) -> str:
             ep += f" ({r['errors']} error{'s' if r['errors'] != 1 else ''})"
         cells = [sc, r["driver"], _bold(nc, "N_C" in b), _bold(ect, "e_ct" in b), _bold(ephi, "e_phi" in b),
                  f"{_bold(ea, 'e_a' in b)} / {_bold(ed, 'e_delta' in b)}", _bold(comp, "C" in b),
-                 gap, collided, fb, tick, ep]
+                 gap, collided, st, fb, tick, ep]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("e_ct: mean |cross-track error| (eq. 9); e_phi: mean |phi - phi_d + v/L delta| (eq. 10); "
                  "e_a / e_delta: mean |consecutive difference| of the commanded acceleration and steering "
                  "angle (eq. 11); C_100%: route completion. min gap: closest distance to another vehicle, "
-                 "mean over seeds (worst seed); fallbacks: NMPC + planner + profile fallbacks summed over "
+                 "mean over seeds (worst seed); static hits: contacts with barriers, buildings and parked cars "
+                 "(not in N_C, which counts other participants), summed over the seeds; fallbacks: NMPC + planner + profile fallbacks summed over "
                  "the seeds; tick ms: median (p95) of the driver's per-tick time, median over episodes.")
     return "\n".join(lines) + "\n"
 
