@@ -523,3 +523,65 @@ def test_profile_never_crashes_and_respects_limits_when_feasible(seed, n, v0, sp
     elif pr.fallback:  # the stated conservative profile: monotone ramp at the limits
         a = (pr.v_mps[1:] ** 2 - pr.v_mps[:-1] ** 2) / (2 * np.diff(pr.s_m))
         assert a.max() <= LIM.max_accel_mps2 * (1 + 1e-6) and a.min() >= -LIM.max_decel_mps2 * (1 + 1e-6)
+
+
+# -- dead ends: the latest-contact fallback, chained steps that change lanes ----------------------
+def corridor(y_low_m: float, y_high_m: float) -> list[np.ndarray]:
+    """Two 1 m thick walls along x: below ``y_low_m`` and above ``y_high_m``."""
+    return [np.array([[-20.0, y0], [80.0, y0], [80.0, y0 + d], [-20.0, y0 + d]])
+            for y0, d in ((y_low_m, -1.0), (y_high_m, 1.0))]
+
+
+def test_latest_fallback_meets_a_head_on_car_no_sooner_and_no_faster_than_braking():
+    dwa = DWAPlanner()
+    walls = corridor(-2.6, 2.6)  # one lane, no way around the oncoming car
+    ts = np.arange(0.0, 3.01, 0.5)
+    fields = np.stack([dwa.distance_field(rasterise_footprints(
+        np.stack([box(20.0 - 10.0 * t, 0.0, math.pi)] + walls), (0, 0, 0), SPEC)) for t in ts])
+    out = {}
+    for mode in ("brake", "latest"):
+        res = dwa.plan_in_time(12.0, fields, ts, straight_path(), delta_rad=0.05, fallback=mode)
+        assert res.fallback and res.n_feasible == 0
+        clear = dwa._clearance(res.trajectory.states[None], fields, ts, 0.0)[0]
+        hit = int(np.argmax(clear < dwa.config.collision_margin_m))
+        out[mode] = (hit, res.trajectory.states[hit + 1, 2], res)
+    assert out["latest"][0] >= out["brake"][0]
+    assert out["latest"][1] <= out["brake"][1] + 1e-9  # not a faster impact than the stop
+    assert out["latest"][2].best_index >= 0 and out["brake"][2].best_index == -1
+    with pytest.raises(ValueError, match="fallback"):
+        dwa.plan_in_time(12.0, fields, ts, straight_path(), fallback="swerve")
+
+
+def test_chained_steps_change_lanes_where_single_arcs_cannot():
+    from observenet.planning.temporal import TemporalConfig
+
+    # A stopped car in the ego's lane of a two-lane road with walls 0.7 m beyond the lanes: a
+    # constant-curvature arc that clears the car runs into the far wall within 3 s, so plain
+    # DWA (and chained steps each checked over 3 s) can only stop behind it. Path weight 0.3:
+    # passing is then worth more than waiting (with the default weights both planners wait).
+    car = box(30.0, 0.0, 0.0)
+    grid = rasterise_footprints(np.stack([car] + corridor(-2.6, 7.0)), (0, 0, 0), SPEC)
+    pred = np.stack([grid] * 10).astype(np.float32)
+    dwa = DWAPlanner(DWAConfig(path_weight_per_m=0.3, path_cost_cap_m=4.0))
+    kw = dict(state=10.0, delta_rad=0.0, past_grids=np.stack([grid, grid]))
+    old = TemporalPlanner(TemporalConfig(step_check_s=None, alternatives=0, fallback="brake"), dwa).plan(
+        pred, straight_path(), 0.5, **kw)
+    new = TemporalPlanner(TemporalConfig(), dwa).plan(pred, straight_path(), 0.5, **kw)
+    assert old.frames[-1, 0] < 25.0  # stopped behind the car (its rear at 28 m)
+    assert new.n_fallback == 0 and new.frames[-1, 0] > 32.0  # past the car's front ...
+    assert new.desired.states[:, 1].max() > 3.0  # ... in the other lane
+    walls = corridor(-2.6, 7.0)
+    assert not any(overlap(b, o) for b in ego_boxes(new.desired) for o in [car] + walls)
+    check_dynamics(new.desired)
+
+
+def test_alternatives_cost_nothing_while_no_step_is_blocked():
+    from observenet.planning.temporal import TemporalConfig
+
+    grid = rasterise_footprints(box(20.0, 6.0, 0.0)[None], (0, 0, 0), SPEC).astype(np.float32)
+    pred = np.stack([grid] * 10)
+    greedy = TemporalPlanner(TemporalConfig(alternatives=0)).plan(pred, straight_path(), 0.5, state=10.0,
+                                                                   past_grids=grid[None])
+    res = TemporalPlanner().plan(pred, straight_path(), 0.5, state=10.0, past_grids=grid[None])
+    assert res.alternatives_tried == 0 and res.n_fallback == greedy.n_fallback == 0
+    assert np.array_equal(res.frames, greedy.frames)

@@ -77,6 +77,11 @@ class DWAConfig:
     speed_weight_per_mps: float = 0.5
     obstacle_weight: float = 2.0  # at zero clearance beyond the margin: 2 m of path deviation
     steer_change_weight_per_rad: float = 2.0  # 0.1 rad of steering change = 0.2 m of deviation
+    # With plan_in_time's check_time_s: a candidate free only over check_time_s (it meets an
+    # obstacle later) costs this much more, 3 m of path deviation: one free over all of
+    # sim_time_s wins unless the other is much better (a pass that a single arc cannot make;
+    # 10 would make waiting behind a stopped car always win, 1 drives on toward obstacles).
+    late_contact_cost: float = 3.0
 
     def __post_init__(self) -> None:
         positive = ("sim_time_s", "dt_s", "window_s", "target_speed_mps", "max_lat_accel_mps2",
@@ -90,7 +95,8 @@ class DWAConfig:
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"DWAConfig.{name} must be an integer >= 1, got {value!r}")
         for name in ("collision_margin_m", "path_weight_per_m", "goal_weight_per_m",
-                     "speed_weight_per_mps", "obstacle_weight", "steer_change_weight_per_rad"):
+                     "speed_weight_per_mps", "obstacle_weight", "steer_change_weight_per_rad",
+                     "late_contact_cost"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"DWAConfig.{name} must be a finite number >= 0, got {value!r}")
@@ -116,7 +122,8 @@ class DWAResult:
     costs: (S,) total cost, +inf where infeasible; cost_terms: (S,) each, unweighted.
     feasible: (S,) bool; n_feasible; clearance_m: (S,) smallest disc clearance over the
       candidate (beyond the disc radius, before the margin).
-    fallback: True when nothing was feasible and the braking fallback was returned.
+    fallback: True when nothing was feasible and a fallback was returned (see
+      ``plan_in_time``'s ``fallback``).
     """
 
     trajectory: Trajectory
@@ -131,7 +138,7 @@ class DWAResult:
     n_feasible: int = 0
     clearance_m: np.ndarray = field(default=None, repr=False)
     fallback: bool = False
-    best_index: int = -1  # index into samples, -1 for the fallback
+    best_index: int = -1  # index into samples, -1 for the braking fallback
 
 
 # -- footprint and obstacle field -----------------------------------------------------------------
@@ -378,7 +385,8 @@ class DWAPlanner:
 
     def plan_in_time(self, state, obstacle_distance: np.ndarray, frame_times_s, path_xy, *,
                      delta_rad: float = 0.0, t0_s: float = 0.0, target_speed_mps: float | None = None,
-                     prior: StatePrior | None = None) -> DWAResult:
+                     prior: StatePrior | None = None, fallback: str = "brake",
+                     check_time_s: float | None = None) -> DWAResult:
         """Plan against a time-varying obstacle field (space-time checking).
 
         obstacle_distance: (F, H, W) distance fields (m, ``obstacle_distance_field``) at
@@ -386,7 +394,18 @@ class DWAPlanner:
         t0_s: the time of ``state``: candidate state k is checked against the field at
           ``t0_s + k dt_s``, interpolated linearly between the two nearest frames (held
           beyond the last). Other arguments as in ``plan``.
+        fallback: what to return when no candidate is feasible: ``"brake"`` (the classic DWA:
+          brake at the limit, steering held) or ``"latest"`` (of the candidates, braking ones
+          included, whose first violation of the margin comes latest, within one step, the
+          slowest there; then the cheapest): against a moving obstacle the held-steering stop
+          is often not the latest contact.
+        check_time_s: a candidate is feasible if it keeps the margin over its first
+          ``check_time_s`` (default: all of ``sim_time_s``); a later contact adds
+          ``late_contact_cost``. For a caller that plans a continuation from the candidate's state at
+          or before that time (the temporal planner's chained steps).
         """
+        if fallback not in ("brake", "latest"):
+            raise ValueError(f"fallback must be 'brake' or 'latest', got {fallback!r}")
         cfg, lim = self.config, self.limits
         start = self._start(state)
         fields = np.asarray(obstacle_distance, dtype=np.float32)
@@ -410,27 +429,41 @@ class DWAPlanner:
         samples = self._window(start[2], delta0)
         samples = np.concatenate([samples, [[lim.min_speed_mps, delta0]]])  # the fallback, last
         states, deltas = self._simulate(start, delta0, samples)
-        min_clear = self._min_clearance(states, fields, ft, t0_s)  # (S,)
-        feasible = min_clear >= cfg.collision_margin_m
+        clear_t = self._clearance(states, fields, ft, t0_s)  # (S, T)
+        min_clear = clear_t.min(axis=1)
+        if check_time_s is None:
+            feasible = min_clear >= cfg.collision_margin_m
+        else:
+            n_check = min(max(int(round(check_time_s / cfg.dt_s)), 1), clear_t.shape[1])
+            feasible = clear_t[:, :n_check].min(axis=1) >= cfg.collision_margin_m
         terms = self._cost_terms(start, delta0, samples, states, path, v_pref, min_clear, t0_s, prior)
         weights = {"path": cfg.path_weight_per_m, "goal": cfg.goal_weight_per_m,
                    "speed": cfg.speed_weight_per_mps, "obstacle": cfg.obstacle_weight,
                    "steer": cfg.steer_change_weight_per_rad,
                    "prior": prior.weight_per_m if prior is not None else 0.0}
         total = sum(weights[k] * terms[k] for k in terms)
+        if check_time_s is not None:
+            total = total + cfg.late_contact_cost * (min_clear < cfg.collision_margin_m)
 
         n = len(samples) - 1  # the real samples; the last row is the fallback
         feasible_s = feasible[:n]
         costs = np.where(feasible_s, total[:n], np.inf)
-        fallback = not feasible_s.any()
-        best = n if fallback else int(np.argmin(costs))
+        is_fallback = not feasible_s.any()
+        best = int(np.argmin(costs)) if not is_fallback else n
+        if is_fallback and fallback == "latest":
+            first_hit = np.argmax(clear_t < cfg.collision_margin_m, axis=1)  # (S,) step index
+            # Within one step of the latest contact, the slowest at its contact (head-on, the
+            # contact time hardly depends on the ego's choice, its speed does), then the cheapest.
+            near = np.flatnonzero(first_hit >= first_hit.max() - 1)
+            v_hit = states[near, first_hit[near] + 1, 2]
+            best = int(near[np.lexsort((total[near], np.round(v_hit, 3)))[0]])
         traj = Trajectory(t0_s + self._t_rel, states[best], deltas[best], "ego")
         return DWAResult(trajectory=traj, v_target_mps=float(samples[best, 0]),
                          delta_target_rad=float(samples[best, 1]), samples=samples[:n],
                          candidates=states[:n], candidate_delta=deltas[:n], costs=costs,
                          cost_terms={k: v[:n] for k, v in terms.items()}, feasible=feasible_s,
                          n_feasible=int(feasible_s.sum()), clearance_m=min_clear[:n],
-                         fallback=bool(fallback), best_index=-1 if fallback else best)
+                         fallback=bool(is_fallback), best_index=best if best < n else -1)
 
     # -- steps ----------------------------------------------------------------------------------
     def _start(self, state) -> np.ndarray:
@@ -489,7 +522,11 @@ class DWAPlanner:
 
     def _min_clearance(self, states: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> np.ndarray:
         """(S,) smallest disc clearance (distance to obstacles minus the disc radius) over steps
-        1..T (the start state cannot be changed).
+        1..T (the start state cannot be changed)."""
+        return self._clearance(states, fields, ft, t0_s).min(axis=1)
+
+    def _clearance(self, states: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> np.ndarray:
+        """(S, T) smallest disc clearance at each of steps 1..T.
 
         The disc centres go straight to pixel coordinates: u = m01 (y + sin(phi) off) + m02,
         v = m10 (x + cos(phi) off) + m12. The heading's cos / sin are taken in float32 (about
@@ -512,7 +549,7 @@ class DWAPlanner:
         v += v_axle
         i0, i1, w = frame_weights(ft, t0_s + self._t_rel[1:])
         d = sample_fields_px(fields, u, v, i0, i1, w)  # (D, S, T)
-        return np.minimum.reduce(d, axis=0).min(axis=1) - self.disc_radius_m
+        return np.minimum.reduce(d, axis=0) - self.disc_radius_m
 
     def _cost_terms(self, start, delta0, samples, states, path: ReferencePath, v_pref, min_clear,
                     t0_s, prior) -> dict:

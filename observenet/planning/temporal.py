@@ -44,7 +44,7 @@ braking fallback and is counted in ``n_fallback``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -66,6 +66,22 @@ class TemporalConfig:
     # and ẑ decides between near-equal options (which side to pass, swerve or slow down);
     # obstacles are never traded against it (infeasible candidates are discarded first).
     prior_weight_per_m: float = 0.5
+    # A step with nothing feasible takes the candidate whose first contact comes latest
+    # ("latest"), not the classic DWA's held-steering stop ("brake"), which against an
+    # oncoming or cutting-in car is often the earliest contact of all.
+    fallback: str = "latest"
+    # Chaining greedy steps can drive into a dead end: step 1 takes the cheapest candidate
+    # free for sim_time_s, and a later step finds every candidate blocked. When that happens,
+    # up to this many other first steps (the cheapest feasible one of each kind: slower,
+    # steering left, right, holding) are chained too, and the chain with the fewest blocked
+    # steps wins (then the lowest cost). 0: greedy only. Costs nothing while no step is blocked.
+    alternatives: int = 4
+    # A constant-curvature DWA candidate cannot change lanes: an arc that clears a car ahead
+    # within 3 s keeps turning into the roadside. Chained steps are followed for one frame and
+    # then replaced by the next step's plan, so each needs to be free only this long (the last
+    # step: its whole sim_time_s); a step that leads into a dead end shows as blocked steps
+    # after it (see alternatives). None: every step checked over its whole sim_time_s.
+    step_check_s: float | None = 1.5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.predicted_occupied_threshold < 1.0:
@@ -75,6 +91,12 @@ class TemporalConfig:
             raise ValueError(f"TemporalConfig.static_min_frames must be an integer >= 1, got {self.static_min_frames!r}")
         if not (math.isfinite(self.prior_weight_per_m) and self.prior_weight_per_m >= 0):
             raise ValueError(f"TemporalConfig.prior_weight_per_m must be >= 0, got {self.prior_weight_per_m!r}")
+        if self.fallback not in ("brake", "latest"):
+            raise ValueError(f"TemporalConfig.fallback must be 'brake' or 'latest', got {self.fallback!r}")
+        if self.step_check_s is not None and not (math.isfinite(self.step_check_s) and self.step_check_s > 0):
+            raise ValueError(f"TemporalConfig.step_check_s must be null or > 0 s, got {self.step_check_s!r}")
+        if not (isinstance(self.alternatives, int) and self.alternatives >= 0):
+            raise ValueError(f"TemporalConfig.alternatives must be an integer >= 0, got {self.alternatives!r}")
 
 
 @dataclass(frozen=True)
@@ -82,7 +104,8 @@ class TemporalResult:
     """desired: z_d from t to t + K frame_dt_s every ``dwa.dt_s`` (ego frame at t, with
     steering). frames: (K, 4) z_d^{<t+1 .. t+K>}; frame_delta_rad: (K,) steering there.
     steps: the K per-step DWA results (candidates for plots). n_fallback: steps whose DWA found
-    nothing feasible. frame_times_s: (F,) times of the obstacle fields used."""
+    nothing feasible. frame_times_s: (F,) times of the obstacle fields used. alternatives_tried:
+    other first steps chained because the greedy chain was blocked (``TemporalConfig``)."""
 
     desired: Trajectory
     frames: np.ndarray
@@ -90,6 +113,7 @@ class TemporalResult:
     steps: tuple[DWAResult, ...]
     n_fallback: int
     frame_times_s: np.ndarray
+    alternatives_tried: int = 0
 
 
 def steering_from_states(states: np.ndarray, wheelbase_m: float, max_steer_rad: float) -> float:
@@ -202,19 +226,51 @@ class TemporalPlanner:
 
         # Eq. 7: step k from the state step k-1 reached, at time (k-1) dt_f.
         n_steps = max(n_pred, 1)
-        z, delta = start, float(delta_rad)
-        steps, segments, seg_delta, seg_t = [], [], [], []
-        frames, frame_delta = np.empty((n_steps, 4)), np.empty(n_steps)
-        dt = dwa.config.dt_s
-        t_seg_rel = np.arange(int(math.ceil(dt_f / dt - 1e-9))) * dt  # a segment's sample times
-        for k in range(n_steps):
-            t0 = k * dt_f
+
+        def plan_step(k: int, z: np.ndarray, delta: float) -> DWAResult:
             prior = None
             if zhat is not None and cfg.prior_weight_per_m > 0:  # ẑ^{<t+k..t+K>}
                 prior = StatePrior(prior_t[k:], zhat[k:, :2], cfg.prior_weight_per_m)
-            res = dwa.plan_in_time(z, fields, times, path, delta_rad=delta, t0_s=t0,
-                                   target_speed_mps=target_speed_mps, prior=prior)
+            return dwa.plan_in_time(z, fields, times, path, delta_rad=delta, t0_s=k * dt_f,
+                                    target_speed_mps=target_speed_mps, prior=prior,
+                                    fallback=cfg.fallback,
+                                    check_time_s=None if k == n_steps - 1 else cfg.step_check_s)
+
+        chain = self._chain(plan_step, n_steps, start, float(delta_rad), dt_f)
+        tried = 0
+        if cfg.alternatives and chain[0] > 0 and not chain[1][0].fallback:
+            for first in self._alternative_firsts(chain[1][0], start[2], float(delta_rad)):
+                alt = self._chain(plan_step, n_steps, start, float(delta_rad), dt_f, first=first)
+                tried += 1
+                if alt[:1] + alt[-1:] < chain[:1] + chain[-1:]:  # (blocked steps, cost)
+                    chain = alt
+                if chain[0] == 0:
+                    break
+        n_fallback, steps, segments, seg_delta, seg_t, frames, frame_delta, _ = chain
+        t_all = np.concatenate(seg_t + [[n_steps * dt_f]])
+        desired = Trajectory(t_all, np.concatenate(segments + [frames[-1:]]),
+                             np.concatenate(seg_delta + [frame_delta[-1:]]), "ego")
+        return TemporalResult(desired=desired, frames=frames, frame_delta_rad=frame_delta,
+                              steps=tuple(steps), n_fallback=n_fallback,
+                              frame_times_s=times, alternatives_tried=tried)
+
+    def _chain(self, plan_step, n_steps: int, z: np.ndarray, delta: float, dt_f: float,
+               first: DWAResult | None = None):
+        """Chain ``n_steps`` DWA steps, each followed for one frame (``first`` replaces step 1's
+        own choice). Returns (blocked steps, step results, segment states, segment steering,
+        segment times, (K, 4) frame states, (K,) frame steering, summed cost of the unblocked
+        steps)."""
+        dt = self.dwa.config.dt_s
+        t_seg_rel = np.arange(int(math.ceil(dt_f / dt - 1e-9))) * dt  # a segment's sample times
+        steps, segments, seg_delta, seg_t = [], [], [], []
+        frames, frame_delta = np.empty((n_steps, 4)), np.empty(n_steps)
+        cost = 0.0
+        for k in range(n_steps):
+            t0 = k * dt_f
+            res = first if (k == 0 and first is not None) else plan_step(k, z, delta)
             steps.append(res)
+            if not res.fallback:
+                cost += float(res.costs[res.best_index])
             # Follow the chosen candidate for one frame: its samples in [t0, t0 + dt_f) and the
             # end state at t0 + dt_f, in one interpolation.
             t_seg = t0 + t_seg_rel
@@ -224,9 +280,26 @@ class TemporalPlanner:
             seg_t.append(t_seg)
             z, delta = seg.states[-1].copy(), float(seg.delta_rad[-1])
             frames[k], frame_delta[k] = z, delta
-        t_all = np.concatenate(seg_t + [[n_steps * dt_f]])
-        desired = Trajectory(t_all, np.concatenate(segments + [frames[-1:]]),
-                             np.concatenate(seg_delta + [frame_delta[-1:]]), "ego")
-        return TemporalResult(desired=desired, frames=frames, frame_delta_rad=frame_delta,
-                              steps=tuple(steps), n_fallback=sum(r.fallback for r in steps),
-                              frame_times_s=times)
+        n_fallback = sum(r.fallback for r in steps)
+        return n_fallback, steps, segments, seg_delta, seg_t, frames, frame_delta, cost
+
+    def _alternative_firsts(self, res: DWAResult, v0_mps: float, delta0_rad: float):
+        """Other first steps than ``res``'s choice, cheapest first: the cheapest feasible
+        candidate of each kind (slower by > 1 m/s or not) x (steering left, right, holding,
+        0.02 rad apart), the chosen one's kind left out; at most ``alternatives``."""
+        ok = np.flatnonzero(res.feasible)
+        ok = ok[np.argsort(res.costs[ok], kind="stable")]
+        v_t, d_t = res.samples[ok, 0], res.samples[ok, 1]
+        kind = (v_t < v0_mps - 1.0) * 3 + np.sign(np.round((d_t - delta0_rad) / 0.02)).astype(int) + 1
+        seen = set(kind[ok == res.best_index].tolist())
+        out = []
+        for i, j in enumerate(ok):  # cost order: the first of each kind is its cheapest
+            if kind[i] in seen:
+                continue
+            seen.add(kind[i])
+            traj = Trajectory(self.dwa._t_rel.copy(), res.candidates[j], res.candidate_delta[j], "ego")
+            out.append(replace(res, trajectory=traj, v_target_mps=float(res.samples[j, 0]),
+                               delta_target_rad=float(res.samples[j, 1]), best_index=int(j)))
+            if len(out) == self.config.alternatives:
+                break
+        return out
