@@ -1,11 +1,17 @@
 """Structured-config schemas of observenet's command lines, registered in Hydra's ConfigStore
 so a wrong type fails at start-up naming the key; value checks happen in the typed objects the
-configs are turned into (``GridSpec``, ``PerceptionConfig``, ``GenerationSpec``)."""
+configs are turned into (``GridSpec``, ``PerceptionConfig``, ``GenerationSpec``) and, for what
+the schema cannot say (unknown ``+key`` overrides, the grid, the Lightning ``Trainer`` arguments, the
+checkpoint monitor), in the ``check_*`` functions at the end, which raise ``ConfigError`` with
+``<dotted key>=<value>: <what is allowed>``."""
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import math
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Mapping, NoReturn, Optional
 
 from hydra.core.config_store import ConfigStore
 
@@ -183,6 +189,242 @@ class TrainConfig:
     eval_scenarios: List[str] = field(default_factory=list)  # [] all; else the test windows of these
     run_dir: Optional[str] = None  # null: Hydra's output directory
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
+
+
+# -- value checks the schemas cannot express ---------------------------------------------------
+
+class ConfigError(ValueError):
+    """A config value that is out of range; the message is ``<dotted key>=<value>: <allowed>``."""
+
+
+def _fail(key: str, value, allowed: str) -> NoReturn:
+    raise ConfigError(f"{key}={value!r}: {allowed}")
+
+
+def _did_you_mean(name: str, known, prefix: str = "") -> str:
+    match = difflib.get_close_matches(name, list(known), n=1)
+    return f"; did you mean {prefix}{match[0]}?" if match else ""
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_keys(c: Mapping, schema: type, prefix: str = "") -> None:
+    """Keys of ``c`` that the dataclass ``schema`` lacks (Hydra lets ``+key=value`` add them to a
+    structured config, and nothing would read them); free-form ``Dict`` fields are not entered."""
+    known = [f.name for f in dataclasses.fields(schema)]
+    defaults = schema()
+    for name, value in c.items():
+        key = f"{prefix}{name}"
+        if name not in known:
+            hint = _did_you_mean(name, known, prefix)
+            if schema is TrainerConfig and name in _trainer_params():
+                hint = f"; pass Lightning's {name} as trainer.extra.{name}"
+            _fail(key, value, f"unknown key{hint} (keys: {', '.join(known)})")
+        sub = getattr(defaults, name)
+        if dataclasses.is_dataclass(sub) and isinstance(value, Mapping):
+            check_keys(value, type(sub), f"{key}.")
+
+
+def check_grid(grid: Mapping, key: str = "grid"):
+    """``GridSpec(**grid)`` with the errors naming ``<key>.<field>``; returns the GridSpec."""
+    from .perception import GridSpec
+
+    known = {f.name: f.default for f in dataclasses.fields(GridSpec)}
+    for name, value in grid.items():
+        if name not in known:
+            _fail(f"{key}.{name}", value,
+                  f"unknown key{_did_you_mean(name, known, f'{key}.')} (keys: {', '.join(known)})")
+    g = {**known, **grid}
+    for name in ("size_m", "resolution_m"):
+        if not (_is_number(g[name]) and g[name] > 0):
+            _fail(f"{key}.{name}", g[name], "must be > 0 m")
+    if not _is_number(g["forward_offset_m"]):
+        _fail(f"{key}.forward_offset_m", g["forward_offset_m"], "must be a finite number of m")
+    try:
+        return GridSpec(**grid)
+    except ValueError:  # what is left: size_m / resolution_m is not a whole number of cells
+        _fail(f"{key}.size_m", g["size_m"], f"must be a whole multiple of {key}.resolution_m={g['resolution_m']!r} "
+              f"(a whole number of cells, got {g['size_m'] / g['resolution_m']:g})")
+
+
+# Lightning Trainer arguments train() sets itself: not allowed in trainer.extra.
+_SET_BY_TRAIN = {"default_root_dir": "run_dir", "callbacks": "callbacks.*", "logger": "logger.name",
+                 "enable_progress_bar": "callbacks.progress_bar"}
+
+
+def _trainer_params() -> list[str]:
+    import inspect
+
+    from lightning import Trainer
+    return [p for p in inspect.signature(Trainer.__init__).parameters if p != "self"]
+
+
+def _lightning_choices() -> dict[str, list[str]]:
+    """Lightning's own lists of accelerator, strategy and precision names."""
+    import inspect
+    import typing
+
+    from lightning import Trainer
+    from lightning.pytorch.accelerators import AcceleratorRegistry
+    from lightning.pytorch.strategies import StrategyRegistry
+
+    def literals(t):
+        args = typing.get_args(t)
+        return [str(a) for a in args] if typing.get_origin(t) is typing.Literal else \
+            [x for a in args for x in literals(a)]
+
+    precision = inspect.signature(Trainer.__init__).parameters["precision"].annotation
+    return {"accelerator": ["auto", *sorted({"gpu", *AcceleratorRegistry.available_accelerators()})],
+            "strategy": ["auto", *StrategyRegistry.available_strategies()],
+            "precision": list(dict.fromkeys(literals(precision)))}
+
+
+def _batches(v) -> bool:  # Lightning's limit_*_batches: a fraction in [0, 1] or a count
+    return v is None or (_is_number(v) and (0 <= v <= 1 or (v > 1 and float(v).is_integer())))
+
+
+def _duration(v) -> bool:  # val_check_interval as a time: 'DD:HH:MM:SS' or timedelta kwargs
+    import datetime
+    try:
+        if isinstance(v, str):
+            d, h, m, s = (int(x) for x in v.split(":"))
+            v = {"days": d, "hours": h, "minutes": m, "seconds": s}
+        return isinstance(v, Mapping) and datetime.timedelta(**v).total_seconds() > 0
+    except (TypeError, ValueError):
+        return False
+
+
+BATCHES = "a fraction in [0.0, 1.0] or a batch count >= 1"
+# trainer keys and common Lightning Trainer arguments (trainer.extra): (test of a value, what is
+# allowed). accelerator, strategy, precision and devices: in check_trainer, against Lightning's lists.
+TRAINER_ARGS: dict[str, tuple] = {
+    "max_epochs": (lambda v: _is_int(v) and (v >= 1 or v == -1), "must be >= 1 (or -1)"),
+    "num_nodes": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "limit_train_batches": (_batches, BATCHES),
+    "limit_val_batches": (_batches, BATCHES),
+    "limit_test_batches": (_batches, BATCHES),
+    "limit_predict_batches": (_batches, BATCHES),
+    "overfit_batches": (_batches, BATCHES),
+    "val_check_interval": (lambda v: v is None or (_is_number(v) and (0 < v <= 1 or (v > 1 and float(v).is_integer())))
+                           or _duration(v),
+                           "a fraction of the epoch in (0.0, 1.0], a batch count >= 1, or a duration "
+                           "'DD:HH:MM:SS' or {minutes: N}"),
+    "log_every_n_steps": (lambda v: v is None or (_is_int(v) and v >= 0), "0 (no step logging) or an integer >= 1"),
+    "gradient_clip_val": (lambda v: v is None or (_is_number(v) and v >= 0), "null or a number >= 0 (0: no clipping)"),
+    "gradient_clip_algorithm": (lambda v: v in (None, "norm", "value"), "null, norm or value"),
+    "fast_dev_run": (lambda v: isinstance(v, bool) or (_is_int(v) and v >= 0), "true, false or a batch count >= 0"),
+    "deterministic": (lambda v: v in (True, False, None, "warn"), "true, false or warn"),
+    "num_threads": (lambda v: v is None or (_is_int(v) and v >= 1), "null or an integer >= 1"),
+    "max_steps": (lambda v: _is_int(v) and v >= -1, "-1 (no limit) or an integer >= 0"),
+    "min_steps": (lambda v: v is None or (_is_int(v) and v >= 0), "null or an integer >= 0"),
+    "min_epochs": (lambda v: v is None or (_is_int(v) and v >= 0), "null or an integer >= 0"),
+    "accumulate_grad_batches": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "check_val_every_n_epoch": (lambda v: v is None or (_is_int(v) and v >= 1), "null or an integer >= 1"),
+    "num_sanity_val_steps": (lambda v: v is None or (_is_int(v) and v >= -1), "null, -1 (all) or an integer >= 0"),
+    "reload_dataloaders_every_n_epochs": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "enable_checkpointing": (lambda v: v in (True, None), "true (train() always adds its checkpoint callbacks)"),
+    "barebones": (lambda v: v is False, "false (train() logs and checkpoints, which barebones forbids)"),
+}
+
+
+def _check_devices(v, accelerator: str) -> None:
+    if isinstance(v, str) and v.strip().lstrip("-").isdigit():
+        v = int(v)
+    if accelerator == "cpu":
+        ok = v == "auto" or (_is_int(v) and v >= 1)
+        allowed = "'auto' or a process count >= 1 with trainer.accelerator='cpu'"
+    else:
+        if isinstance(v, str) and v != "auto":  # "0,1": device indices
+            try:
+                v = [int(x) for x in v.split(",") if x.strip()]
+            except ValueError:
+                pass
+        ok = v == "auto" or (_is_int(v) and (v >= 1 or v == -1)) or (
+            isinstance(v, (list, tuple)) and len(v) > 0 and all(_is_int(i) and i >= 0 for i in v)
+            and len(set(v)) == len(v))
+        allowed = "'auto', a device count >= 1, -1 (all) or a list of device indices such as [0, 1]"
+    if not ok:
+        _fail("trainer.devices", v, allowed)
+
+
+def check_trainer(t: Mapping) -> None:
+    """The ``trainer`` group against Lightning's ``Trainer``: the values of the ``TrainerConfig``
+    keys and, in ``trainer.extra``, that each key is a ``Trainer`` argument train() does not set
+    itself (values of the common ones are checked too)."""
+    choices = _lightning_choices()
+    for name in ("accelerator", "strategy", "precision"):
+        if name in t and str(t[name]) not in choices[name]:
+            value = t[name]
+            _fail(f"trainer.{name}", value,
+                  f"choose from {', '.join(choices[name])}{_did_you_mean(str(value), choices[name])}")
+    if "devices" in t:
+        _check_devices(t["devices"], str(t.get("accelerator", "auto")))
+    params = _trainer_params()
+    own = [f.name for f in dataclasses.fields(TrainerConfig)]
+    for name, value in t.items():
+        if name != "extra" and name in TRAINER_ARGS and not TRAINER_ARGS[name][0](value):
+            _fail(f"trainer.{name}", value, TRAINER_ARGS[name][1])
+    for name, value in (t.get("extra") or {}).items():
+        key = f"trainer.extra.{name}"
+        if name in own:
+            _fail(key, value, f"set trainer.{name} instead (train() passes it to the Trainer itself)")
+        if name in _SET_BY_TRAIN:
+            _fail(key, value, f"set by train() from {_SET_BY_TRAIN[name]}; remove it")
+        if name not in params:
+            match = difflib.get_close_matches(name, params, n=1)
+            hint = (f"; did you mean trainer.{match[0]}?" if match[0] in own else
+                    f"; did you mean trainer.extra.{match[0]}?") if match else ""
+            _fail(key, value, f"not a lightning.Trainer argument{hint}")
+        if name in TRAINER_ARGS and not TRAINER_ARGS[name][0](value):
+            _fail(key, value, TRAINER_ARGS[name][1])
+
+
+# ModelCheckpoint keeps the lowest value of its monitor (CheckpointConfig has no mode).
+HIGHER_IS_BETTER = ("iou",)
+
+
+def fit_metric_names(horizon_s: float, frame_dt_s: float, next_state_only: bool) -> list[str]:
+    """The metrics ``ObserveNetModule`` logs during fit (training_step, validation_step,
+    on_validation_epoch_end) with Lightning's ``epoch`` and ``step``: what a checkpoint can monitor."""
+    from .data.dataset import horizon_frames
+    from .model.metrics import step_key, steps_s
+
+    losses = ("loss", "state_loss") if next_state_only else ("loss", "grid_loss", "state_loss")
+    names = ["epoch", "step", *(f"{split}/{x}" for split in ("train", "val") for x in losses)]
+    if not next_state_only:
+        steps = steps_s(horizon_frames(horizon_s, frame_dt_s), frame_dt_s)
+        names += [f"val/{m}@{step_key(t)}" for m in ("mse", "iou") for t in steps if t in (1.0, steps[-1])]
+    return names
+
+
+def check_monitor(c: Mapping) -> None:
+    """``callbacks.checkpoint.monitor`` is a metric the module logs during fit, lower is better."""
+    monitor = c["callbacks"]["checkpoint"]["monitor"]
+    next_state_only = bool(c["ablation"]["next_state_only"])
+    try:
+        names = fit_metric_names(c["frame_dt_s"] if next_state_only else c["horizon_s"], c["frame_dt_s"],
+                                 next_state_only)
+    except (TypeError, ValueError):
+        return  # a bad horizon_s / frame_dt_s: check_config names it
+    names = [n for n in names if n.split("/")[-1].split("@")[0] not in HIGHER_IS_BETTER]
+    if monitor not in names:
+        _fail("callbacks.checkpoint.monitor", monitor,
+              f"a metric logged during fit, lower is better: {', '.join(names)}{_did_you_mean(monitor, names)}")
+
+
+def check_train_config(c: Mapping) -> None:
+    """What the ``TrainConfig`` schema cannot check: unknown ``+key`` overrides, ``data.grid``, the
+    ``trainer`` group and the checkpoint monitor. ``c``: a plain dict of the composed config."""
+    check_keys(c, TrainConfig)
+    check_grid(c["data"]["grid"], "data.grid")
+    check_trainer(c["trainer"])
+    check_monitor(c)
 
 
 def register_configs() -> None:

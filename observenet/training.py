@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -20,16 +22,13 @@ import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressBar
 
 from .data.dataset import frame_stride, horizon_frames
+from .config import ConfigError, check_train_config  # ConfigError re-exported
 from .model.system import GRID_LOSSES, ObserveNetModule
 from .perception import GridSpec, PerceptionConfig
 
 ABLATIONS = ("none", "no_kalman", "next_state_only")
 LOGGERS = ("csv", "tensorboard")
 CORES = ("convgru", "gru")
-
-
-class ConfigError(ValueError):
-    """A config value that is out of range; the message names the key."""
 
 
 def _container(cfg) -> dict:
@@ -45,6 +44,7 @@ def check_config(c: dict) -> None:
         if not ok:
             raise ConfigError(f"{key}={value!r}: {allowed}")
 
+    check_train_config(c)  # unknown keys, grid, trainer arguments, checkpoint monitor
     from sim_pybullet.scenarios import SCENARIOS
     d, m, t = c["data"], c["model"], c["trainer"]
     for key in ("horizon_s", "frame_dt_s"):
@@ -144,11 +144,27 @@ def _generation_spec(d: dict):
 
 
 class Throughput(Callback):
-    """Training samples per second and seconds per epoch, written to ``<run_dir>/timing.json``."""
+    """Training samples per second and seconds per epoch, written to ``<run_dir>/timing.json``.
+
+    ``samples`` counts every process's windows (DDP: the global batch), ``world_size`` says how
+    many processes trained. ``epochs`` holds this process's epochs; a resumed run keeps the
+    file's rows of the epochs finished before it and appends its own.
+    """
 
     def __init__(self, run_dir: Path):
         self.run_dir = run_dir
         self.epochs: list[dict[str, float]] = []
+        self._earlier: list[dict] = []
+
+    def on_train_start(self, trainer, module):
+        path = self.run_dir / "timing.json"
+        try:
+            rows = json.loads(path.read_text()) if path.is_file() else []
+        except (OSError, ValueError):
+            rows = []  # unreadable: rewritten below rather than failing the run
+        # the loops are restored by now (not yet in on_fit_start): current_epoch is the resumed one
+        self._earlier = [r for r in rows if isinstance(r, dict) and r.get("epoch", 1 << 30) < trainer.current_epoch]
+        self.on_train_epoch_start(trainer, module)  # a mid-epoch resume gets no on_train_epoch_start
 
     def on_train_epoch_start(self, trainer, module):
         self._t0, self._n = time.perf_counter(), 0
@@ -158,24 +174,125 @@ class Throughput(Callback):
 
     def on_train_epoch_end(self, trainer, module):
         dt = time.perf_counter() - self._t0
-        self.epochs.append({"epoch": trainer.current_epoch, "epoch_s": dt, "samples": self._n,
-                            "samples_per_s": self._n / dt if dt > 0 else float("nan")})
+        n = int(trainer.strategy.reduce(torch.tensor(float(self._n), device=module.device), reduce_op="sum"))
+        self.epochs.append({"epoch": trainer.current_epoch, "epoch_s": dt, "samples": n,
+                            "samples_per_s": n / dt if dt > 0 else float("nan"),
+                            "world_size": trainer.world_size})
         if trainer.is_global_zero:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            (self.run_dir / "timing.json").write_text(json.dumps(self.epochs, indent=1))
+            (self.run_dir / "timing.json").write_text(json.dumps(self._earlier + self.epochs, indent=1))
+
+
+class FlushLogsOnCheckpoint(Callback):
+    """Writes the loggers' buffered rows whenever a checkpoint is saved: the CSV logger flushes
+    only every 100 steps, so a killed run would otherwise lose rows its checkpoint already covers."""
+
+    def on_save_checkpoint(self, trainer, module, checkpoint):
+        for logger in trainer.loggers:
+            logger.save()  # rank-zero only inside Lightning's loggers
+
+
+def _is_under(path: str, root: str) -> bool:
+    return os.path.isabs(path) and os.path.commonpath([path, root]) == root
+
+
+class RunDirCheckpoint(ModelCheckpoint):
+    """``ModelCheckpoint`` whose saved state names its files relative to the run dir, so a moved
+    run dir still resumes with its best / top-k / last tracking.
+
+    Lightning stores absolute paths (dirpath, best_model_path, kth_best_model_path,
+    last_model_path, best_k_models); when dirpath no longer matches it warns, forgets the
+    top-k scores and keeps a best_model_path that points to the old place. Here paths under
+    the run dir are saved relative to it and resolved against the current run dir on load; a
+    checkpoint of a plain ModelCheckpoint (absolute paths) is rebased from its old dirpath. A
+    state whose files are not in the current run dir (another run's checkpoint) is dropped.
+    """
+
+    _PATHS = ("best_model_path", "kth_best_model_path", "last_model_path")
+
+    def __init__(self, run_dir: str | Path, **kwargs):
+        super().__init__(**kwargs)
+        self.run_dir = Path(run_dir)
+
+    @property
+    def state_key(self) -> str:
+        # Lightning keys the state by class name: keep ModelCheckpoint's key, so runs saved
+        # before this class existed restore their checkpoint state too
+        key = super().state_key
+        return "ModelCheckpoint" + key[len(type(self).__qualname__):]
+
+    def _root(self) -> str:
+        return os.path.realpath(self.run_dir)  # ModelCheckpoint realpaths dirpath too
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        root = self._root()
+
+        def rel(p):
+            return os.path.relpath(p, root) if isinstance(p, str) and p and _is_under(p, root) else p
+        for key in ("dirpath", *self._PATHS):
+            state[key] = rel(state.get(key))
+        state["best_k_models"] = {rel(p): v for p, v in state.get("best_k_models", {}).items()}
+        state["paths_relative_to_run_dir"] = True
+        return state
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        state = dict(state_dict)
+        root = self._root()
+        if state.pop("paths_relative_to_run_dir", False):
+            def to_abs(p):
+                if isinstance(p, str) and p and not os.path.isabs(p):
+                    return os.path.normpath(os.path.join(root, p))
+                return p
+        else:
+            old = state.get("dirpath")
+
+            def to_abs(p):
+                if isinstance(p, str) and p and isinstance(old, str) and self.dirpath and _is_under(p, old):
+                    return os.path.normpath(os.path.join(self.dirpath, os.path.relpath(p, old)))
+                return p
+        for key in ("dirpath", *self._PATHS):
+            if key in state:
+                state[key] = to_abs(state[key])
+        state["best_k_models"] = {to_abs(p): v for p, v in state.get("best_k_models", {}).items()}
+        named = [p for p in (state.get("best_model_path"), *state["best_k_models"]) if p]
+        if not all(os.path.isfile(p) for p in named):
+            # not this run's files (ckpt_path of another run, or deleted ones): track afresh here
+            # rather than keep a best_model_path that does not exist or scores of unseen files
+            warnings.warn(f"checkpoint state of {type(self).__name__}(filename={self.filename!r}) names files "
+                          f"that are not in {self.dirpath}; its best/top-k tracking starts afresh")
+            return
+        super().load_state_dict(state)
+
+
+def _progress(path: Path) -> tuple[int, bool, int]:
+    """(global step, is last.ckpt, epoch) of a checkpoint: the newer of last.ckpt and rolling.ckpt
+    by what they hold, not by mtime, which a copy of the run dir need not keep. At the same step
+    last.ckpt is the further one (saved after validation, rolling.ckpt before it)."""
+    try:
+        try:  # mmap: the tensors are not read
+            ckpt = torch.load(path, map_location="cpu", mmap=True, weights_only=False)
+        except RuntimeError:  # a file torch cannot map (legacy format)
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        return int(ckpt.get("global_step", -1)), path.name == "last.ckpt", int(ckpt.get("epoch", -1))
+    except Exception as e:  # unreadable: the other one, if any
+        print(f"train: cannot read {path} ({type(e).__name__}: {e}); not resuming from it", file=sys.stderr)
+        return -1, False, -1
 
 
 def _resolve_ckpt(ckpt_path: str | None, ckpt_dir: Path) -> str | None:
     if ckpt_path is None:
         return None
     if ckpt_path == "last":
-        found = [p for p in (ckpt_dir / "last.ckpt", ckpt_dir / "rolling.ckpt") if p.exists()]
+        found = {p: _progress(p) for p in (ckpt_dir / "last.ckpt", ckpt_dir / "rolling.ckpt") if p.exists()}
+        found = {p: v for p, v in found.items() if v[0] >= 0}
         if not found:
-            print(f"train: ckpt_path=last but {ckpt_dir} holds no last.ckpt or rolling.ckpt; "
+            print(f"train: ckpt_path=last but {ckpt_dir} holds no readable last.ckpt or rolling.ckpt; "
                   f"starting from scratch", file=sys.stderr)
             return None
-        newest = max(found, key=lambda p: p.stat().st_mtime)
-        print(f"train: resuming from {newest}", file=sys.stderr)
+        newest = max(found, key=found.get)
+        step, _, epoch = found[newest]
+        print(f"train: resuming from {newest} (epoch {epoch}, global step {step})", file=sys.stderr)
         return str(newest)
     if not Path(ckpt_path).is_file():
         raise ConfigError(f"ckpt_path={ckpt_path!r}: no such file (use 'last' to resume the run in run_dir)")
@@ -219,13 +336,14 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
     cb = c["callbacks"]["checkpoint"]
     # the best by the monitored metric and last.ckpt after each validation, and rolling.ckpt every N
     # training steps; ckpt_path=last resumes from the newer of last.ckpt and rolling.ckpt
-    checkpoint = ModelCheckpoint(dirpath=ckpt_dir, filename="best-epoch{epoch:03d}-step{step:06d}",
-                                 auto_insert_metric_name=False, monitor=cb["monitor"], save_top_k=cb["save_top_k"],
-                                 save_last=cb["save_last"])
-    rolling = ModelCheckpoint(dirpath=ckpt_dir, filename="rolling", save_top_k=1,
-                              every_n_train_steps=cb["every_n_train_steps"] or None)
+    # (both store their paths relative to run_dir: a moved run dir resumes)
+    checkpoint = RunDirCheckpoint(run_dir, dirpath=ckpt_dir, filename="best-epoch{epoch:03d}-step{step:06d}",
+                                  auto_insert_metric_name=False, monitor=cb["monitor"],
+                                  save_top_k=cb["save_top_k"], save_last=cb["save_last"])
+    rolling = RunDirCheckpoint(run_dir, dirpath=ckpt_dir, filename="rolling", save_top_k=1,
+                               every_n_train_steps=cb["every_n_train_steps"] or None)
     throughput = Throughput(run_dir)
-    callbacks = [checkpoint, rolling, throughput]
+    callbacks = [checkpoint, rolling, throughput, FlushLogsOnCheckpoint()]
     if c["callbacks"]["progress_bar"]:
         callbacks.append(TQDMProgressBar(refresh_rate=10))
     closed_loop = None
@@ -269,4 +387,4 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
             "prediction_metrics": getattr(module, "prediction_metrics", None), "timing": throughput.epochs}
 
 
-__all__ = ["ABLATIONS", "ConfigError", "check_config", "train"]
+__all__ = ["ABLATIONS", "ConfigError", "RunDirCheckpoint", "check_config", "train"]

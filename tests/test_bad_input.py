@@ -5,7 +5,7 @@ checkpoint, a dataset of another grid size and a missing dataset directory name 
 the fix.
 
 Cheap on purpose: values are checked in-process, with every entry point's first piece of real
-work replaced by a guard that fails the test if it is reached; three short subprocesses check
+work replaced by a guard that fails the test if it is reached; four short subprocesses check
 the exit codes. Every override comes after ``out_dir=<tmp>``, so it wins. (Rows test_train.py, test_evaluate.py, test_config.py and test_data.py already
 hold are not repeated here.)"""
 
@@ -22,7 +22,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException, MissingConfigException
 
-import observenet.config  # noqa: F401  (registers the schemas)
+import observenet.config as config_mod  # (importing registers the schemas)
 import observenet.evaluate  # noqa: F401  (registers the first_not_none resolver)
 from observenet import training
 from observenet.data import datamodule as datamodule_mod
@@ -103,10 +103,19 @@ VALUE_ROWS = [
     ("train", [CL, "closed_loop.max_ticks=0"], "closed_loop.max_ticks", 0, "null or >= 1"),
     ("train", [CL, "closed_loop.every_n_epochs=0"], "closed_loop.every_n_epochs", 0, "null or >= 1"),
     # python -m observenet.data.generate (GenerateConfig; checks in GenerationSpec and generate())
-    ("generate", ["workers=0"], "workers", 0, "must be >= 1"),
-    ("generate", ["num_shards=0"], "num_shards", 0, "must be in [0, num_shards=0)"),
-    ("generate", ["shard_index=2", "num_shards=2"], "shard_index", 2, "must be in [0, num_shards=2)"),
-    ("generate", ["shard_index=-1"], "shard_index", -1, "must be in [0, num_shards=1)"),
+    ("generate", ["workers=0"], "workers", 0, "must be an integer >= 1"),
+    ("generate", ["num_shards=0"], "num_shards", 0, "must be an integer >= 1"),
+    ("generate", ["num_shards=-2"], "num_shards", -2, "must be an integer >= 1"),
+    ("generate", ["shard_index=2", "num_shards=2"], "shard_index", 2, "must be an integer in [0, num_shards=2)"),
+    ("generate", ["shard_index=-1"], "shard_index", -1, "must be an integer in [0, num_shards=1)"),
+    ("generate", ["+num_shard=2"], "num_shard", 2, "unknown key; did you mean num_shards?"),
+    ("generate", ["grid.resolution_m=0"], "grid.resolution_m", 0, "must be > 0 m"),
+    ("generate", ["grid.resolution_m=-0.8"], "grid.resolution_m", -0.8, "must be > 0 m"),
+    ("generate", ["grid.size_m=0"], "grid.size_m", 0, "must be > 0 m"),
+    ("generate", ["grid.size_m=abc"], "grid.size_m", "abc", "must be > 0 m"),
+    ("generate", ["grid.size_m=100.5"], "grid.size_m", 100.5, "must be a whole multiple of grid.resolution_m=0.8"),
+    ("generate", ["+grid.forward_offset_m=inf"], "grid.forward_offset_m", float("inf"), "must be a finite number"),
+    ("generate", ["+grid.sizem=50"], "grid.sizem", 50, "unknown key; did you mean grid.size_m?"),
     ("generate", ["scenarios=[nope]"], "scenarios", ["nope"], f"valid: {ALL_SCENARIOS}"),
     ("generate", ["scenarios=[]"], "scenarios", [], f"valid: {ALL_SCENARIOS}"),
     ("generate", ["n_samples=0"], "n_samples", 0, "must be >= 1"),
@@ -128,8 +137,62 @@ VALUE_ROWS = [
     ("rollout", ["first_seed=-1"], "first_seed", -1, "integers >= 0"),
     ("rollout", ["out_dir=null"], "out_dir", None, "a directory path is required"),
 ]
-ERROR_CLASS = {"train": ConfigError, "generate": ValueError, "evaluate": EvalConfigError,
-               "rollout": sim_config.ConfigError}
+# train_config: observenet.config.check_train_config, what the TrainConfig schema cannot check
+# (unknown +keys, data.grid, the trainer group against Lightning, the checkpoint monitor)
+CK = "callbacks.checkpoint.monitor"
+TRAIN_CONFIG_ROWS = [
+    ("train_config", ["data.grid.resolution_m=-0.8"], "data.grid.resolution_m", -0.8, "must be > 0 m"),
+    ("train_config", ["data.grid.size_m=100.5"], "data.grid.size_m", 100.5,
+     "must be a whole multiple of data.grid.resolution_m=0.8"),
+    ("train_config", ["data.grid.forward_offset_m=nan"], "data.grid.forward_offset_m", float("nan"),
+     "must be a finite number"),
+    ("train_config", ["trainer.accelerator=tpux"], "trainer.accelerator", "tpux",
+     "choose from auto, cpu, cuda, gpu, mps, tpu"),
+    ("train_config", ["trainer.devices=0"], "trainer.devices", 0, "'auto' or a process count >= 1"),
+    ("train_config", ["trainer.devices=[0,1]"], "trainer.devices", [0, 1], "with trainer.accelerator='cpu'"),
+    ("train_config", ["trainer=gpu", "trainer.devices=0"], "trainer.devices", 0, "a device count >= 1, -1 (all)"),
+    ("train_config", ["trainer.strategy=ddpp"], "trainer.strategy", "ddpp", "did you mean ddp?"),
+    ("train_config", ["trainer.num_nodes=0"], "trainer.num_nodes", 0, "an integer >= 1"),
+    ("train_config", ["trainer.precision=17"], "trainer.precision", "17", "bf16-mixed"),
+    ("train_config", ["trainer.precision=fp16"], "trainer.precision", "fp16", "16-mixed"),
+    ("train_config", ["trainer.gradient_clip_val=-1"], "trainer.gradient_clip_val", -1.0, "null or a number >= 0"),
+    ("train_config", ["trainer.val_check_interval=0"], "trainer.val_check_interval", 0,
+     "a fraction of the epoch in (0.0, 1.0], a batch count >= 1"),
+    ("train_config", ["trainer.val_check_interval=1.5"], "trainer.val_check_interval", 1.5, "a batch count >= 1"),
+    ("train_config", ["trainer.log_every_n_steps=-1"], "trainer.log_every_n_steps", -1,
+     "0 (no step logging) or an integer >= 1"),
+    ("train_config", ["trainer.limit_train_batches=1.5"], "trainer.limit_train_batches", 1.5,
+     "a fraction in [0.0, 1.0] or a batch count >= 1"),
+    ("train_config", ["trainer.limit_val_batches=-1"], "trainer.limit_val_batches", -1, "a fraction in [0.0, 1.0]"),
+    ("train_config", ["trainer.fast_dev_run=-1"], "trainer.fast_dev_run", -1, "true, false or a batch count >= 0"),
+    ("train_config", ["trainer.num_threads=0"], "trainer.num_threads", 0, "null or an integer >= 1"),
+    ("train_config", ["+trainer.max_epoch=3"], "trainer.max_epoch", 3, "unknown key; did you mean trainer.max_epochs?"),
+    ("train_config", ["+trainer.max_steps=-5"], "trainer.max_steps", -5,
+     "unknown key; pass Lightning's max_steps as trainer.extra.max_steps"),
+    ("train_config", ["+trainer.extra.max_steps=-5"], "trainer.extra.max_steps", -5,
+     "-1 (no limit) or an integer >= 0"),
+    ("train_config", ["+trainer.extra.accumulate_grad_batches=0"], "trainer.extra.accumulate_grad_batches", 0,
+     "an integer >= 1"),
+    ("train_config", ["+trainer.extra.max_epoch=3"], "trainer.extra.max_epoch", 3,
+     "not a lightning.Trainer argument; did you mean trainer.max_epochs?"),
+    ("train_config", ["+trainer.extra.max_step=3"], "trainer.extra.max_step", 3,
+     "did you mean trainer.extra.max_steps?"),
+    ("train_config", ["+trainer.extra.max_epochs=3"], "trainer.extra.max_epochs", 3, "set trainer.max_epochs instead"),
+    ("train_config", ["+trainer.extra.logger=false"], "trainer.extra.logger", False, "set by train() from logger.name"),
+    ("train_config", ["+trainer.extra.enable_checkpointing=false"], "trainer.extra.enable_checkpointing", False,
+     "true (train() always adds its checkpoint callbacks)"),
+    ("train_config", [f"{CK}=val/los"], CK, "val/los", "did you mean val/loss?"),
+    ("train_config", [f"{CK}=test/loss"], CK, "test/loss", "a metric logged during fit"),
+    ("train_config", [f"{CK}=val/iou@1s"], CK, "val/iou@1s", "lower is better"),
+    ("train_config", ["horizon=2s", f"{CK}=val/mse@5s"], CK, "val/mse@5s", "val/mse@1s, val/mse@2s"),
+    ("train_config", ["ablation=next_state_only", f"{CK}=val/grid_loss"], CK, "val/grid_loss",
+     "lower is better: epoch, step, train/loss, train/state_loss, val/loss, val/state_loss"),
+    ("train_config", ["+callbacks.checkpoint.monitr=val/loss"], "callbacks.checkpoint.monitr", "val/loss",
+     "unknown key; did you mean callbacks.checkpoint.monitor?"),
+]
+VALUE_ROWS += TRAIN_CONFIG_ROWS
+ERROR_CLASS = {"train": ConfigError, "train_config": config_mod.ConfigError, "generate": ValueError,
+               "evaluate": EvalConfigError, "rollout": sim_config.ConfigError}
 
 
 def _run_entry(entry: str, overrides: list[str], out: Path, monkeypatch) -> None:
@@ -137,6 +200,8 @@ def _run_entry(entry: str, overrides: list[str], out: Path, monkeypatch) -> None
     if entry == "train":
         monkeypatch.setattr(training, "L", _NoWork())  # seed_everything, the first step after the checks
         train(as_dict(compose_train(overrides)), run_dir=out)
+    elif entry == "train_config":
+        config_mod.check_train_config(as_dict(compose_train(overrides)))
     elif entry == "generate":
         monkeypatch.setattr(generate_mod, "generate_shard", _no_work)
         generate_mod._main(compose_conf("generate", [f"out_dir={out}", *overrides]))
@@ -157,13 +222,10 @@ def test_out_of_range_values_fail_before_any_work_naming_key_value_and_allowed(
     out = tmp_path / "out"
     with pytest.raises(Exception) as info:
         _run_entry(entry, overrides, out, monkeypatch)
-    assert type(info.value) is ERROR_CLASS[entry], message_chain(info.value)
+    assert isinstance(info.value, ERROR_CLASS[entry]), message_chain(info.value)
     msg = str(info.value)
     named = f"{key}={value!r}"
-    if entry == "generate" and key == "num_shards":  # named inside the shard_index range
-        assert msg.startswith("shard_index=0 ") and named in msg, msg
-    else:
-        assert msg.startswith(named), msg
+    assert msg.startswith(named if entry == "rollout" else f"{named}: "), msg  # rollout: "<key>=<value> is invalid"
     assert allowed in msg, msg
     assert not out.exists()  # nothing written: the checks ran first
 
@@ -178,6 +240,55 @@ def test_the_train_checks_accept_the_defaults_the_rows_change(tmp_path, monkeypa
     spec_from_config(compose_conf("evaluate", ["drivers=[dwa,oracle]", "oracle_horizon_s=2", "max_ticks=1",
                                                f"out_dir={tmp_path}"])).check()
     sim_config.validate(compose_conf("rollout", [f"out_dir={tmp_path}"]), rollout_mod.DRIVERS)
+    generate_mod.spec_from_config(compose_conf("generate", ["grid.size_m=51.2", "+grid.forward_offset_m=10"]))
+
+
+@pytest.mark.parametrize("overrides", [
+    [], ["trainer=gpu"], ["trainer=ddp"], ["trainer.devices=auto"], ["trainer.devices=2"],
+    ["trainer=gpu", "trainer.devices=[0,1]"], ["trainer=gpu", "trainer.devices=-1"],
+    ["trainer.precision=16"], ["trainer.precision=bf16-mixed"], ["trainer.precision=64-true"],
+    ["trainer.accelerator=auto", "trainer.strategy=ddp_spawn"],
+    ["trainer.val_check_interval=0.5"], ["trainer.val_check_interval=100"], ["trainer.val_check_interval=00:00:10:00"],
+    ["trainer.log_every_n_steps=0"], ["trainer.gradient_clip_val=0"], ["trainer.gradient_clip_val=null"],
+    ["trainer.limit_train_batches=5"], ["trainer.limit_val_batches=0"], ["trainer.fast_dev_run=2"],
+    ["trainer.max_epochs=-1"], ["+trainer.extra.max_steps=-1"], ["+trainer.extra.accumulate_grad_batches=2"],
+    ["+trainer.extra.gradient_clip_algorithm=value"], ["+trainer.extra.plugins=null"],
+    [f"{CK}=val/mse@5s"], [f"{CK}=train/loss"], [f"{CK}=step"], ["horizon=2s", f"{CK}=val/mse@2s"],
+    ["ablation=next_state_only", f"{CK}=val/state_loss"], ["data.grid.size_m=51.2"],
+    *([f"+experiment={p.stem}"] for p in sorted((CONF_DIR / "experiment").glob("*.yaml"))),
+    *([f"study={p.stem}"] for p in sorted((CONF_DIR / "study").glob("*.yaml"))),
+], ids=lambda o: " ".join(o) or "defaults")
+def test_the_train_config_checks_accept_valid_settings(overrides):
+    """The other side of TRAIN_CONFIG_ROWS: Lightning's valid values and every shipped experiment pass."""
+    config_mod.check_train_config(as_dict(compose_train(overrides)))
+
+
+E2E = [r[1] for r in TRAIN_CONFIG_ROWS if r[1][0] in (
+    "trainer.precision=17", "+trainer.max_epoch=3", "+trainer.extra.max_steps=-5", f"{CK}=val/los",
+    "data.grid.size_m=100.5")]
+
+
+@pytest.mark.parametrize("overrides", E2E, ids=[" ".join(o) for o in E2E])
+def test_train_runs_the_train_config_checks_before_any_work(overrides, tmp_path, monkeypatch):
+    with pytest.raises(config_mod.ConfigError) as expected:
+        config_mod.check_train_config(as_dict(compose_train(overrides)))
+    with pytest.raises(ConfigError) as info:
+        _run_entry("train", overrides, tmp_path / "run", monkeypatch)
+    assert str(info.value) == str(expected.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_generate_rejects_a_fan_out_that_is_not_integers(tmp_path, monkeypatch):
+    monkeypatch.setattr(generate_mod, "generate_shard", _no_work)
+    spec = generate_mod.GenerationSpec(("overtake",), n_samples=10, samples_per_shard=10, seed=0)
+    for kwargs, msg in [({"num_shards": 1.5}, "num_shards=1.5: must be an integer >= 1"),
+                        ({"num_shards": True}, "num_shards=True: must be an integer >= 1"),
+                        ({"shard_index": 0.0}, "shard_index=0.0: must be an integer in [0, num_shards=1)"),
+                        ({"workers": 2.5}, "workers=2.5: must be an integer >= 1")]:
+        with pytest.raises(ValueError) as info:
+            generate_mod.generate(spec, tmp_path / "ds", progress=False, **kwargs)
+        assert str(info.value) == msg
+    assert not (tmp_path / "ds").exists()
 
 
 # -- wrong types and unknown group options fail at composition, naming the key -------------------
@@ -188,6 +299,7 @@ TYPE_ROWS = [  # config, override, key, the type the schema wants
     ("train", "closed_loop.seeds=abc", "closed_loop.seeds", "Integer"),
     ("train", "callbacks.progress_bar=sometimes", "callbacks.progress_bar", "not a valid bool"),
     ("generate", "workers=two", "workers", "Integer"),
+    ("generate", "num_shards=1.5", "num_shards", "Integer"),
     ("generate", "grid=wide", "grid", "Dict"),
     ("evaluate", "seeds=1.5", "seeds", "Integer"),
     ("evaluate", "oracle_horizon_s=five", "oracle_horizon_s", "Float"),
@@ -203,6 +315,22 @@ def test_wrong_types_fail_at_composition_naming_the_key(name, override, key, wan
     assert f"override {override}" in str(info.value)
     chain = message_chain(info.value)
     assert f"full_key: {key}" in chain and wanted in chain, chain
+
+
+UNKNOWN_KEY_ROWS = [  # config, override, the key (a key the schema lacks, without +: Hydra refuses it)
+    ("train", "trainer.max_epoch=3", "trainer.max_epoch"),
+    ("train", "trainer.max_steps=-5", "trainer.max_steps"),
+    ("train", "callbacks.checkpoint.monitr=val/loss", "callbacks.checkpoint.monitr"),
+    ("generate", "num_shard=2", "num_shard"),
+    ("generate", "grid.sizem=50", "grid.sizem"),
+]
+
+
+@pytest.mark.parametrize("name,override,key", UNKNOWN_KEY_ROWS, ids=[f"{r[0]}:{r[1]}" for r in UNKNOWN_KEY_ROWS])
+def test_unknown_keys_fail_at_composition_naming_the_key(name, override, key):
+    with pytest.raises(ConfigCompositionException) as info:
+        compose_train([override]) if name == "train" else compose_conf(name, [override])
+    assert f"Could not override '{key}'" in message_chain(info.value)
 
 
 OPTION_ROWS = [  # config, override, the group, its options
@@ -237,12 +365,15 @@ def test_evaluate_cli_exits_2_on_a_bad_value_without_episodes(tmp_path):
     assert not (out / "episodes.csv").exists()
 
 
-def test_generate_cli_exits_2_on_a_shard_outside_the_fan_out(tmp_path):
+@pytest.mark.parametrize("args,msg", [
+    (["shard_index=2", "num_shards=2"], "shard_index=2: must be an integer in [0, num_shards=2)"),
+    (["num_shards=0"], "num_shards=0: must be an integer >= 1"),
+], ids=["shard_index=2", "num_shards=0"])
+def test_generate_cli_exits_2_on_a_bad_fan_out(args, msg, tmp_path):
     out = tmp_path / "ds"
-    r = _cli("observenet.data.generate", "shard_index=2", "num_shards=2", f"out_dir={out}",
-             f"hydra.run.dir={tmp_path / 'hydra'}")
+    r = _cli("observenet.data.generate", *args, f"out_dir={out}", f"hydra.run.dir={tmp_path / 'hydra'}")
     assert r.returncode == 2, r.stderr[-2000:]
-    assert "shard_index=2 must be in [0, num_shards=2)" in r.stderr and "Traceback" not in r.stderr
+    assert msg in r.stderr and "Traceback" not in r.stderr
     assert not out.exists()
 
 

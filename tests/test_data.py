@@ -165,7 +165,7 @@ def test_datamodule_rejects_bad_values(kwargs, match):
 @pytest.mark.parametrize("override, match", [
     ("n_samples=0", "n_samples=0"),
     ("scenarios=[nope]", "nope.*valid: overtake"),
-    ("grid.resolution_m=0", "grid: .*resolution_m"),
+    ("grid.resolution_m=0", r"grid\.resolution_m=0: must be > 0 m"),
     ("workers=0", "workers=0"),
     ("n_samples=abc", "n_samples"),
 ])

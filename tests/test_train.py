@@ -77,7 +77,8 @@ def test_wrong_type_and_unknown_key_fail_at_composition():
 
 
 def test_train_py_exits_non_zero_with_the_key_before_any_work(tmp_path):
-    r = subprocess.run([sys.executable, "train.py", "frame_dt_s=0.33", f"run_dir={tmp_path}"], cwd=ROOT,
+    r = subprocess.run([sys.executable, "train.py", "frame_dt_s=0.33", f"run_dir={tmp_path}",
+                        f"hydra.run.dir={tmp_path}/hydra"], cwd=ROOT,  # nothing under the repo's outputs/
                        capture_output=True, text=True, timeout=120, env={**os.environ, "HYDRA_FULL_ERROR": "0"})
     assert r.returncode == 2
     assert "frame_dt_s=0.33" in r.stderr and "multiple of the 0.1 s" in r.stderr

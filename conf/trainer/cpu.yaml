@@ -11,6 +11,7 @@ val_check_interval: 1.0
 log_every_n_steps: 20
 gradient_clip_val: 1.0
 fast_dev_run: false
-deterministic: false
+deterministic: false      # true: torch.use_deterministic_algorithms(True), cudnn.benchmark off and
+                          # CUBLAS_WORKSPACE_CONFIG=:4096:8 (Lightning); bitwise-repeatable GPU runs, slower
 num_threads: null        # torch threads; null: all cores
 extra: {}                # any other lightning.Trainer argument

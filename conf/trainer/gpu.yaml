@@ -1,4 +1,4 @@
-# One GPU, mixed precision.
+# One GPU, mixed precision (fp16 autocast, gradient scaling). Repeatable runs: trainer.deterministic=true.
 defaults:
   - cpu
   - _self_

@@ -40,7 +40,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from .. import config as _config  # noqa: F401 - registers the schemas
+from ..config import GenerateConfig, check_grid, check_keys  # importing registers the schemas
 from ..expert import ExpertDriver
 from ..perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego
 from .format import (FORMAT_VERSION, DatasetError, EpisodeRecord, pack_grids, read_shard, shard_name,
@@ -69,13 +69,13 @@ class GenerationSpec:
         if bad or not self.scenarios:
             raise ValueError(f"scenarios={list(self.scenarios)}: unknown {bad}; valid: {', '.join(SCENARIOS)}")
         if self.n_samples < 1:
-            raise ValueError(f"n_samples={self.n_samples} must be >= 1")
+            raise ValueError(f"n_samples={self.n_samples}: must be >= 1")
         if self.samples_per_shard < 1:
-            raise ValueError(f"samples_per_shard={self.samples_per_shard} must be >= 1")
+            raise ValueError(f"samples_per_shard={self.samples_per_shard}: must be >= 1")
         if self.seed < 0:
-            raise ValueError(f"seed={self.seed} must be >= 0")
+            raise ValueError(f"seed={self.seed}: must be >= 0")
         if self.lidar_noise_std_m < 0:
-            raise ValueError(f"lidar_noise_std_m={self.lidar_noise_std_m} must be >= 0")
+            raise ValueError(f"lidar_noise_std_m={self.lidar_noise_std_m}: must be >= 0")
 
     @property
     def n_shards(self) -> int:
@@ -348,10 +348,15 @@ def generate(spec: GenerationSpec, out_dir: str | Path, *, workers: int = 1, sha
     """Generate (or complete) the shards of ``spec`` this job owns; returns a summary."""
     from tqdm import tqdm
 
-    if workers < 1:
-        raise ValueError(f"workers={workers} must be >= 1")
-    if num_shards < 1 or not 0 <= shard_index < num_shards:
-        raise ValueError(f"shard_index={shard_index} must be in [0, num_shards={num_shards})")
+    def is_int(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    if not (is_int(workers) and workers >= 1):
+        raise ValueError(f"workers={workers!r}: must be an integer >= 1")
+    if not (is_int(num_shards) and num_shards >= 1):
+        raise ValueError(f"num_shards={num_shards!r}: must be an integer >= 1")
+    if not (is_int(shard_index) and 0 <= shard_index < num_shards):
+        raise ValueError(f"shard_index={shard_index!r}: must be an integer in [0, num_shards={num_shards})")
     root = Path(out_dir).expanduser()
     root.mkdir(parents=True, exist_ok=True)
     _write_text_atomic(root / "spec.json", json.dumps({"spec_digest": spec.digest(), **spec.to_dict()}, indent=1))
@@ -403,10 +408,8 @@ def generate(spec: GenerationSpec, out_dir: str | Path, *, workers: int = 1, sha
 def spec_from_config(cfg) -> GenerationSpec:
     """A GenerationSpec from the composed config; a bad value raises ValueError naming it."""
     c = OmegaConf.to_container(cfg, resolve=True)
-    try:
-        grid = GridSpec(**c["grid"])
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"grid: {exc}") from exc
+    check_keys(c, GenerateConfig)  # a +key=value nothing reads
+    grid = check_grid(c["grid"], "grid")
     try:
         perception = PerceptionConfig(**c["perception"])
     except (TypeError, ValueError) as exc:

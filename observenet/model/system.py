@@ -141,10 +141,20 @@ class ObserveNetModule(L.LightningModule):
             moving = batch.get("future_moving", torch.zeros_like(batch["future_grids"]))
             acc.update(torch.sigmoid(out["_logits"]), batch["future_grids"], moving)
 
+    def _sum_over_processes(self, acc: StepAccumulator) -> None:
+        """Under DDP each process saw its share of the windows: sum the counts of all of them,
+        so every process computes (and logs) the metrics of the whole split."""
+        trainer = self._trainer
+        if trainer is None or trainer.world_size == 1:
+            return
+        for name, t in acc.sums.items():
+            acc.sums[name] = trainer.strategy.reduce(t.to(self.device), reduce_op="sum").to("cpu", t.dtype)
+
     def on_validation_epoch_end(self) -> None:
         acc = self._acc.pop("val", None)
         if acc is None:
             return
+        self._sum_over_processes(acc)
         m = acc.compute()
         for name in ("mse", "iou"):
             for t, v in zip(self.steps_s, m[name]):
@@ -160,7 +170,7 @@ class ObserveNetModule(L.LightningModule):
     def test_step(self, batch, batch_idx):
         out = self.losses(batch)
         bs = batch["past_grids"].shape[0]
-        self.log("test/loss", out["loss"], batch_size=bs)
+        self.log("test/loss", out["loss"], batch_size=bs, sync_dist=True)
         pos_err = (out["_states"][..., :2] - batch["future_states"][:, :self.k, :2]).norm(dim=-1)
         self._state_err[:, 0] += pos_err.sum(0).double().cpu()
         self._state_err[:, 1] += bs
@@ -181,6 +191,11 @@ class ObserveNetModule(L.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         self.prediction_metrics = result = {"steps_s": self.steps_s}
+        trainer = self._trainer
+        if trainer is not None and trainer.world_size > 1:
+            self._state_err = trainer.strategy.reduce(self._state_err.to(self.device), reduce_op="sum").cpu().double()
+            for acc in self._acc.values():
+                self._sum_over_processes(acc)
         err = self._state_err
         result["model_state_pos_err_m"] = (err[:, 0] / err[:, 1].clamp(min=1)).tolist()
         if self.net_config.next_state_only:
@@ -191,9 +206,9 @@ class ObserveNetModule(L.LightningModule):
         for name in ("model", "copy_last", "const_vel"):
             for metric, values in result[name].items():
                 for t, v in zip(self.steps_s, values):
-                    if math.isfinite(v):
+                    if math.isfinite(v):  # equal on every process (summed above): sync_dist only quiets DDP
                         self.log(f"test/{metric}@{step_key(t)}" if name == "model"
-                                 else f"test/{name}/{metric}@{step_key(t)}", v)
+                                 else f"test/{name}/{metric}@{step_key(t)}", v, sync_dist=True)
         self._write(result)
 
     def _write(self, result: dict) -> None:
