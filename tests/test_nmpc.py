@@ -19,6 +19,10 @@ from observenet.control import NMPC, NMPCConfig, NMPCResult
 from observenet.control.bench_ocp import python_control_ratio
 from sim_pybullet.state import Command, EgoState
 
+# Bounded by iterations only: IPOPT's 50 ms wall/CPU limit would turn a slow solve on a loaded
+# machine into a fallback, so these tests would depend on the load (solve times: the bench).
+UNTIMED = NMPCConfig(max_solve_time_s=None)
+
 DT = 0.1
 N = 20
 L = 2.6
@@ -101,7 +105,7 @@ def check_result_within_limits(res: NMPCResult, v_now: float, delta_now: float) 
 
 
 def test_straight_line_from_1m_offset_converges_without_overshoot():
-    ctrl = NMPC()
+    ctrl = NMPC(UNTIMED)
     zs, results, _ = closed_loop(ctrl, line_ref, [0.0, 1.0, 8.0, 0.0], steps=80)
     y = zs[:, 1]
     t = DT * np.arange(len(y))
@@ -115,10 +119,12 @@ def test_straight_line_from_1m_offset_converges_without_overshoot():
     assert all(r.fallback is None for r in results) and ctrl.fallback_count == 0
 
 
-def test_circle_tracking_cross_track_and_solve_time():
+def test_circle_tracking_cross_track():
     """R = 30 m at 8 m/s from a wrapped-heading Trajectory, 200 warm-started solves:
-    mean |cross-track| < 0.02 m (measured 0.002 m), max < 0.1 m; median solve < 10 ms."""
-    ctrl = NMPC()
+    mean |cross-track| < 0.02 m (measured 0.002 m), max < 0.1 m. Bounded by iterations only, so
+    a loaded machine cannot turn slow solves into fallbacks; solve times are measured by
+    ``python -m observenet.bench control`` (median 3.9-4.4 ms), not asserted here."""
+    ctrl = NMPC(NMPCConfig(max_solve_time_s=None))
     zs, results, deltas = closed_loop(ctrl, circle_traj(), [0.0, 0.0, 8.0, 0.0], steps=200,
                                       time_indexed=True)
     cross_track = np.abs(np.hypot(zs[:, 0], zs[:, 1] - 30.0) - 30.0)
@@ -126,13 +132,11 @@ def test_circle_tracking_cross_track_and_solve_time():
     assert cross_track.max() < 0.1
     assert abs(np.mean(deltas[100:]) - math.atan(L / 30.0)) < 0.01  # steady-state steering
     assert all(r.fallback is None for r in results)
-    solve_ms = np.array([r.solve_ms for r in results[1:]])
-    assert np.median(solve_ms) < 10.0
 
 
 def test_circle_tracking_with_yaw_rate_mismatch():
     """The simulator's car turns ~15-20% less than the model: bounded steady offset."""
-    ctrl = NMPC()
+    ctrl = NMPC(UNTIMED)
     zs, _, _ = closed_loop(ctrl, circle_traj(), [0.0, 0.0, 8.0, 0.0], steps=150,
                            wheelbase=L / 0.8, time_indexed=True)
     cross_track = np.abs(np.hypot(zs[:, 0], zs[:, 1] - 30.0) - 30.0)
@@ -168,7 +172,7 @@ def _tight_circle_ref(t0: float) -> np.ndarray:
     ("tight", _tight_circle_ref, [0.0, 0.0, 3.0, 0.0], 60),
 ])
 def test_every_bound_holds_on_aggressive_references(name, reference, z0, steps):
-    ctrl = NMPC()
+    ctrl = NMPC(UNTIMED)
     zs, results, deltas = closed_loop(ctrl, reference, z0, steps)
     for i, res in enumerate(results):
         assert res.fallback is None, res.status
@@ -211,13 +215,13 @@ _CTRL: list[NMPC] = []
 
 def _shared_ctrl() -> NMPC:
     if not _CTRL:
-        _CTRL.append(NMPC())
+        _CTRL.append(NMPC(UNTIMED))
     return _CTRL[0]
 
 
 def test_heading_reference_across_pi_has_no_2pi_jump():
     """Driving along -x: the state's heading is -pi + 0.01, the reference's pi - 0.01."""
-    ctrl = NMPC()
+    ctrl = NMPC(UNTIMED)
     t = DT * np.arange(N + 1)
     ref = np.stack([-8.0 * t, np.zeros_like(t), np.full_like(t, 8.0),
                     np.full_like(t, math.pi - 0.01)], axis=1)
@@ -233,11 +237,11 @@ def test_heading_reference_across_pi_has_no_2pi_jump():
 def test_warm_start_needs_fewer_iterations_than_cold():
     z0 = np.array([0.0, 1.0, 7.0, 0.1])
     traj = circle_traj()
-    warm_ctrl = NMPC()
+    warm_ctrl = NMPC(UNTIMED)
     first = warm_ctrl.control(z0, traj, 0.0, t_now_s=0.0)
     z1 = plant_step(z0, (first.command.v_mps - z0[2]) / DT, first.command.delta_rad)
     warm = warm_ctrl.control(z1, traj, first.command.delta_rad, t_now_s=DT)
-    cold = NMPC().control(z1, traj, first.command.delta_rad, t_now_s=DT)
+    cold = NMPC(UNTIMED).control(z1, traj, first.command.delta_rad, t_now_s=DT)
     assert warm.fallback is None and cold.fallback is None
     assert warm.iterations < cold.iterations
     # Warm and cold agree on the (almost identical: the applied acceleration differs) problem.
@@ -245,7 +249,7 @@ def test_warm_start_needs_fewer_iterations_than_cold():
 
 
 def test_failure_falls_back_to_shifted_plan_then_brakes_and_reset_clears():
-    ctrl = NMPC()
+    ctrl = NMPC(UNTIMED)
     z = np.array([0.0, 0.5, 8.0, 0.0])
     good = ctrl.control(z, line_ref(0.0), 0.0)
     assert good.fallback is None and good.status == "Solve_Succeeded"
@@ -284,7 +288,7 @@ def test_failure_falls_back_to_shifted_plan_then_brakes_and_reset_clears():
     ctrl.reset()
     assert ctrl.fallback_count == 0
     after_reset = ctrl.control(z, line_ref(0.0), delta)
-    fresh = NMPC().control(z, line_ref(0.0), delta)
+    fresh = NMPC(UNTIMED).control(z, line_ref(0.0), delta)
     assert after_reset.iterations == fresh.iterations
     np.testing.assert_allclose(after_reset.inputs, fresh.inputs, atol=1e-12)
     assert ctrl.control(z, bad_ref, delta).fallback == "shifted"
@@ -294,7 +298,7 @@ def test_failure_falls_back_to_shifted_plan_then_brakes_and_reset_clears():
 
 def test_solver_failure_is_recorded_and_falls_back():
     """IPOPT itself fails (iteration limit): the status is IPOPT's, the fallback applies."""
-    ctrl = NMPC(NMPCConfig(max_iter=3))
+    ctrl = NMPC(NMPCConfig(max_iter=3, max_solve_time_s=None))
     z = np.array([0.0, 0.0, 8.0, 0.0])
     easy = ctrl.control(z, line_ref(0.0), 0.0)  # already on the reference: 1 iteration
     assert easy.fallback is None
@@ -303,7 +307,7 @@ def test_solver_failure_is_recorded_and_falls_back():
     assert hard.command.delta_rad == pytest.approx(easy.inputs[1, 1])
     assert ctrl.fallback_count == 1
     check_result_within_limits(hard, easy.predicted_states[1, 2], easy.command.delta_rad)
-    never = NMPC(NMPCConfig(max_iter=0))
+    never = NMPC(NMPCConfig(max_iter=0, max_solve_time_s=None))
     res = never.control(z, line_ref(0.0, y=2.0), 0.1)
     assert res.status == "Maximum_Iterations_Exceeded" and res.fallback == "brake"
     assert res.command == Command(v_mps=pytest.approx(8.0 - D_MAX * DT), delta_rad=0.1)
@@ -320,7 +324,7 @@ def test_limits_from_object_and_keywords():
         max_decel_mps2: float = 2.0
         max_steer_rate_radps: float = 0.5
 
-    ctrl = NMPC(limits=Limits(), max_speed_mps=12.0)
+    ctrl = NMPC(UNTIMED, limits=Limits(), max_speed_mps=12.0)
     assert ctrl.limits.wheelbase_m == 3.0 and ctrl.limits.max_speed_mps == 12.0
     assert ctrl.limits.min_speed_mps == 0.0
     res = ctrl.control(EgoState(0.0, 0.0, 11.5, 0.0), line_ref(0.0, y=5.0, v=20.0), 0.0)
@@ -339,12 +343,12 @@ def test_defaults_match_vehicle_params():
     pytest.importorskip("pybullet")
     from sim_pybullet.vehicle import VehicleParams
 
-    assert NMPC(limits=VehicleParams()).limits == NMPC().limits
+    assert NMPC(limits=VehicleParams()).limits == NMPC(UNTIMED).limits
 
 
 def test_accepts_dynamics_vehicle_limits():
     dynamics = pytest.importorskip("observenet.dynamics")
-    assert NMPC(limits=dynamics.VehicleLimits()).limits == NMPC().limits
+    assert NMPC(limits=dynamics.VehicleLimits()).limits == NMPC(UNTIMED).limits
 
 
 def test_same_problem_as_python_control_and_faster():
@@ -356,25 +360,25 @@ def test_same_problem_as_python_control_and_faster():
 
 
 def test_sqpmethod_alternative_tracks_and_fails_loudly():
-    ctrl = NMPC(NMPCConfig(solver="sqpmethod"))
+    ctrl = NMPC(NMPCConfig(solver="sqpmethod", max_solve_time_s=None))
     zs, results, deltas = closed_loop(ctrl, _lateral_step_ref, [0.0, 0.0, 8.0, 0.0], 80)
     for i, res in enumerate(results):
         assert res.fallback is None, res.status
         check_result_within_limits(res, zs[i, 2], deltas[i])
     assert abs(zs[-1, 1] - 10.0) < 0.1
-    never = NMPC(NMPCConfig(solver="sqpmethod", max_iter=0))
+    never = NMPC(NMPCConfig(solver="sqpmethod", max_iter=0, max_solve_time_s=None))
     res = never.control([0.0, 0.0, 8.0, 0.0], line_ref(0.0, y=2.0), 0.0)
     assert res.fallback == "brake" and res.status == "Maximum_Iterations_Exceeded"
 
 
 def test_result_is_frozen_and_command_shortcut():
-    ctrl = NMPC()
+    ctrl = NMPC(UNTIMED)
     res = ctrl.control(EgoState(0.0, 0.5, 8.0, 0.0, yaw_rate_radps=0.1), line_ref(0.0), 0.0)
     with pytest.raises(AttributeError):
         res.status = "x"  # type: ignore[misc]
     with pytest.raises(ValueError):
         res.inputs[0, 0] = 1.0
-    assert res.command == NMPC().command(EgoState(0.0, 0.5, 8.0, 0.0), line_ref(0.0), 0.0)
+    assert res.command == NMPC(UNTIMED).command(EgoState(0.0, 0.5, 8.0, 0.0), line_ref(0.0), 0.0)
     with pytest.raises(ValueError):
         ctrl.control([0.0, 0.0, 8.0, 0.0], np.zeros((5, 3)), 0.0)
 
@@ -387,7 +391,7 @@ def test_planning_trajectory_in_ego_frame():
     states = np.stack([8.0 * t, np.full_like(t, 0.5), np.full_like(t, 8.0), np.zeros_like(t)],
                       axis=1)
     traj = trajectory.Trajectory(t, states)
-    ctrl = NMPC()
+    ctrl = NMPC(UNTIMED)
     grid = ctrl.reference_on_grid(traj)
     np.testing.assert_allclose(grid[1:, 0], 8.0 * DT * np.arange(1, N + 1))
     res = ctrl.control(EgoState(0.0, 0.0, 8.0, 0.0), traj, 0.0)
