@@ -16,10 +16,18 @@ An exception while building or running one episode is recorded in its row (``err
 traceback in ``<stem>.error.txt``) and the evaluation goes on. Episodes run in ``workers``
 processes (spawned: PyBullet and torch do not survive a fork well); each process loads the
 checkpoint once.
+
+Memory: after each episode ``release_memory`` collects garbage and, on glibc, calls
+``malloc_trim(0)``. Every episode's world, lidar casts and arrays are freed, but glibc keeps the
+freed pages of its heap, so without the trim the RSS climbs with the largest episodes seen
+(measured over 30 episodes of 20 ticks, DWA and the oracle: 407 -> 451 MB, all of it free heap;
+with the trim 374 -> 378 MB, and the same metrics). ``rss_mb`` is measured after the trim.
 """
 
 from __future__ import annotations
 
+import ctypes
+import gc
 import math
 import os
 import sys
@@ -219,6 +227,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         out.mkdir(parents=True, exist_ok=True)
         (out / f"{stem}.error.txt").write_text("\n\n".join(errors))
     row["wall_s"] = round(time.perf_counter() - t0, 2)
+    release_memory()
     row["rss_mb"] = round(_rss_mb(), 1)  # of the process that ran it: a leak shows as a steady climb
     return {k: _csv_value(v) for k, v in row.items()}
 
@@ -243,6 +252,29 @@ def _rss_mb() -> float:
         return float("nan")
 
 
+@lru_cache(maxsize=1)
+def _malloc_trim():
+    """glibc's ``malloc_trim``, or None (another C library, another system)."""
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
+
+
+def release_memory() -> bool:
+    """Free what the last episode left: a full garbage collection, then ``malloc_trim(0)``,
+    which hands the free pages inside glibc's heaps back to the OS (glibc only returns the top
+    of its heap by itself). Returns whether the trim ran."""
+    gc.collect()
+    trim = _malloc_trim()
+    if trim is None:
+        return False
+    trim(0)
+    return True
+
+
 def evaluate(spec: EvalSpec, *, progress: bool = True,
              on_row: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run the episodes of ``spec`` that ``out_dir/episodes.csv`` does not hold yet, then write
@@ -262,7 +294,7 @@ def evaluate(spec: EvalSpec, *, progress: bool = True,
     if len(todo) < len(wanted):
         print(f"evaluate: skipping {len(wanted) - len(todo)} of {len(wanted)} episodes already in {table.path}",
               file=sys.stderr)
-    rss0 = _rss_mb()
+    rss0 = _rss_mb()  # before the first episode's imports, world and checkpoint
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=len(todo), desc="closed loop", unit="ep", disable=not progress or not todo)
 
@@ -289,9 +321,18 @@ def evaluate(spec: EvalSpec, *, progress: bool = True,
     written = report.write_report(out)
     results = report.aggregate(report.read_episodes(out))
     n_err = sum(1 for r in rows if r.get("error"))
-    print(f"evaluate: {len(rows)} episodes run ({n_err} with errors), RSS {rss0:.0f} -> {rss1:.0f} MB; "
+    print(f"evaluate: {len(rows)} episodes run ({n_err} with errors), {_rss_line(rss0, rss1, rows, spec.workers)}; "
           f"report in {out / 'results.md'}", file=sys.stderr)
     return {"out_dir": str(out), "rows": rows, "results": results, "report": written, "rss_mb": (rss0, rss1)}
+
+
+def _rss_line(rss0: float, rss1: float, rows: list[dict[str, Any]], workers: int) -> str:
+    """A steady footprint shows as the end close to after the first episode (the start is
+    before the imports; the first episode includes the one-off loads)."""
+    first, last = (rows[0].get("rss_mb"), rows[-1].get("rss_mb")) if rows else ("-", "-")
+    if workers == 1 or len(rows) <= 1:
+        return f"RSS {rss0:.0f} MB at the start, {first} after the first episode, {rss1:.0f} at the end"
+    return f"RSS of this process {rss0:.0f} -> {rss1:.0f} MB, of the workers {first} after the first episode, {last} after the last"
 
 
 def scenario_list(name_or_names: str | Sequence[str]) -> tuple[str, ...]:
@@ -305,4 +346,4 @@ def scenario_list(name_or_names: str | Sequence[str]) -> tuple[str, ...]:
 
 
 __all__ = ["DRIVERS", "EvalConfigError", "EvalSpec", "LEARNED_DRIVERS", "evaluate", "make_driver",
-           "run_one", "scenario_list"]
+           "release_memory", "run_one", "scenario_list"]
