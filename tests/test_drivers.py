@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from observenet.control import NMPCConfig
 from observenet.data.generate import perception_ray_region
 from observenet.drivers import DWADriver, NextStateDriver, ObserveNetDriver, OracleDriver, path_in_ego_frame
 from observenet.model import ObserveNetModule
@@ -14,6 +15,10 @@ from sim_pybullet import scenarios
 from sim_pybullet.lidar import LidarConfig
 from sim_pybullet.runner import run_episode
 from sim_pybullet.scenarios.base import empty_road
+
+# NMPC bounded by iterations only: its 50 ms wall limit turns slow solves on a loaded machine into
+# fallbacks (what the evaluation does too, unless real_time=true).
+UNTIMED = {"nmpc": NMPCConfig(max_solve_time_s=None)}
 
 LIDAR = LidarConfig(region=perception_ray_region(PerceptionConfig()))
 
@@ -32,7 +37,7 @@ def assert_commands_within_limits(arrays, driver):
 
 
 def test_dwa_driver_follows_an_empty_road():
-    driver = DWADriver()
+    driver = DWADriver(**UNTIMED)
     log, a = drive(empty_road(episode_s=10.0), driver, 100)
     assert log.collisions == 0 and log.end_reason in ("truncated", "timeout", "route_completed")
     # the straight road runs along +x and the ego starts on its lane centre: it stays there
@@ -52,7 +57,7 @@ def test_path_in_ego_frame_starts_at_the_ego():
 
 
 def test_observenet_driver_runs_the_whole_pipeline_with_an_untrained_network():
-    driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0))
+    driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0), **UNTIMED)
     log, a = drive(scenarios.build("overtake", 0), driver, 40)
     s = driver.stats
     assert s.counters["warmup_ticks"] == 20  # (tau_i - 1) * frame_dt_s of history first
@@ -65,14 +70,14 @@ def test_observenet_driver_runs_the_whole_pipeline_with_an_untrained_network():
 
 
 def test_no_kalman_ablation_skips_the_ekf():
-    driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0), kalman=False)
+    driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0), kalman=False, **UNTIMED)
     drive(scenarios.build("overtake", 0), driver, 25)
     assert driver.name == "no_kalman" and "ekf" not in driver.stats.stage_ms
     assert len(driver.stats.stage_ms["temporal"]) == 5
 
 
 def test_next_state_driver_tracks_the_predicted_next_state():
-    driver = NextStateDriver(ObserveNetModule(next_state_only=True))
+    driver = NextStateDriver(ObserveNetModule(next_state_only=True), **UNTIMED)
     log, a = drive(scenarios.build("overtake", 0), driver, 25)
     assert len(driver.stats.stage_ms["predict"]) == 5 and "temporal" not in driver.stats.stage_ms
     plan = driver.last_plan
@@ -82,7 +87,7 @@ def test_next_state_driver_tracks_the_predicted_next_state():
 
 @pytest.mark.slow
 def test_oracle_completes_the_overtake_without_collision():
-    driver = OracleDriver()
+    driver = OracleDriver(**UNTIMED)
     log, a = drive(scenarios.build("overtake", 0), driver, 400)
     assert log.collisions == 0
     assert log.end_reason == "route_completed"
