@@ -22,7 +22,7 @@ import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressBar
 
 from .data.dataset import frame_stride, horizon_frames
-from .config import ConfigError, check_train_config  # ConfigError re-exported
+from .config import ConfigError, check_grid, check_train_config  # ConfigError re-exported
 from .model.system import GRID_LOSSES, ObserveNetModule
 from .perception import GridSpec, PerceptionConfig
 
@@ -46,7 +46,7 @@ def check_config(c: dict) -> None:
 
     check_train_config(c)  # unknown keys, grid, trainer arguments, checkpoint monitor
     from sim_pybullet.scenarios import SCENARIOS
-    d, m, t = c["data"], c["model"], c["trainer"]
+    d, m = c["data"], c["model"]
     for key in ("horizon_s", "frame_dt_s"):
         need(isinstance(c[key], (int, float)) and math.isfinite(c[key]) and c[key] > 0, key, c[key], "must be > 0 s")
     try:
@@ -69,12 +69,7 @@ def check_config(c: dict) -> None:
     need(d["num_workers"] >= 0, "data.num_workers", d["num_workers"], "must be >= 0")
     need(d["generate_workers"] >= 1, "data.generate_workers", d["generate_workers"], "must be >= 1")
     need(d["lidar_noise_std_m"] >= 0, "data.lidar_noise_std_m", d["lidar_noise_std_m"], "must be >= 0 m")
-    for key in ("size_m", "resolution_m"):
-        need(d["grid"][key] > 0, f"data.grid.{key}", d["grid"][key], "must be > 0 m")
-    try:
-        grid = GridSpec(**d["grid"])
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"data.grid: {e}") from e
+    grid = check_grid(d["grid"], "data.grid")  # already checked by check_train_config: no error here
     need(grid.cells % 8 == 0, "data.grid", d["grid"], f"size_m / resolution_m must be a multiple of 8 cells, got {grid.cells}")
     try:
         PerceptionConfig(**d["perception"])
@@ -89,7 +84,6 @@ def check_config(c: dict) -> None:
          m["enc_channels"], "two channel counts >= 1")
     for key in ("hidden_channels", "branch_channels"):
         need(m[key] >= 1, f"model.{key}", m[key], "must be >= 1")
-    need(t["max_epochs"] >= 1 or t["max_epochs"] == -1, "trainer.max_epochs", t["max_epochs"], "must be >= 1 (or -1)")
     need(c["logger"]["name"] in LOGGERS, "logger.name", c["logger"]["name"], f"choose from {', '.join(LOGGERS)}")
     ck = c["callbacks"]["checkpoint"]
     need(ck["save_top_k"] >= -1, "callbacks.checkpoint.save_top_k", ck["save_top_k"],
