@@ -24,9 +24,12 @@ def main(cfg: DictConfig) -> float | None:
     except (ConfigError, DatasetError, CheckpointMismatch, FileNotFoundError, FloatingPointError) as exc:
         print(f"train: {exc}", file=sys.stderr)
         sys.exit(2)
+    from lightning.fabric.utilities.rank_zero import rank_zero_only
+
     summary = {k: result[k] for k in ("run_dir", "n_parameters", "best_checkpoint")}
     summary["test"] = {k: round(v, 4) for k, v in result["test"].items() if "@1s" in k or k == "test/loss"}
-    print(json.dumps(summary, indent=1))
+    if rank_zero_only.rank == 0:  # under DDP every rank returns here; one summary is enough
+        print(json.dumps(summary, indent=1))
     return result["fit"].get("val/loss")  # the value a Hydra sweeper optimises
 
 

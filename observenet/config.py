@@ -100,7 +100,7 @@ class TrainerConfig:
     log_every_n_steps: int = 20
     gradient_clip_val: Optional[float] = 1.0
     fast_dev_run: Any = False
-    deterministic: bool = False
+    deterministic: Any = False  # true, false or "warn" (Lightning's values; checked in check_train_config)
     num_threads: Optional[int] = None  # torch intra-op threads; null: torch's default
     extra: Dict[str, Any] = field(default_factory=dict)
 

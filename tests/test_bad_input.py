@@ -154,6 +154,7 @@ TRAIN_CONFIG_ROWS = [
     ("train_config", ["trainer.strategy=ddpp"], "trainer.strategy", "ddpp", "did you mean ddp?"),
     ("train_config", ["trainer.num_nodes=0"], "trainer.num_nodes", 0, "an integer >= 1"),
     ("train_config", ["trainer.precision=17"], "trainer.precision", "17", "bf16-mixed"),
+    ("train_config", ["trainer.deterministic=maybe"], "trainer.deterministic", "maybe", "true, false or warn"),
     ("train_config", ["trainer.precision=fp16"], "trainer.precision", "fp16", "16-mixed"),
     ("train_config", ["trainer.gradient_clip_val=-1"], "trainer.gradient_clip_val", -1.0, "null or a number >= 0"),
     ("train_config", ["trainer.val_check_interval=0"], "trainer.val_check_interval", 0,
@@ -255,6 +256,7 @@ def test_the_train_checks_accept_the_defaults_the_rows_change(tmp_path, monkeypa
     ["+trainer.extra.gradient_clip_algorithm=value"], ["+trainer.extra.plugins=null"],
     [f"{CK}=val/mse@5s"], [f"{CK}=train/loss"], [f"{CK}=step"], ["horizon=2s", f"{CK}=val/mse@2s"],
     ["ablation=next_state_only", f"{CK}=val/state_loss"], ["data.grid.size_m=51.2"],
+    ["trainer.deterministic=warn"], ["trainer.deterministic=true"],
     *([f"+experiment={p.stem}"] for p in sorted((CONF_DIR / "experiment").glob("*.yaml"))),
     *([f"study={p.stem}"] for p in sorted((CONF_DIR / "study").glob("*.yaml"))),
 ], ids=lambda o: " ".join(o) or "defaults")

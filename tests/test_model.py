@@ -198,3 +198,15 @@ def test_copy_last_and_constant_velocity_baselines():
     past = torch.from_numpy(g[None].astype(np.float32))
     assert torch.equal(copy_last(past, 3)[0, 2], past[0, -1])
     assert math.isclose(float(out.sum()) / 3, float(g[1].sum()), rel_tol=0.15)
+
+
+@pytest.mark.parametrize("shape", [(5, 2, 128, 128), (10, 1, 128, 128), (3, 2, 64, 32)])
+def test_space_to_depth_is_pixel_unshuffle_and_depth_to_space_its_inverse(shape):
+    from torch.nn import functional as F
+    from observenet.model.network import depth_to_space, space_to_depth
+
+    x = torch.rand(shape)
+    y = space_to_depth(x, 4)
+    assert torch.equal(y, F.pixel_unshuffle(x, 4))
+    assert torch.equal(depth_to_space(y, 4), x)
+    assert torch.equal(depth_to_space(y, 4), F.pixel_shuffle(y, 4))

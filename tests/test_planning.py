@@ -167,14 +167,61 @@ def test_distance_field_measures_to_the_cell_edge():
     assert obstacle_distance_field(np.zeros(SPEC.shape), SPEC).min() > 100
 
 
+NO_ROAD = DWAConfig(road_right_m=None, road_left_m=None)
+
+
 def test_dwa_goes_straight_on_an_empty_grid():
-    res = DWAPlanner().plan(10.0, np.zeros(SPEC.shape, np.uint8), straight_path())
+    res = DWAPlanner(NO_ROAD).plan(10.0, np.zeros(SPEC.shape, np.uint8), straight_path())
     assert not res.fallback and res.n_feasible == len(res.samples)
     assert abs(res.delta_target_rad) < 0.02
     assert np.abs(res.trajectory.states[:, 1]).max() < 0.1
     assert res.v_target_mps == pytest.approx(10.0)
     assert res.candidates.shape == (len(res.samples), DWAConfig().n_steps + 1, 4)
     check_dynamics(res.trajectory)
+
+
+def test_signed_path_distance_is_negative_on_the_right():
+    path = ReferencePath(straight_path())
+    d = path.distance(np.array([[10.0, 2.0], [10.0, -3.0], [30.0, 0.0]]), signed=True)
+    assert d == pytest.approx([2.0, -3.0, 0.0], abs=1e-4)
+    assert path.distance(np.array([[10.0, -3.0]])) == pytest.approx([3.0], abs=1e-4)
+
+
+def test_dwa_rejects_exactly_the_candidates_whose_body_crosses_a_kerb():
+    cfg = DWAConfig(road_right_m=3.25, road_left_m=6.75)
+    planner = DWAPlanner(cfg)
+    res = planner.plan(10.0, np.zeros(SPEC.shape, np.uint8), straight_path())
+    idx = planner._path_idx
+    y = res.candidates[:, idx, 1]  # straight path along x: the lateral offset is y
+    hw = LIM.width_m / 2
+    on_road = ((y - hw).min(axis=1) >= -3.25) & ((y + hw).max(axis=1) <= 6.75)
+    assert 0 < on_road.sum() < len(on_road)  # hard right turns leave a 3.25 m half-road in 3 s
+    np.testing.assert_array_equal(res.feasible, on_road)
+    assert abs(res.delta_target_rad) < 0.02 and not res.fallback
+    # The same grid without the road: every candidate feasible.
+    assert DWAPlanner(NO_ROAD).plan(10.0, np.zeros(SPEC.shape, np.uint8), straight_path()).feasible.all()
+
+
+def test_dwa_beyond_the_kerb_may_drive_back_but_not_further_out():
+    # The ego already 4 m right of the path (its body beyond the 3.25 m kerb): not a fallback,
+    # and no candidate ends further right than the start.
+    res = DWAPlanner().plan(np.array([0.0, -4.0, 10.0, 0.0]), np.zeros(SPEC.shape, np.uint8), straight_path())
+    assert not res.fallback
+    y = res.candidates[res.feasible][:, DWAPlanner()._path_idx, 1]
+    assert y.min() >= -4.0 - 1e-6
+    assert res.trajectory.states[-1, 1] > -4.0
+
+
+def test_dwa_never_samples_faster_than_the_speed_cap():
+    cfg = DWAConfig(max_speed_ratio=1.1)
+    res = DWAPlanner(cfg).plan(9.5, np.zeros(SPEC.shape, np.uint8), straight_path(), target_speed_mps=8.0)
+    assert res.samples[:, 0].max() == pytest.approx(9.5)  # above the 8.8 m/s cap: hold, no faster
+    res = DWAPlanner(cfg).plan(7.0, np.zeros(SPEC.shape, np.uint8), straight_path(), target_speed_mps=8.0)
+    assert res.samples[:, 0].max() == pytest.approx(8.8)
+    with pytest.raises(ValueError, match="max_speed_ratio"):
+        DWAConfig(max_speed_ratio=0.9)
+    with pytest.raises(ValueError, match="road_left_m"):
+        DWAConfig(road_left_m=-1.0)
 
 
 @pytest.mark.parametrize("v0", [6.0, 10.0, 14.0])
@@ -343,8 +390,9 @@ def test_predicted_states_decide_which_side_to_pass(side):
     predicted = np.stack([seen] * 10).astype(np.float32)
     k = np.arange(1, 11)
     zhat = np.column_stack([5.0 * k, side * np.minimum(3.5, 3.5 * k / 3), np.full(10, 10.0), np.zeros(10)])
-    res = TemporalPlanner().plan(predicted, straight_path(), 0.5, state=10.0, delta_rad=0.0,
-                                 past_grids=np.stack([seen, seen]), predicted_states=zhat)
+    # No kerbs: on the default road a 3.5 m pass on the right would leave the paved road.
+    res = TemporalPlanner(dwa=DWAPlanner(NO_ROAD)).plan(predicted, straight_path(), 0.5, state=10.0, delta_rad=0.0,
+                                                        past_grids=np.stack([seen, seen]), predicted_states=zhat)
     assert not any(overlap(b, obstacle) for b in ego_boxes(res.desired))
     assert (side * res.frames[:, 1]).max() > 2.0
     assert np.all(side * res.frames[:, 1] > -0.1)  # never on the other side

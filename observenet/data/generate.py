@@ -92,7 +92,13 @@ class GenerationSpec:
     def digest(self) -> str:
         import hashlib
 
-        blob = json.dumps({"format_version": FORMAT_VERSION, **self.to_dict()}, sort_keys=True)
+        from sim_pybullet.scenarios import fingerprint
+
+        # The scenarios' code is part of what a dataset is: a changed scenario must not reuse
+        # a cache made by the old one.
+        scen = {s: fingerprint(s) for s in self.scenarios}
+        blob = json.dumps({"format_version": FORMAT_VERSION, **self.to_dict(), "scenario_code": scen},
+                          sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
     def episode(self, shard: int, j: int) -> tuple[str, int]:

@@ -17,8 +17,7 @@ traceback in ``<stem>.error.txt``) and the evaluation goes on. Episodes run in `
 processes (spawned: PyBullet and torch do not survive a fork well); each process loads the
 checkpoint once.
 
-Memory: after each episode ``release_memory`` collects garbage and, on glibc, calls
-``malloc_trim(0)``. Every episode's world, lidar casts and arrays are freed, but glibc keeps the
+Memory: after each episode ``release_memory`` calls ``malloc_trim(0)`` (on glibc). Every episode's world, lidar casts and arrays are freed, but glibc keeps the
 freed pages of its heap, so without the trim the RSS climbs with the largest episodes seen
 (measured over 30 episodes of 20 ticks, DWA and the oracle: 407 -> 451 MB, all of it free heap;
 with the trim 374 -> 378 MB, and the same metrics). ``rss_mb`` is measured after the trim.
@@ -27,7 +26,6 @@ with the trim 374 -> 378 MB, and the same metrics). ``rss_mb`` is measured after
 from __future__ import annotations
 
 import ctypes
-import gc
 import math
 import os
 import sys
@@ -264,10 +262,10 @@ def _malloc_trim():
 
 
 def release_memory() -> bool:
-    """Free what the last episode left: a full garbage collection, then ``malloc_trim(0)``,
-    which hands the free pages inside glibc's heaps back to the OS (glibc only returns the top
-    of its heap by itself). Returns whether the trim ran."""
-    gc.collect()
+    """Hand what the last episode freed back to the OS: ``malloc_trim(0)`` returns the free
+    pages inside glibc's heaps (glibc only returns the top of its heap by itself). No
+    ``gc.collect()``: an episode leaves no reference cycles (a full collection after each found
+    nothing to free and took 0.2-0.9 s). Returns whether the trim ran."""
     trim = _malloc_trim()
     if trim is None:
         return False

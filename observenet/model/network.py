@@ -84,6 +84,20 @@ class ObserveNetConfig:
         return d
 
 
+def space_to_depth(x: torch.Tensor, s: int) -> torch.Tensor:
+    """(N, C, H, W) -> (N, C*s*s, H/s, W/s), exactly ``F.pixel_unshuffle`` (channel c*s*s + i*s + j
+    holds cell (i, j) of each s x s block) at about a third of its CPU time for our shapes."""
+    n, c, h, w = x.shape
+    return x.reshape(n, c, h // s, s, w // s, s).permute(0, 1, 3, 5, 2, 4).reshape(n, c * s * s, h // s, w // s)
+
+
+def depth_to_space(x: torch.Tensor, s: int) -> torch.Tensor:
+    """(N, C*s*s, h, w) -> (N, C, h*s, w*s), exactly ``F.pixel_shuffle``."""
+    n, cs, h, w = x.shape
+    c = cs // (s * s)
+    return x.reshape(n, c, s, s, h, w).permute(0, 1, 4, 2, 5, 3).reshape(n, c, h * s, w * s)
+
+
 class ConvGRUCell(nn.Module):
     """GRU with 3x3 convolutions: x (B, Cx, h, w), h (B, Ch, h, w) -> h' (B, Ch, h, w)."""
 
@@ -151,7 +165,7 @@ class ObserveNet(nn.Module):
         """(B, T, H, W), (B, H, W), (B, T, 4) -> per-frame features (B, T, c2, H/8, W/8)."""
         b, t, h, w = past_grids.shape
         x = torch.stack([past_grids, route.unsqueeze(1).expand(b, t, h, w)], 2).reshape(b * t, 2, h, w)
-        x = F.pixel_unshuffle(x, SPACE_TO_DEPTH)
+        x = space_to_depth(x, SPACE_TO_DEPTH)
         x = F.relu(self.enc1(x))
         x = self.enc2(x) + self.enc_state(past_states.reshape(b * t, 4) / self.state_scale)[:, :, None, None]
         x = F.relu(x)
@@ -194,12 +208,12 @@ class ObserveNet(nn.Module):
         if cfg.motion_prior:
             if motion_prior is None:
                 motion_prior = constant_velocity_batch(past_grids, k).to(past_grids.device)
-            prior = F.pixel_unshuffle(motion_prior.reshape(b * k, 1, h, w), SPACE_TO_DEPTH)
+            prior = space_to_depth(motion_prior.reshape(b * k, 1, h, w), SPACE_TO_DEPTH)
             y = torch.cat([y.reshape(b, k, -1, *y.shape[2:]), prior.reshape(b, k, -1, *prior.shape[2:])], 2)
             y = y.flatten(1, 2)  # branch-major channels for the grouped convolution
         y = F.relu(self.branch2(y))
         y = self.branch_out(y)  # (B, K*s*s, H/4, W/4), branch-major channels
-        y = F.pixel_shuffle(y.reshape(b * k, SPACE_TO_DEPTH ** 2, *y.shape[2:]), SPACE_TO_DEPTH)
+        y = depth_to_space(y.reshape(b * k, SPACE_TO_DEPTH ** 2, *y.shape[2:]), SPACE_TO_DEPTH)
         logits = y.reshape(b, k, h, w)
         newest = past_grids[:, -1:]  # (B, 1, H, W)
         logits = logits + self.skip_gain.view(1, k, 1, 1) * (2 * newest - 1) + self.skip_bias.view(1, k, 1, 1)

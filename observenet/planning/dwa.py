@@ -55,6 +55,10 @@ class DWAConfig:
     n_steer: int = 15  # steering targets, odd so that "straight" / "hold" is a sample
     include_stop: bool = True  # always offer a full stop, whatever the window
     target_speed_mps: float = 10.0  # preferred speed (the scenarios' reference speed)
+    # No candidate is faster than this times the preferred speed (or the current speed, if that
+    # is higher): a car closing from behind is to be let pass, not outrun; without the cap the
+    # planner accelerated 7.3 -> 12 m/s away from the rear_passby car and met it on its cut-in.
+    max_speed_ratio: float = 1.1
     # 4 m/s^2 (0.4 g): comfortable, below tyre friction (mu = 1) and the expert's 5 m/s^2 bound.
     max_lat_accel_mps2: float = 4.0
     # Collision model.
@@ -82,10 +86,20 @@ class DWAConfig:
     # sim_time_s wins unless the other is much better (a pass that a single arc cannot make;
     # 10 would make waiting behind a stopped car always win, 1 drives on toward obstacles).
     late_contact_cost: float = 3.0
+    # The paved road, as distances (m) from the reference path to its kerbs; a candidate whose
+    # body crosses one (further than the start already is) is infeasible, like a contact. The
+    # scenarios' reference is the centre of the right lane of a two-lane road (3.5 m lanes, 1.5 m
+    # shoulders): right kerb 1.75 + 1.5, left kerb 1.75 + 3.5 + 1.5. Without it (None) the
+    # planners passed a slow leader on the shoulder and drove off the road where the kerb had
+    # no barrier, into the next one. Checked at the path-cost steps (every 0.5 s and the end).
+    road_right_m: float | None = 3.25
+    road_left_m: float | None = 6.75
 
     def __post_init__(self) -> None:
         positive = ("sim_time_s", "dt_s", "window_s", "target_speed_mps", "max_lat_accel_mps2",
                     "clearance_scale_m", "lookahead_m", "path_spacing_m", "path_cost_cap_m")
+        if not (isinstance(self.max_speed_ratio, (int, float)) and self.max_speed_ratio >= 1.0):
+            raise ValueError(f"DWAConfig.max_speed_ratio must be a number >= 1, got {self.max_speed_ratio!r}")
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -100,6 +114,10 @@ class DWAConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"DWAConfig.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("road_right_m", "road_left_m"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"DWAConfig.{name} must be None or a finite number > 0, got {value!r}")
         if not 0.0 <= self.occupied_threshold < 1.0:
             raise ValueError(f"DWAConfig.occupied_threshold must lie in [0, 1), got {self.occupied_threshold!r}")
         if self.sim_time_s < self.dt_s:
@@ -275,7 +293,8 @@ class ReferencePath:
     def length_m(self) -> float:
         return float(self.s[-1])
 
-    def _closest(self, p: np.ndarray, lo: int = 0, hi: int | None = None, arc: bool = True):
+    def _closest(self, p: np.ndarray, lo: int = 0, hi: int | None = None, arc: bool = True,
+                 signed: bool = False):
         """Distances (N,) of points p (N, 2) to the segments between path points lo .. hi - 1,
         and (if ``arc``) the arc length of the closest point, else None (then the distances
         are computed in float32, see below).
@@ -284,7 +303,7 @@ class ReferencePath:
         runs the elementwise steps along rows of N (~700 points per DWA call) instead of
         M (~25 segments), and the minimum over segments is an elementwise minimum of rows;
         temporaries are updated in place."""
-        if len(self._seg) == 0:
+        if len(self._seg) == 0:  # no direction: no side either
             d = np.hypot(p[:, 0] - self.points[0, 0], p[:, 1] - self.points[0, 1])
             return d, (np.zeros(len(p)) if arc else None)
         hi = len(self.points) if hi is None else hi
@@ -302,9 +321,16 @@ class ReferencePath:
         np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)  # clip to the segment
         dx -= t * seg[:, 0, None]  # offsets from each segment's closest point
         dy -= t * seg[:, 1, None]
+        if signed:  # left of the segment's direction is positive
+            side = seg[:, 0, None] * dy - seg[:, 1, None] * dx
         dx *= dx
         dy *= dy
         dx += dy  # squared distances
+        if signed:
+            j = np.argmin(dx, axis=0)
+            cols = np.arange(len(p))
+            d = np.sqrt(dx[j, cols]).astype(np.float64)
+            return np.where(side[j, cols] < 0, -d, d), None
         if not arc:
             return np.sqrt(dx.min(axis=0)).astype(np.float64), None
         j = np.argmin(dx, axis=0)
@@ -319,17 +345,19 @@ class ReferencePath:
         """(2,) path point at arc length s (clamped to the path)."""
         return np.array([np.interp(s_m, self.s, self.points[:, 0]), np.interp(s_m, self.s, self.points[:, 1])])
 
-    def distance(self, xy: np.ndarray, s_lo_m: float = -np.inf, s_hi_m: float = np.inf) -> np.ndarray:
+    def distance(self, xy: np.ndarray, s_lo_m: float = -np.inf, s_hi_m: float = np.inf, *,
+                 signed: bool = False) -> np.ndarray:
         """Distance (m) of points xy (..., 2) to the part of the path with arc length in
         [s_lo, s_hi] (the part a plan can reach; points far from it get a larger distance, which
-        the cost saturates anyway). Returns (...), computed in float32 (~1e-5 m)."""
+        the cost saturates anyway). Returns (...), computed in float32 (~1e-5 m).
+        signed: negative on the right of the path's direction (a one-point path has no side)."""
         p = np.asarray(xy, dtype=np.float64)
         n = len(self.s)
         lo = max(0, int(np.searchsorted(self.s, s_lo_m, side="right")) - 1)
         hi = min(n, int(np.searchsorted(self.s, s_hi_m, side="left")) + 1)
         if hi - lo < 2:  # the window misses the path: use the whole of it
             lo, hi = 0, n
-        return self._closest(p.reshape(-1, 2), lo, hi, arc=False)[0].reshape(p.shape[:-1])
+        return self._closest(p.reshape(-1, 2), lo, hi, arc=False, signed=signed)[0].reshape(p.shape[:-1])
 
 
 @dataclass(frozen=True)
@@ -426,7 +454,7 @@ class DWAPlanner:
         v_pref = float(cfg.target_speed_mps if target_speed_mps is None else target_speed_mps)
         v_pref = min(max(v_pref, lim.min_speed_mps), lim.max_speed_mps)
 
-        samples = self._window(start[2], delta0)
+        samples = self._window(start[2], delta0, v_pref)
         samples = np.concatenate([samples, [[lim.min_speed_mps, delta0]]])  # the fallback, last
         states, deltas = self._simulate(start, delta0, samples)
         clear_t = self._clearance(states, fields, ft, t0_s)  # (S, T)
@@ -436,14 +464,22 @@ class DWAPlanner:
         else:
             n_check = min(max(int(round(check_time_s / cfg.dt_s)), 1), clear_t.shape[1])
             feasible = clear_t[:, :n_check].min(axis=1) >= cfg.collision_margin_m
-        terms = self._cost_terms(start, delta0, samples, states, path, v_pref, min_clear, t0_s, prior)
+        terms, lateral = self._cost_terms(start, delta0, samples, states, path, v_pref, min_clear, t0_s, prior)
+        late = min_clear < cfg.collision_margin_m  # meets an obstacle (only used with check_time_s)
+        if cfg.road_right_m is not None or cfg.road_left_m is not None:
+            off = self._off_road(path, start, lateral)  # (S, checked steps), like a contact
+            if check_time_s is None:
+                feasible = feasible & ~off.any(axis=1)
+            else:
+                feasible = feasible & ~off[:, self._path_idx <= n_check].any(axis=1)
+                late = late | off.any(axis=1)
         weights = {"path": cfg.path_weight_per_m, "goal": cfg.goal_weight_per_m,
                    "speed": cfg.speed_weight_per_mps, "obstacle": cfg.obstacle_weight,
                    "steer": cfg.steer_change_weight_per_rad,
                    "prior": prior.weight_per_m if prior is not None else 0.0}
         total = sum(weights[k] * terms[k] for k in terms)
         if check_time_s is not None:
-            total = total + cfg.late_contact_cost * (min_clear < cfg.collision_margin_m)
+            total = total + cfg.late_contact_cost * late
 
         n = len(samples) - 1  # the real samples; the last row is the fallback
         feasible_s = feasible[:n]
@@ -474,14 +510,17 @@ class DWAPlanner:
             raise ValueError(f"state must be a speed or a finite [x, y, v, phi], got {state!r}")
         return s
 
-    def _window(self, v0: float, delta0: float) -> np.ndarray:
+    def _window(self, v0: float, delta0: float, v_pref: float) -> np.ndarray:
         """(S, 2) [v_target, delta_target] samples of the dynamic window."""
         cfg, lim = self.config, self.limits
         tw = cfg.window_s
         v0 = float(v0)  # finite (checked by _start); plain-Python clamps, as in plan_in_time
         v_lo = min(max(v0 - lim.max_decel_mps2 * tw, lim.min_speed_mps), lim.max_speed_mps)
         v_hi = min(max(v0 + lim.max_accel_mps2 * tw, lim.min_speed_mps), lim.max_speed_mps)
-        speeds = np.linspace(v_lo, v_hi, cfg.n_speed)
+        # clipped after sampling, so that the samples below the cap (the current speed among
+        # them) stay where the window puts them
+        v_cap = max(cfg.max_speed_ratio * v_pref, v0)
+        speeds = np.minimum(np.linspace(v_lo, v_hi, cfg.n_speed), v_cap)
         if cfg.include_stop:
             speeds = np.concatenate([speeds, [lim.min_speed_mps]])
         speeds = np.unique(speeds)
@@ -551,6 +590,20 @@ class DWAPlanner:
         d = sample_fields_px(fields, u, v, i0, i1, w)  # (D, S, T)
         return np.minimum.reduce(d, axis=0) - self.disc_radius_m
 
+    def _off_road(self, path: ReferencePath, start: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+        """(S, steps) True where the body is beyond a kerb at a path-cost step (``lateral``: the
+        signed offsets there); a start already beyond a kerb moves that kerb out to the start,
+        so that driving back stays feasible."""
+        cfg = self.config
+        hw = 0.5 * self.limits.width_m
+        lat0 = float(path.distance(start[None, :2], signed=True)[0])
+        off = np.zeros(lateral.shape, bool)
+        if cfg.road_right_m is not None:
+            off |= lateral - hw < min(-cfg.road_right_m, lat0 - hw)
+        if cfg.road_left_m is not None:
+            off |= lateral + hw > max(cfg.road_left_m, lat0 + hw)
+        return off
+
     def _cost_terms(self, start, delta0, samples, states, path: ReferencePath, v_pref, min_clear,
                     t0_s, prior) -> dict:
         cfg = self.config
@@ -559,7 +612,8 @@ class DWAPlanner:
         s0 = path.project(start[:2])
         reach = max(start[2], samples[:, 0].max()) * cfg.sim_time_s + 2 * cfg.path_spacing_m
         # The ego drives forward: the path behind the start and beyond its reach is irrelevant.
-        d_path = path.distance(states[:, idx, :2], s0 - 2 * cfg.path_spacing_m, s0 + reach)
+        lateral = path.distance(states[:, idx, :2], s0 - 2 * cfg.path_spacing_m, s0 + reach, signed=True)
+        d_path = np.abs(lateral)
         goal = path.point_at(s0 + cfg.lookahead_m)
         end = states[:, -1, :2]
         terms = {
@@ -582,4 +636,4 @@ class DWAPlanner:
                 terms["prior"] = d.sum(axis=1) / d.shape[1]
             else:
                 terms["prior"] = np.zeros(len(samples))
-        return terms
+        return terms, lateral

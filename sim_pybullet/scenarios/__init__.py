@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from typing import Callable
 
 from . import multi_vehicle, opposite, overtake, rear_passby, side_cutoff
@@ -16,6 +17,17 @@ BUILDERS: dict[str, Callable[..., Scenario]] = {
     "multi_vehicle": multi_vehicle.build,
 }
 SCENARIOS: tuple[str, ...] = tuple(BUILDERS)
+# Bump when a scenario behaves differently under unchanged parameters (new traffic logic,
+# other timing): ``fingerprint`` feeds dataset digests, so cached datasets are regenerated.
+SCENARIOS_VERSION = 2
+
+
+def fingerprint(name: str) -> dict:
+    """What identifies scenario ``name``'s generator: the version and the builder's default
+    parameters (so adding or changing a parameter range changes every digest that uses it)."""
+    sig = inspect.signature(BUILDERS[name])
+    defaults = {k: p.default for k, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
+    return {"version": SCENARIOS_VERSION, "defaults": {k: repr(v) for k, v in sorted(defaults.items())}}
 
 
 def build(name: str, seed: int, **params) -> Scenario:
@@ -27,4 +39,4 @@ def build(name: str, seed: int, **params) -> Scenario:
     return BUILDERS[name](seed, **params)
 
 
-__all__ = ["BUILDERS", "SCENARIOS", "Scenario", "build"]
+__all__ = ["BUILDERS", "SCENARIOS", "SCENARIOS_VERSION", "Scenario", "build", "fingerprint"]
