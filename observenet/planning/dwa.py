@@ -86,13 +86,15 @@ class DWAConfig:
     # sim_time_s wins unless the other is much better (a pass that a single arc cannot make;
     # 10 would make waiting behind a stopped car always win, 1 drives on toward obstacles).
     late_contact_cost: float = 3.0
-    # The paved road, as distances (m) from the reference path to its kerbs; a candidate whose
+    # The paved road, as distances (m) from the reference path to its edges; a candidate whose
     # body crosses one (further than the start already is) is infeasible, like a contact. The
     # scenarios' reference is the centre of the right lane of a two-lane road (3.5 m lanes, 1.5 m
     # shoulders): right kerb 1.75 + 1.5, left kerb 1.75 + 3.5 + 1.5. Without it (None) the
     # planners passed a slow leader on the shoulder and drove off the road where the kerb had
-    # no barrier, into the next one. Checked at the path-cost steps (every 0.5 s and the end).
-    road_right_m: float | None = 3.25
+    # no barrier, into the next one. On the right the body may overhang the kerb by 0.5 m: at
+    # 3.25 the oracle had no room to let opposite's swerving car pass on its right (seeds 16,
+    # 18). Checked at the path-cost steps (every 0.5 s and the end).
+    road_right_m: float | None = 3.75
     road_left_m: float | None = 6.75
 
     def __post_init__(self) -> None:
