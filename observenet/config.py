@@ -206,7 +206,8 @@ def _did_you_mean(name: str, known, prefix: str = "") -> str:
     return f"; did you mean {prefix}{match[0]}?" if match else ""
 
 
-def _is_int(v) -> bool:
+def is_int(v) -> bool:
+    """An int that is not a bool (True is an int to Python, not a count to a user)."""
     return isinstance(v, int) and not isinstance(v, bool)
 
 
@@ -304,8 +305,8 @@ BATCHES = "a fraction in [0.0, 1.0] or a batch count >= 1"
 # trainer keys and common Lightning Trainer arguments (trainer.extra): (test of a value, what is
 # allowed). accelerator, strategy, precision and devices: in check_trainer, against Lightning's lists.
 TRAINER_ARGS: dict[str, tuple] = {
-    "max_epochs": (lambda v: _is_int(v) and (v >= 1 or v == -1), "must be >= 1 (or -1)"),
-    "num_nodes": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "max_epochs": (lambda v: is_int(v) and (v >= 1 or v == -1), "must be >= 1 (or -1)"),
+    "num_nodes": (lambda v: is_int(v) and v >= 1, "an integer >= 1"),
     "limit_train_batches": (_batches, BATCHES),
     "limit_val_batches": (_batches, BATCHES),
     "limit_test_batches": (_batches, BATCHES),
@@ -315,19 +316,19 @@ TRAINER_ARGS: dict[str, tuple] = {
                            or _duration(v),
                            "a fraction of the epoch in (0.0, 1.0], a batch count >= 1, or a duration "
                            "'DD:HH:MM:SS' or {minutes: N}"),
-    "log_every_n_steps": (lambda v: v is None or (_is_int(v) and v >= 0), "0 (no step logging) or an integer >= 1"),
+    "log_every_n_steps": (lambda v: v is None or (is_int(v) and v >= 0), "0 (no step logging) or an integer >= 1"),
     "gradient_clip_val": (lambda v: v is None or (_is_number(v) and v >= 0), "null or a number >= 0 (0: no clipping)"),
     "gradient_clip_algorithm": (lambda v: v in (None, "norm", "value"), "null, norm or value"),
-    "fast_dev_run": (lambda v: isinstance(v, bool) or (_is_int(v) and v >= 0), "true, false or a batch count >= 0"),
+    "fast_dev_run": (lambda v: isinstance(v, bool) or (is_int(v) and v >= 0), "true, false or a batch count >= 0"),
     "deterministic": (lambda v: v in (True, False, None, "warn"), "true, false or warn"),
-    "num_threads": (lambda v: v is None or (_is_int(v) and v >= 1), "null or an integer >= 1"),
-    "max_steps": (lambda v: _is_int(v) and v >= -1, "-1 (no limit) or an integer >= 0"),
-    "min_steps": (lambda v: v is None or (_is_int(v) and v >= 0), "null or an integer >= 0"),
-    "min_epochs": (lambda v: v is None or (_is_int(v) and v >= 0), "null or an integer >= 0"),
-    "accumulate_grad_batches": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
-    "check_val_every_n_epoch": (lambda v: v is None or (_is_int(v) and v >= 1), "null or an integer >= 1"),
-    "num_sanity_val_steps": (lambda v: v is None or (_is_int(v) and v >= -1), "null, -1 (all) or an integer >= 0"),
-    "reload_dataloaders_every_n_epochs": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "num_threads": (lambda v: v is None or (is_int(v) and v >= 1), "null or an integer >= 1"),
+    "max_steps": (lambda v: is_int(v) and v >= -1, "-1 (no limit) or an integer >= 0"),
+    "min_steps": (lambda v: v is None or (is_int(v) and v >= 0), "null or an integer >= 0"),
+    "min_epochs": (lambda v: v is None or (is_int(v) and v >= 0), "null or an integer >= 0"),
+    "accumulate_grad_batches": (lambda v: is_int(v) and v >= 1, "an integer >= 1"),
+    "check_val_every_n_epoch": (lambda v: v is None or (is_int(v) and v >= 1), "null or an integer >= 1"),
+    "num_sanity_val_steps": (lambda v: v is None or (is_int(v) and v >= -1), "null, -1 (all) or an integer >= 0"),
+    "reload_dataloaders_every_n_epochs": (lambda v: is_int(v) and v >= 0, "an integer >= 0"),
     "enable_checkpointing": (lambda v: v in (True, None), "true (train() always adds its checkpoint callbacks)"),
     "barebones": (lambda v: v is False, "false (train() logs and checkpoints, which barebones forbids)"),
 }
@@ -337,7 +338,7 @@ def _check_devices(v, accelerator: str) -> None:
     if isinstance(v, str) and v.strip().lstrip("-").isdigit():
         v = int(v)
     if accelerator == "cpu":
-        ok = v == "auto" or (_is_int(v) and v >= 1)
+        ok = v == "auto" or (is_int(v) and v >= 1)
         allowed = "'auto' or a process count >= 1 with trainer.accelerator='cpu'"
     else:
         if isinstance(v, str) and v != "auto":  # "0,1": device indices
@@ -345,8 +346,8 @@ def _check_devices(v, accelerator: str) -> None:
                 v = [int(x) for x in v.split(",") if x.strip()]
             except ValueError:
                 pass
-        ok = v == "auto" or (_is_int(v) and (v >= 1 or v == -1)) or (
-            isinstance(v, (list, tuple)) and len(v) > 0 and all(_is_int(i) and i >= 0 for i in v)
+        ok = v == "auto" or (is_int(v) and (v >= 1 or v == -1)) or (
+            isinstance(v, (list, tuple)) and len(v) > 0 and all(is_int(i) and i >= 0 for i in v)
             and len(set(v)) == len(v))
         allowed = "'auto', a device count >= 1, -1 (all) or a list of device indices such as [0, 1]"
     if not ok:

@@ -40,7 +40,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from ..config import GenerateConfig, check_grid, check_keys  # importing registers the schemas
+from ..config import GenerateConfig, check_grid, check_keys, is_int  # importing registers the schemas
 from ..expert import ExpertDriver
 from ..perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego
 from .format import (FORMAT_VERSION, DatasetError, EpisodeRecord, pack_grids, read_shard, shard_name,
@@ -353,9 +353,6 @@ def generate(spec: GenerationSpec, out_dir: str | Path, *, workers: int = 1, sha
              num_shards: int = 1, progress: bool = True) -> dict[str, Any]:
     """Generate (or complete) the shards of ``spec`` this job owns; returns a summary."""
     from tqdm import tqdm
-
-    def is_int(v) -> bool:
-        return isinstance(v, int) and not isinstance(v, bool)
 
     if not (is_int(workers) and workers >= 1):
         raise ValueError(f"workers={workers!r}: must be an integer >= 1")

@@ -17,8 +17,9 @@ traceback in ``<stem>.error.txt``) and the evaluation goes on. Episodes run in `
 processes (spawned: PyBullet and torch do not survive a fork well); each process loads the
 checkpoint once.
 
-Memory: after each episode ``release_memory`` calls ``malloc_trim(0)`` (on glibc). Every episode's world, lidar casts and arrays are freed, but glibc keeps the
-freed pages of its heap, so without the trim the RSS climbs with the largest episodes seen
+Memory: after each episode ``release_memory`` calls ``malloc_trim(0)`` (on glibc). Every
+episode's world, lidar casts and arrays are freed, but glibc keeps the freed pages of its
+heap, so without the trim the RSS climbs with the largest episodes seen
 (measured over 30 episodes of 20 ticks, DWA and the oracle: 407 -> 451 MB, all of it free heap;
 with the trim 374 -> 378 MB, and the same metrics). ``rss_mb`` is measured after the trim.
 """

@@ -141,20 +141,23 @@ class ObserveNetModule(L.LightningModule):
             moving = batch.get("future_moving", torch.zeros_like(batch["future_grids"]))
             acc.update(torch.sigmoid(out["_logits"]), batch["future_grids"], moving)
 
-    def _sum_over_processes(self, acc: StepAccumulator) -> None:
-        """Under DDP each process saw its share of the windows: sum the counts of all of them,
-        so every process computes (and logs) the metrics of the whole split."""
+    def _sum_over_processes(self, t: torch.Tensor) -> torch.Tensor:
+        """Under DDP each process saw its share of the windows: the sum of ``t`` over all of
+        them (on the CPU, in ``t``'s dtype), so every process computes the whole split's metrics."""
         trainer = self._trainer
         if trainer is None or trainer.world_size == 1:
-            return
+            return t
+        return trainer.strategy.reduce(t.to(self.device), reduce_op="sum").to("cpu", t.dtype)
+
+    def _sum_accumulator(self, acc: StepAccumulator) -> None:
         for name, t in acc.sums.items():
-            acc.sums[name] = trainer.strategy.reduce(t.to(self.device), reduce_op="sum").to("cpu", t.dtype)
+            acc.sums[name] = self._sum_over_processes(t)
 
     def on_validation_epoch_end(self) -> None:
         acc = self._acc.pop("val", None)
         if acc is None:
             return
-        self._sum_over_processes(acc)
+        self._sum_accumulator(acc)
         m = acc.compute()
         for name in ("mse", "iou"):
             for t, v in zip(self.steps_s, m[name]):
@@ -191,11 +194,9 @@ class ObserveNetModule(L.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         self.prediction_metrics = result = {"steps_s": self.steps_s}
-        trainer = self._trainer
-        if trainer is not None and trainer.world_size > 1:
-            self._state_err = trainer.strategy.reduce(self._state_err.to(self.device), reduce_op="sum").cpu().double()
-            for acc in self._acc.values():
-                self._sum_over_processes(acc)
+        self._state_err = self._sum_over_processes(self._state_err)
+        for acc in self._acc.values():
+            self._sum_accumulator(acc)
         err = self._state_err
         result["model_state_pos_err_m"] = (err[:, 0] / err[:, 1].clamp(min=1)).tolist()
         if self.net_config.next_state_only:
