@@ -79,6 +79,10 @@ def check_config(c: dict) -> None:
     need(m["grid_loss"] in GRID_LOSSES, "model.grid_loss", m["grid_loss"], f"choose from {', '.join(GRID_LOSSES)}")
     for key in ("lr", "pos_weight", "state_loss_weight"):
         need(m[key] > 0 and math.isfinite(m[key]), f"model.{key}", m[key], "must be a finite number > 0")
+    need(m["moving_weight"] >= 0 and math.isfinite(m["moving_weight"]), "model.moving_weight", m["moving_weight"],
+         "must be a finite number >= 0")
+    need(0 <= m["moving_weight_exponent"] <= 2, "model.moving_weight_exponent", m["moving_weight_exponent"],
+         "must be in [0, 2]")
     need(m["weight_decay"] >= 0, "model.weight_decay", m["weight_decay"], "must be >= 0")
     need(len(m["enc_channels"]) == 2 and all(x >= 1 for x in m["enc_channels"]), "model.enc_channels",
          m["enc_channels"], "two channel counts >= 1")
@@ -315,7 +319,8 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         frame_dt_s=c["frame_dt_s"], batch_size=d["batch_size"], num_workers=d["num_workers"],
         pin_memory=d["pin_memory"], split_seed=d["split_seed"], generate_workers=d["generate_workers"],
         test_scenarios=tuple(c["eval_scenarios"]), eval_window_stride=d["eval_window_stride"],
-        motion_prior=m["motion_prior"] and not next_state_only)
+        motion_prior=m["motion_prior"] and not next_state_only,
+        with_moving=m["moving_weight"] > 0 and not next_state_only)
     grid = GridSpec(**d["grid"])
     module = ObserveNetModule(
         grid_size_m=grid.size_m, grid_resolution_m=grid.resolution_m, grid_forward_offset_m=grid.forward_offset_m,
@@ -323,7 +328,8 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         enc_channels=tuple(m["enc_channels"]), hidden_channels=m["hidden_channels"],
         branch_channels=m["branch_channels"], next_state_only=next_state_only,
         motion_prior=m["motion_prior"], grid_loss=m["grid_loss"],
-        pos_weight=m["pos_weight"], focal_gamma=m["focal_gamma"], state_loss_weight=m["state_loss_weight"],
+        pos_weight=m["pos_weight"], focal_gamma=m["focal_gamma"], moving_weight=m["moving_weight"],
+        moving_weight_exponent=m["moving_weight_exponent"], state_loss_weight=m["state_loss_weight"],
         lr=m["lr"], weight_decay=m["weight_decay"])
     module.run_dir = run_dir
     ckpt_dir = run_dir / "checkpoints"

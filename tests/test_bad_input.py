@@ -83,6 +83,8 @@ VALUE_ROWS = [
     ("train", ["model.hidden_channels=0"], "model.hidden_channels", 0, "must be >= 1"),
     ("train", ["model.branch_channels=0"], "model.branch_channels", 0, "must be >= 1"),
     ("train", ["model.pos_weight=0"], "model.pos_weight", 0.0, "must be a finite number > 0"),
+    ("train", ["model.moving_weight=-1"], "model.moving_weight", -1.0, "must be a finite number >= 0"),
+    ("train", ["model.moving_weight_exponent=2.5"], "model.moving_weight_exponent", 2.5, "must be in [0, 2]"),
     ("train", ["model.weight_decay=-0.1"], "model.weight_decay", -0.1, "must be >= 0"),
     ("train", ["data.n_samples=0"], "data.n_samples", 0, "must be >= 1"),
     ("train", ["data.samples_per_shard=0"], "data.samples_per_shard", 0, "must be >= 1"),

@@ -88,6 +88,37 @@ def test_loss_decreases_on_a_handful_of_windows(grid_loss):
     assert losses[-1] < 0.6 * losses[0], losses[::10]
 
 
+@pytest.mark.parametrize("grid_loss", ["mse", "bce", "focal"])
+@pytest.mark.parametrize("exponent", [0.0, 1.0])
+def test_moving_weight_scales_exactly_the_moving_cells_loss(grid_loss, exponent):
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 3, 8, 8, generator=g)  # steps at 0.5, 1.0 and 1.5 s
+    target = (torch.rand(2, 3, 8, 8, generator=g) < 0.2).float()
+    at_1s, at_1_5s = torch.zeros_like(target), torch.zeros_like(target)
+    at_1s[0, 1, 2, 3] = 1.0
+    at_1_5s[1, 2, 5, 5] = 1.0
+    moving = at_1s + at_1_5s
+    plain = ObserveNetModule(**SMALL, horizon_s=1.5, grid_loss=grid_loss, moving_weight=0.0)
+    weighted = ObserveNetModule(**SMALL, horizon_s=1.5, grid_loss=grid_loss, moving_weight=9.0,
+                                moving_weight_exponent=exponent)
+
+    def share(mask):  # a cell's term in the plain loss: every other cell made exact (logit +-50)
+        return plain.grid_loss(logits * mask + 50 * (2 * target - 1) * (1 - mask), target).item()
+    with torch.no_grad():
+        base = plain.grid_loss(logits, target).item()
+        extra = weighted.grid_loss(logits, target, moving).item() - base
+    # the loss is a mean over cells: a moving cell at t_k counts 1 + 9 (t_k / 1 s)^exponent times
+    assert extra == pytest.approx(9.0 * (share(at_1s) + 1.5 ** exponent * share(at_1_5s)), rel=1e-4)
+    assert weighted.grid_loss(logits, target, torch.zeros_like(moving)).item() == pytest.approx(base)
+    with pytest.raises(ValueError, match="future_moving"):
+        weighted.grid_loss(logits, target)
+    plain.grid_loss(logits, target)  # without the weight, no moving layer is needed
+    with pytest.raises(ValueError, match="moving_weight"):
+        ObserveNetModule(**SMALL, moving_weight=-1.0)
+    with pytest.raises(ValueError, match="moving_weight_exponent"):
+        ObserveNetModule(**SMALL, moving_weight_exponent=3.0)
+
+
 def test_non_finite_loss_stops_with_a_clear_message():
     module = ObserveNetModule(**SMALL, horizon_s=2.0)
     b = batch(k=4)
@@ -162,6 +193,29 @@ def test_predict_from_the_augmented_memory(checkpoint):
     assert grids.shape == (4, 32, 32) and grids.dtype == np.float32
     assert 0 <= grids.min() and grids.max() <= 1
     assert states.shape == (4, 4)
+
+
+def test_predict_is_the_network_on_the_memory_in_the_newest_frame():
+    torch.manual_seed(0)
+    module = ObserveNetModule(**SMALL, horizon_s=2.0)
+    memory = AugmentedMemory(tau_i=5, frame_dt_s=0.5)
+    rng = np.random.default_rng(0)
+    for i in range(25):  # moving and turning, so that the frames are warped
+        memory.push(0.1 * i, (rng.random((32, 32)) < 0.05).astype(np.uint8), [1.0 * i, 0.2 * i, 10.0, 0.02 * i])
+    route = np.stack([np.linspace(0, 50, 20), np.zeros(20)], 1)
+    grids, states = module.predict(memory, route)
+    _, states_w, _ = memory.frames()
+    anchor = np.asarray(states_w[-1], np.float64)[[0, 1, 3]]
+    from observenet.data.dataset import to_frame
+    from observenet.perception import rasterise_route
+    with torch.no_grad():
+        logits, want_states = module.net(
+            torch.from_numpy(memory.frames_in(spec=module.grid).astype(np.float32))[None],
+            torch.from_numpy(rasterise_route(route, anchor, module.grid).astype(np.float32))[None],
+            torch.from_numpy(to_frame(np.asarray(states_w, np.float64), anchor).astype(np.float32))[None])
+    np.testing.assert_allclose(grids, torch.sigmoid(logits[0]).numpy(), atol=1e-6)
+    np.testing.assert_allclose(states, want_states[0].numpy(), atol=1e-5)
+    assert module.training  # predict leaves a training module as it found it
 
 
 def test_iou_and_dynamic_iou_on_hand_made_grids():

@@ -5,8 +5,10 @@ hidden_channels: 32      # recurrent state
 branch_channels: 16      # per output branch k
 motion_prior: true       # branch k also sees the constant-velocity (optical flow) extrapolation of the input
 grid_loss: bce           # mse (the paper's) | bce (weighted) | focal
-pos_weight: 3.0          # weight of occupied cells (about 1 % of the grid) in bce / focal (3: measured, see README)
+pos_weight: 1.0          # weight of occupied cells (about 1 % of the grid) in bce / focal (measured, see README)
 focal_gamma: 2.0
+moving_weight: 20.0      # the loss of cells on moving objects (a few of 16,384) counts 1 + this times at 1 s,
+moving_weight_exponent: 0.5  # ... times (t_k / 1 s)^this at future step t_k (measured, see README)
 state_loss_weight: 1.0
 lr: 3.0e-4               # Adam, as in the paper
 weight_decay: 0.0

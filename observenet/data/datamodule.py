@@ -19,7 +19,8 @@ class ObserveNetDataModule(L.LightningDataModule):
                  horizon_s: float = 2.0, frame_dt_s: float = 0.5, batch_size: int = 16,
                  num_workers: int = 0, pin_memory: bool = False, split_seed: int = 0,
                  generate_workers: int = 2, test_scenarios: tuple[str, ...] = (),
-                 eval_window_stride: int = 1, motion_prior: bool = False):
+                 eval_window_stride: int = 1, motion_prior: bool = False,
+                 with_moving: bool = False):
         super().__init__()
         frame_stride(frame_dt_s)
         horizon_frames(horizon_s, frame_dt_s)
@@ -36,6 +37,7 @@ class ObserveNetDataModule(L.LightningDataModule):
             raise ValueError(f"eval_window_stride={eval_window_stride} must be >= 1")
         self.eval_window_stride = eval_window_stride
         self.motion_prior = motion_prior
+        self.with_moving = with_moving  # every split carries future_moving (the loss's moving_weight)
         self.splits = None
 
     def prepare_data(self) -> None:
@@ -47,7 +49,7 @@ class ObserveNetDataModule(L.LightningDataModule):
             self.splits = open_splits(self.data_dir, grid=self.spec.grid, tau_i=self.tau_i,
                                       horizon_s=self.horizon_s, frame_dt_s=self.frame_dt_s,
                                       split_seed=self.split_seed, test_scenarios=self.test_scenarios,
-                                      motion_prior=self.motion_prior)
+                                      motion_prior=self.motion_prior, with_moving=self.with_moving)
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         data = self.splits[split]

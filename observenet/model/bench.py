@@ -19,7 +19,10 @@ from .system import ObserveNetModule
 def _batch(b: int, tau_i: int, k: int, cells: int, device: str, rng: np.random.Generator) -> dict:
     def grids(n):
         return torch.from_numpy((rng.random((b, n, cells, cells)) < 0.012).astype(np.float32)).to(device)
-    return {"past_grids": grids(tau_i), "future_grids": grids(k),
+    future = grids(k)
+    return {"past_grids": grids(tau_i), "future_grids": future,
+            # a few of the occupied cells on moving objects, for the loss's moving_weight
+            "future_moving": future * torch.from_numpy(rng.random(tuple(future.shape)) < 0.03).to(device),
             "route": torch.zeros(b, cells, cells, device=device),
             "past_states": torch.from_numpy(rng.normal(size=(b, tau_i, 4)).astype(np.float32)).to(device),
             "future_states": torch.from_numpy(rng.normal(size=(b, k, 4)).astype(np.float32)).to(device)}

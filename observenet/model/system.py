@@ -37,12 +37,17 @@ class ObserveNetModule(L.LightningModule):
     """Self-supervised training of ObserveNet on windows of the recorded dataset.
 
     Batches are the ``WindowDataset`` dicts: past_grids (B, tau_i, H, W), route (B, H, W),
-    past_states (B, tau_i, 4), future_grids (B, K, H, W), future_states (B, K, 4) and, in
-    the test split, future_moving (B, K, H, W).
+    past_states (B, tau_i, 4), future_grids (B, K, H, W), future_states (B, K, 4) and
+    future_moving (B, K, H, W) in the test split (and in every split with ``moving_weight`` > 0).
 
     grid_loss: "mse" (the paper's), "bce" (binary cross-entropy with ``pos_weight`` on the
     occupied cells) or "focal" (``focal_gamma``); ``state_loss_weight`` weighs the MSE of
-    the scaled future states.
+    the scaled future states. ``moving_weight`` > 0 multiplies the grid loss of the cells that
+    the dataset's moving-object layer marks at future step ``t_k`` by
+    ``1 + moving_weight * (t_k / 1 s) ** moving_weight_exponent`` (the batches then carry
+    ``future_moving`` in every split): moving objects are a few cells of 16,384, so without it
+    the loss is almost all static scene and the branches learn to drop a car whose future
+    position is uncertain (see the README's training section).
     """
 
     def __init__(self, *, grid_size_m: float = 102.4, grid_resolution_m: float = 0.8,
@@ -50,7 +55,8 @@ class ObserveNetModule(L.LightningModule):
                  frame_dt_s: float = 0.5, core: str = "convgru", enc_channels: tuple[int, int] = (24, 48),
                  hidden_channels: int = 32, branch_channels: int = 16, next_state_only: bool = False,
                  motion_prior: bool = True,
-                 grid_loss: str = "bce", pos_weight: float = 3.0, focal_gamma: float = 2.0,
+                 grid_loss: str = "bce", pos_weight: float = 1.0, focal_gamma: float = 2.0,
+                 moving_weight: float = 20.0, moving_weight_exponent: float = 0.5,
                  state_loss_weight: float = 1.0, lr: float = 3e-4, weight_decay: float = 0.0,
                  net: torch.nn.Module | None = None):
         super().__init__()
@@ -60,6 +66,10 @@ class ObserveNetModule(L.LightningModule):
         for name, value in (("pos_weight", pos_weight), ("lr", lr), ("state_loss_weight", state_loss_weight)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value} must be a finite number > 0")
+        if not (math.isfinite(moving_weight) and moving_weight >= 0):
+            raise ValueError(f"moving_weight={moving_weight} must be a finite number >= 0")
+        if not (math.isfinite(moving_weight_exponent) and 0 <= moving_weight_exponent <= 2):
+            raise ValueError(f"moving_weight_exponent={moving_weight_exponent} must be in [0, 2]")
         frame_stride(frame_dt_s)
         self.grid = GridSpec(size_m=grid_size_m, resolution_m=grid_resolution_m,
                              forward_offset_m=grid_forward_offset_m)
@@ -71,6 +81,9 @@ class ObserveNetModule(L.LightningModule):
         self.net = net if net is not None else ObserveNet(self.net_config)
         self.k = k
         self.steps_s = steps_s(k, frame_dt_s)
+        # moving_weight * (t_k / 1 s)^exponent for future step k: a car's future position spreads
+        # with t, so the probability per cell it leaves falls and a fixed weight loses it at long t
+        self._moving_weight = moving_weight * torch.tensor(self.steps_s) ** moving_weight_exponent
         self.register_buffer("state_scale", torch.tensor(STATE_SCALE), persistent=False)
         self.run_dir: Path | None = None  # where test metrics and plots go (train() sets it)
         self._acc: dict[str, StepAccumulator] = {}
@@ -85,18 +98,30 @@ class ObserveNetModule(L.LightningModule):
         return count_parameters(self.net)
 
     # -- losses ----------------------------------------------------------------------------
-    def grid_loss(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def grid_loss(self, logits: torch.Tensor, target: torch.Tensor,
+                  moving: torch.Tensor | None = None) -> torch.Tensor:
+        """logits, target, moving: (B, K, H, W); ``moving`` (in {0, 1}) is used with ``moving_weight``."""
         hp = self.hparams
+        weight = None
+        if hp.moving_weight > 0:
+            if moving is None:
+                raise ValueError("moving_weight > 0 needs the batches' future_moving (the DataModule's "
+                                 "with_moving=True)")
+            weight = 1 + self._moving_weight.to(moving).view(1, -1, 1, 1) * moving
         if hp.grid_loss == "mse":
-            return F.mse_loss(torch.sigmoid(logits), target)
+            sq = (torch.sigmoid(logits) - target) ** 2
+            # a mean over cells, as BCE's ``weight`` gives (F.mse_loss's ``weight`` divides by its sum)
+            return sq.mean() if weight is None else (weight * sq).mean()
         if hp.grid_loss == "bce":
             return F.binary_cross_entropy_with_logits(
-                logits, target, pos_weight=logits.new_tensor(hp.pos_weight))
+                logits, target, weight=weight, pos_weight=logits.new_tensor(hp.pos_weight))
         # focal: BCE scaled by (1 - p_t)^gamma, positives weighted by pos_weight as in "bce"
         bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
         p = torch.sigmoid(logits)
         p_t = p * target + (1 - p) * (1 - target)
         w = target * hp.pos_weight + (1 - target)
+        if weight is not None:
+            w = w * weight
         return (w * (1 - p_t) ** hp.focal_gamma * bce).mean()
 
     def losses(self, batch) -> dict[str, torch.Tensor]:
@@ -107,7 +132,7 @@ class ObserveNetModule(L.LightningModule):
         out = {"state": (err ** 2).mean()}
         total = self.hparams.state_loss_weight * out["state"]
         if logits is not None:
-            out["grid"] = self.grid_loss(logits, batch["future_grids"])
+            out["grid"] = self.grid_loss(logits, batch["future_grids"], batch.get("future_moving"))
             total = total + out["grid"]
         out["loss"] = total
         out["_logits"], out["_states"] = logits, states
