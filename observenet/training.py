@@ -313,14 +313,6 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         torch.set_num_threads(int(t["num_threads"]))
     next_state_only = bool(a["next_state_only"])
     horizon_s = c["frame_dt_s"] if next_state_only else c["horizon_s"]
-    from .data.datamodule import ObserveNetDataModule
-    datamodule = ObserveNetDataModule(
-        spec=_generation_spec(d), data_dir=d["data_dir"], tau_i=c["tau_i"], horizon_s=horizon_s,
-        frame_dt_s=c["frame_dt_s"], batch_size=d["batch_size"], num_workers=d["num_workers"],
-        pin_memory=d["pin_memory"], split_seed=d["split_seed"], generate_workers=d["generate_workers"],
-        test_scenarios=tuple(c["eval_scenarios"]), eval_window_stride=d["eval_window_stride"],
-        motion_prior=m["motion_prior"] and not next_state_only,
-        with_moving=m["moving_weight"] > 0 and not next_state_only)
     grid = GridSpec(**d["grid"])
     module = ObserveNetModule(
         grid_size_m=grid.size_m, grid_resolution_m=grid.resolution_m, grid_forward_offset_m=grid.forward_offset_m,
@@ -331,6 +323,13 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         pos_weight=m["pos_weight"], focal_gamma=m["focal_gamma"], moving_weight=m["moving_weight"],
         moving_weight_exponent=m["moving_weight_exponent"], state_loss_weight=m["state_loss_weight"],
         lr=m["lr"], weight_decay=m["weight_decay"])
+    from .data.datamodule import ObserveNetDataModule
+    datamodule = ObserveNetDataModule(
+        spec=_generation_spec(d), data_dir=d["data_dir"], tau_i=c["tau_i"], horizon_s=horizon_s,
+        frame_dt_s=c["frame_dt_s"], batch_size=d["batch_size"], num_workers=d["num_workers"],
+        pin_memory=d["pin_memory"], split_seed=d["split_seed"], generate_workers=d["generate_workers"],
+        test_scenarios=tuple(c["eval_scenarios"]), eval_window_stride=d["eval_window_stride"],
+        motion_prior=m["motion_prior"] and not next_state_only, with_moving=module.uses_moving_layer)
     module.run_dir = run_dir
     ckpt_dir = run_dir / "checkpoints"
     cb = c["callbacks"]["checkpoint"]

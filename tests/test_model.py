@@ -9,10 +9,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from observenet.data.dataset import to_frame
 from observenet.memory import AugmentedMemory
 from observenet.model import CheckpointMismatch, ObserveNet, ObserveNetConfig, ObserveNetModule
 from observenet.model.metrics import StepAccumulator, constant_velocity, copy_last
-from observenet.perception import GridSpec
+from observenet.perception import GridSpec, rasterise_route
 
 SMALL = dict(grid_size_m=25.6, grid_resolution_m=0.8)  # 32 x 32 cells: fast
 
@@ -206,8 +207,6 @@ def test_predict_is_the_network_on_the_memory_in_the_newest_frame():
     grids, states = module.predict(memory, route)
     _, states_w, _ = memory.frames()
     anchor = np.asarray(states_w[-1], np.float64)[[0, 1, 3]]
-    from observenet.data.dataset import to_frame
-    from observenet.perception import rasterise_route
     with torch.no_grad():
         logits, want_states = module.net(
             torch.from_numpy(memory.frames_in(spec=module.grid).astype(np.float32))[None],

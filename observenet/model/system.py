@@ -83,7 +83,8 @@ class ObserveNetModule(L.LightningModule):
         self.steps_s = steps_s(k, frame_dt_s)
         # moving_weight * (t_k / 1 s)^exponent for future step k: a car's future position spreads
         # with t, so the probability per cell it leaves falls and a fixed weight loses it at long t
-        self._moving_weight = moving_weight * torch.tensor(self.steps_s) ** moving_weight_exponent
+        self.register_buffer("moving_weight_per_step",
+                             moving_weight * torch.tensor(self.steps_s) ** moving_weight_exponent, persistent=False)
         self.register_buffer("state_scale", torch.tensor(STATE_SCALE), persistent=False)
         self.run_dir: Path | None = None  # where test metrics and plots go (train() sets it)
         self._acc: dict[str, StepAccumulator] = {}
@@ -92,6 +93,11 @@ class ObserveNetModule(L.LightningModule):
     # -- the network -----------------------------------------------------------------------
     def forward(self, past_grids, route, past_states, motion_prior=None):
         return self.net(past_grids, route, past_states, motion_prior)
+
+    @property
+    def uses_moving_layer(self) -> bool:
+        """Whether training batches must carry ``future_moving`` (the moving-object weight)."""
+        return self.hparams.moving_weight > 0 and not self.net_config.next_state_only
 
     @property
     def n_parameters(self) -> int:
@@ -107,7 +113,7 @@ class ObserveNetModule(L.LightningModule):
             if moving is None:
                 raise ValueError("moving_weight > 0 needs the batches' future_moving (the DataModule's "
                                  "with_moving=True)")
-            weight = 1 + self._moving_weight.to(moving).view(1, -1, 1, 1) * moving
+            weight = 1 + self.moving_weight_per_step.view(1, -1, 1, 1) * moving
         if hp.grid_loss == "mse":
             sq = (torch.sigmoid(logits) - target) ** 2
             # a mean over cells, as BCE's ``weight`` gives (F.mse_loss's ``weight`` divides by its sum)
