@@ -153,6 +153,7 @@ class EvaluateConfig:
     lidar_noise_std_m: float = 0.02
     oracle_horizon_s: Optional[float] = None  # null: the checkpoint's horizon, else 5 s
     real_time: bool = False  # true: NMPC solves also bounded by wall/CPU time (results then depend on load)
+    predict_precision: str = "32"  # "bf16": ObserveNet's forward under a bfloat16 autocast (faster on AMX CPUs)
 
 
 @dataclass

@@ -200,9 +200,10 @@ class ObserveNetDriver(_ClosedLoopDriver):
     """ObserveNet Control: memory -> prediction -> EKF -> temporal planner -> profile -> NMPC.
 
     module: a trained ``ObserveNetModule`` (``ObserveNetModule.load(path)``), or any object
-    with ``predict(memory, route) -> (grids (K, H, W), states (K, 4))`` and ``hparams``
-    holding ``tau_i`` and ``frame_dt_s``.
+    with ``predict(memory, route, precision=) -> (grids (K, H, W), states (K, 4))`` and
+    ``hparams`` holding ``tau_i`` and ``frame_dt_s``.
     kalman: False is the ``no_kalman`` ablation.
+    predict_precision: "32", or "bf16" (``ObserveNetModule.predict``'s bfloat16 autocast).
     torch_threads: intra-op threads of the prediction (torch's setting is process-wide); one
     thread is the fastest for a single window, and parallel episodes run in separate processes.
     """
@@ -210,7 +211,8 @@ class ObserveNetDriver(_ClosedLoopDriver):
     name = "observenet"
 
     def __init__(self, module, *, kalman: bool = True, temporal: TemporalConfig = TemporalConfig(),
-                 ekf: EKFConfig = EKFConfig(), profile=None, torch_threads: int | None = 1, **kwargs):
+                 ekf: EKFConfig = EKFConfig(), profile=None, torch_threads: int | None = 1,
+                 predict_precision: str = "32", **kwargs):
         super().__init__(**kwargs)
         if torch_threads:
             import torch
@@ -221,6 +223,7 @@ class ObserveNetDriver(_ClosedLoopDriver):
         self.tau_i = int(module.hparams.tau_i)
         self.frame_dt_s = float(module.hparams.frame_dt_s)
         self.kalman = kalman
+        self.predict_precision = predict_precision
         self.temporal = TemporalPlanner(temporal, self.dwa)
         self.ekf = AckermannEKF(ekf, self.limits)
         self.profiler = SpeedProfiler(profile, self.limits) if profile is not None else SpeedProfiler(limits=self.limits)
@@ -243,7 +246,8 @@ class ObserveNetDriver(_ClosedLoopDriver):
             self.stats.counters["warmup_ticks"] += 1
             return self.track(obs, self.plain_dwa(obs, grid, path))
         with _Timer(self.stats, "predict"):
-            pred_grids, pred_states = self.module.predict(memory, obs.route.points)
+            pred_grids, pred_states = self.module.predict(memory, obs.route.points,
+                                                          precision=self.predict_precision)
         self.last_prediction = (pred_grids, pred_states)
         return self.plan_and_track(obs, memory, path, pred_grids, pred_states)
 
@@ -297,7 +301,7 @@ class _GroundTruthFuture:
         self.grid = grid
         self.scenario = None
 
-    def predict(self, memory, route):
+    def predict(self, memory, route, precision: str = "32"):  # exact: precision does not apply
         _, states, times = memory.frames()
         t_now, pose = float(times[-1]), np.asarray(states[-1], np.float64)[[0, 1, 3]]
         taus = t_now + self.hparams.frame_dt_s * np.arange(1, self.k + 1)

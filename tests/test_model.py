@@ -63,6 +63,28 @@ def test_branches_are_independent():
     assert torch.all(changed[[0, 1, 3]] == 0)
 
 
+def test_fast_paths_are_the_plain_layers():
+    """ConvGRUCell.scan is T calls of its forward from h = 0, and the branch head's batched
+    product is the grouped 1x1 convolution it replaces, on a batch of 3 and of 1."""
+    from observenet.model.network import ConvGRUCell
+
+    torch.manual_seed(0)
+    cell = ConvGRUCell(6, 4)
+    xs = torch.randn(3, 5, 6, 8, 8)
+    h = torch.zeros(3, 4, 8, 8)
+    for i in range(5):
+        h = cell(xs[:, i], h)
+    assert torch.allclose(cell.scan(xs), h, atol=1e-6)
+    assert torch.allclose(cell.scan(xs[:1]), h[:1], atol=1e-6)
+
+    net = ObserveNet(ObserveNetConfig(grid_cells=32, horizon_frames=3))
+    conv = net.branch_out
+    for b in (3, 1):
+        y = torch.randn(b, conv.in_channels, 8, 8)
+        plain = conv(y).reshape(b, 3, -1, 8, 8)
+        assert torch.allclose(net._branch_out(y), plain, atol=1e-6)
+
+
 def test_wrong_input_shape_names_the_expected_one():
     net = ObserveNet(ObserveNetConfig(grid_cells=32, tau_i=5, horizon_frames=2))
     b = batch(t=3, k=2)
@@ -215,6 +237,14 @@ def test_predict_is_the_network_on_the_memory_in_the_newest_frame():
     np.testing.assert_allclose(grids, torch.sigmoid(logits[0]).numpy(), atol=1e-6)
     np.testing.assert_allclose(states, want_states[0].numpy(), atol=1e-5)
     assert module.training  # predict leaves a training module as it found it
+    # bfloat16 autocast: the same prediction to bfloat16's 3 digits; states come out float32
+    grids16, states16 = module.predict(memory, route, precision="bf16")
+    assert grids16.dtype == np.float32 and states16.dtype == np.float32
+    assert not np.array_equal(grids16, grids)  # the autocast did apply
+    np.testing.assert_allclose(grids16, grids, atol=0.005)
+    np.testing.assert_allclose(states16, states, atol=0.01)
+    with pytest.raises(ValueError, match="precision='fp16'"):
+        module.predict(memory, route, precision="fp16")
 
 
 def test_iou_and_dynamic_iou_on_hand_made_grids():

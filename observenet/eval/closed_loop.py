@@ -76,6 +76,7 @@ class EvalSpec:
     # change the metrics (IPOPT's time limit turns a slow solve into a fallback); True: also by
     # NMPCConfig.max_solve_time_s of wall and CPU time, as a car's controller would be.
     real_time: bool = False
+    predict_precision: str = "32"  # "bf16": ObserveNetModule.predict under a bfloat16 autocast
     module: Any = None
 
     def check(self, *, need_model: bool = True) -> None:
@@ -100,6 +101,10 @@ class EvalSpec:
         need(self.lidar_noise_std_m >= 0, "lidar_noise_std_m", self.lidar_noise_std_m, "must be >= 0 m")
         need(self.oracle_horizon_s is None or self.oracle_horizon_s > 0, "oracle_horizon_s",
              self.oracle_horizon_s, "null or > 0 s")
+        from observenet.model.system import PREDICT_PRECISIONS
+
+        need(self.predict_precision in PREDICT_PRECISIONS, "predict_precision", self.predict_precision,
+             f"choose from {', '.join(PREDICT_PRECISIONS)}")
         learned = [d for d in self.drivers if d in LEARNED_DRIVERS]
         if learned and self.module is None and need_model:
             need(self.ckpt is not None, "ckpt", self.ckpt,
@@ -131,10 +136,11 @@ def _load_module(ckpt: str):
     return module
 
 
-def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False):
+def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False,
+                predict_precision: str = "32"):
     """A fresh driver by registry name; ``module`` is the trained ObserveNetModule of the learned
-    drivers (its grid, history and frame spacing set the drivers' own); ``real_time``: see
-    ``EvalSpec.real_time``."""
+    drivers (its grid, history and frame spacing set the drivers' own); ``real_time`` and
+    ``predict_precision``: see ``EvalSpec``."""
     from observenet import drivers as d
     from observenet.control import NMPCConfig
     from sim_pybullet.runner import ReferenceDriver
@@ -153,6 +159,7 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
         return d.OracleDriver(horizon_s=horizon, **extra, **kw)
     if module is None:
         raise EvalConfigError(f"driver {name!r} needs a trained ObserveNet checkpoint (ckpt=)")
+    kw["predict_precision"] = predict_precision
     if name == "observenet":
         return d.ObserveNetDriver(module, kalman=True, **kw)
     if name == "no_kalman":
@@ -189,7 +196,8 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         module = spec.module
         if module is None and driver_name in LEARNED_DRIVERS + ("oracle",) and spec.ckpt:
             module = _load_module(str(spec.ckpt))
-        driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time)
+        driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
+                             predict_precision=spec.predict_precision)
         lidar = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
                             region=perception_ray_region(PerceptionConfig()))
         video = None

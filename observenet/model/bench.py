@@ -1,7 +1,8 @@
 """``python -m observenet.model.bench [--core convgru] [--horizon-s 5] [--device cpu]``: one JSON
 line with ObserveNet's training throughput (samples/s on synthetic batches, all threads) and
 the latency of ``ObserveNetModule.predict`` for one window on one CPU thread (warping the
-Augmented Memory, rasterising the route and the forward pass)."""
+Augmented Memory, rasterising the route, the motion prior and the forward pass), in float32 and
+under a bfloat16 autocast (``predict(..., precision="bf16")``)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 import torch
 
 from ..memory import AugmentedMemory
-from .system import ObserveNetModule
+from .system import PREDICT_PRECISIONS, ObserveNetModule
 
 
 def _batch(b: int, tau_i: int, k: int, cells: int, device: str, rng: np.random.Generator) -> dict:
@@ -51,7 +52,7 @@ def train_throughput(module: ObserveNetModule, batch_size: int, steps: int, devi
     return batch_size / float(np.median(times))
 
 
-def predict_latency_ms(module: ObserveNetModule, repeats: int) -> tuple[float, float]:
+def predict_latency_ms(module: ObserveNetModule, repeats: int, precision: str = "32") -> tuple[float, float]:
     module.to("cpu").eval()
     cells = module.grid.cells
     rng = np.random.default_rng(1)
@@ -64,11 +65,11 @@ def predict_latency_ms(module: ObserveNetModule, repeats: int) -> tuple[float, f
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        module.predict(memory, route)
+        module.predict(memory, route, precision=precision)
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            module.predict(memory, route)
+            module.predict(memory, route, precision=precision)
             times.append((time.perf_counter() - t0) * 1e3)
     finally:
         torch.set_num_threads(threads)
@@ -92,8 +93,11 @@ def main(argv=None) -> dict:
            "train_threads": torch.get_num_threads(),
            "train_samples_per_s": round(train_throughput(module, a.batch_size, a.steps, a.device, a.precision), 1)}
     if a.device == "cpu":
-        median, p95 = predict_latency_ms(module, a.repeats)
-        out.update(predict_ms_median=round(median, 2), predict_ms_p95=round(p95, 2), predict_threads=1)
+        out["predict_threads"] = 1
+        for precision in PREDICT_PRECISIONS:  # the float32 baseline and bfloat16, measured in turn
+            median, p95 = predict_latency_ms(module, a.repeats, precision)
+            tag = "" if precision == "32" else f"_{precision}"
+            out.update({f"predict{tag}_ms_median": round(median, 2), f"predict{tag}_ms_p95": round(p95, 2)})
     print(json.dumps(out))
     return out
 

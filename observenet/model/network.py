@@ -111,6 +111,34 @@ class ConvGRUCell(nn.Module):
         n = torch.tanh(self.candidate(torch.cat([x, r * h], 1)))
         return (1 - z) * h + z * n
 
+    def scan(self, xs: torch.Tensor) -> torch.Tensor:
+        """xs (B, T, Cx, h, w) -> the hidden map after ``forward`` over the T frames from h = 0.
+
+        The same arithmetic as T calls of ``forward``, reordered: a convolution of ``[x, h]`` is
+        the sum of one of ``x`` and one of ``h``, so the inputs' share of both convolutions runs
+        once for all B*T frames (a batch that takes oneDNN's fast path, where a batch-1 step
+        falls to PyTorch's native convolution) and only the hidden state's share runs per step;
+        at the first step h = 0 has none.
+        """
+        b, t, cx = xs.shape[:3]
+        ch = self.candidate.out_channels
+        w_x = torch.cat([self.gates.weight[:, :cx], self.candidate.weight[:, :cx]], 0)
+        bias = torch.cat([self.gates.bias, self.candidate.bias])
+        from_x = F.conv2d(xs.flatten(0, 1), w_x, bias, padding=1).unflatten(0, (b, t))  # (B, T, 3 Ch, h, w)
+        w_gates_h = self.gates.weight[:, cx:].contiguous()
+        w_cand_h = self.candidate.weight[:, cx:].contiguous()
+        h = None
+        for i in range(t):
+            gates_x, cand_x = from_x[:, i, :2 * ch], from_x[:, i, 2 * ch:]
+            if h is None:
+                z = torch.sigmoid(gates_x[:, :ch])
+                h = z * torch.tanh(cand_x)
+                continue
+            z, r = torch.sigmoid(gates_x + F.conv2d(h, w_gates_h, padding=1)).chunk(2, 1)
+            n = torch.tanh(cand_x + F.conv2d(r * h, w_cand_h, padding=1))
+            h = h + z * (n - h)
+        return h
+
 
 class ObserveNet(nn.Module):
     """forward(past_grids (B, tau_i, H, W), route (B, H, W), past_states (B, tau_i, 4))
@@ -183,10 +211,7 @@ class ObserveNet(nn.Module):
         feats = self.encode(past_grids, route, past_states)
         ch = cfg.hidden_channels
         if cfg.core == "convgru":
-            hid = feats.new_zeros(b, ch, self.low, self.low)
-            for i in range(t):
-                hid = self.core(feats[:, i], hid)
-            core_map = hid
+            core_map = self.core.scan(feats)
         else:
             hid = feats.new_zeros(b, ch * 8)
             squeezed = self.core_squeeze(feats.flatten(0, 1))  # (B*T, GRU_SQUEEZE, H/8, W/8)
@@ -196,10 +221,14 @@ class ObserveNet(nn.Module):
             core_map = F.relu(self.core_expand(self.core_out(hid).reshape(b, GRU_SQUEEZE, self.low, self.low)))
         last = feats[:, -1]
         joint = torch.cat([core_map, last], 1)  # (B, ch + c2, H/8, W/8)
-        pooled = torch.cat([joint.mean((2, 3)), past_states.reshape(b, -1) / self.state_scale.repeat(t)], 1)
-        states = self.state_out(self.state_trunk(pooled)).reshape(b, cfg.horizon_frames, 4)
-        # predicted positions relative to the anchor (the origin), v and phi as they are
-        states = states * self.state_scale
+        # the state head stays float32 under a bfloat16 autocast: an 8-bit mantissa would round
+        # a predicted position 60 m ahead to 0.25 m
+        with torch.autocast(past_grids.device.type, enabled=False):
+            pooled = torch.cat([joint.float().mean((2, 3)),
+                                past_states.float().reshape(b, -1) / self.state_scale.repeat(t)], 1)
+            states = self.state_out(self.state_trunk(pooled)).reshape(b, cfg.horizon_frames, 4)
+            # predicted positions relative to the anchor (the origin), v and phi as they are
+            states = states * self.state_scale
         if cfg.next_state_only:
             return None, states
         k = cfg.horizon_frames
@@ -212,14 +241,27 @@ class ObserveNet(nn.Module):
             y = torch.cat([y.reshape(b, k, -1, *y.shape[2:]), prior.reshape(b, k, -1, *prior.shape[2:])], 2)
             y = y.flatten(1, 2)  # branch-major channels for the grouped convolution
         y = F.relu(self.branch2(y))
-        y = self.branch_out(y)  # (B, K*s*s, H/4, W/4), branch-major channels
-        y = depth_to_space(y.reshape(b * k, SPACE_TO_DEPTH ** 2, *y.shape[2:]), SPACE_TO_DEPTH)
-        logits = y.reshape(b, k, h, w)
+        y = self._branch_out(y)  # (B, K, s*s, H/4, W/4)
+        logits = depth_to_space(y.flatten(0, 1), SPACE_TO_DEPTH).reshape(b, k, h, w)
+        # + skip_gain (2 I^t - 1) + skip_bias [+ prior_gain (2 C - 1)], with the constants gathered
         newest = past_grids[:, -1:]  # (B, 1, H, W)
-        logits = logits + self.skip_gain.view(1, k, 1, 1) * (2 * newest - 1) + self.skip_bias.view(1, k, 1, 1)
+        offset = self.skip_bias - self.skip_gain
+        logits = torch.addcmul(logits, (2 * self.skip_gain).view(1, k, 1, 1), newest)
         if cfg.motion_prior:
-            logits = logits + self.prior_gain.view(1, k, 1, 1) * (2 * motion_prior - 1)
-        return logits, states
+            offset = offset - self.prior_gain
+            logits = torch.addcmul(logits, (2 * self.prior_gain).view(1, k, 1, 1), motion_prior)
+        return logits + offset.view(1, k, 1, 1), states
+
+    def _branch_out(self, y: torch.Tensor) -> torch.Tensor:
+        """``branch_out`` (a 1x1 convolution with groups=K) as one batched matrix product:
+        (B, K*cb, h, w) -> (B, K, s*s, h, w). PyTorch runs a batch-1 grouped 1x1 convolution on one
+        thread as K separate native convolutions, each with a copy of its input slice."""
+        conv = self.branch_out
+        b, _, hh, ww = y.shape
+        k = self.config.horizon_frames
+        weight = conv.weight.reshape(k, conv.out_channels // k, -1)  # (K, s*s, cb)
+        out = torch.matmul(weight, y.reshape(b, k, -1, hh * ww)) + conv.bias.view(k, -1, 1)
+        return out.reshape(b, k, -1, hh, ww)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -27,6 +27,9 @@ from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_k
 from .network import ObserveNet, ObserveNetConfig, STATE_SCALE, count_parameters
 
 GRID_LOSSES = ("mse", "bce", "focal")
+# "bf16": the forward under a bfloat16 autocast, for CPUs with native bfloat16 matrix units
+# (Intel AMX, avx512_bf16): 1.3x faster for one window here; elsewhere it is emulated and slower
+PREDICT_PRECISIONS = ("32", "bf16")
 
 
 class CheckpointMismatch(ValueError):
@@ -267,14 +270,18 @@ class ObserveNetModule(L.LightningModule):
 
     # -- the closed loop -------------------------------------------------------------------
     @torch.inference_mode()  # no autograd bookkeeping at all: ~1 ms of the ~11 ms forward
-    def predict(self, memory, route_xy_world) -> tuple[np.ndarray | None, np.ndarray]:
+    def predict(self, memory, route_xy_world, *, precision: str = "32") -> tuple[np.ndarray | None, np.ndarray]:
         """One prediction from an ``AugmentedMemory`` holding ``tau_i`` frames.
 
         route_xy_world: (N, 2) world-frame reference route (or a ``Route``).
+        precision: "32", or "bf16": the forward under a bfloat16 autocast (the state head stays
+        float32); the README's model benchmark compares both on the test split.
         Returns (grids (K, H, W) float32 occupancy probabilities, or None with
         ``next_state_only``; states (K, 4) float32 ``[x, y, v, phi]``), both in the ego frame
         of the newest frame in memory, for t + frame_dt_s .. t + K frame_dt_s.
         """
+        if precision not in PREDICT_PRECISIONS:
+            raise ValueError(f"predict precision={precision!r}; choose from {', '.join(PREDICT_PRECISIONS)}")
         if not memory.ready:
             raise ValueError(f"the memory holds {len(memory)} frames; ObserveNet needs tau_i="
                              f"{self.hparams.tau_i} (push more ticks first)")
@@ -289,11 +296,12 @@ class ObserveNetModule(L.LightningModule):
         was_training = self.training
         self.eval()
         dev = self.device
-        logits, pred = self(torch.from_numpy(grids)[None].to(dev), torch.from_numpy(route)[None].to(dev),
-                            torch.from_numpy(states)[None].to(dev))
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            logits, pred = self(torch.from_numpy(grids)[None].to(dev), torch.from_numpy(route)[None].to(dev),
+                                torch.from_numpy(states)[None].to(dev))
         if was_training:
             self.train()
-        prob = None if logits is None else torch.sigmoid(logits[0]).cpu().numpy()
+        prob = None if logits is None else torch.sigmoid(logits[0].float()).cpu().numpy()
         return prob, pred[0].cpu().numpy()
 
     # -- loading with checks ------------------------------------------------------------------
