@@ -89,7 +89,7 @@ class ModelConfig:
 class TrainerConfig:
     """Lightning ``Trainer`` arguments (a subset; ``extra`` passes any other)."""
 
-    max_epochs: int = 6  # the paper trained 10,000 epochs; a config value, not our default
+    max_epochs: int = 10  # the paper trained 10,000 epochs; a config value, not our default
     accelerator: str = "cpu"
     devices: Any = 1
     strategy: str = "auto"

@@ -1,4 +1,4 @@
-max_epochs: 6            # x 40 % of the windows: about 1 h on 2 CPU cores (the paper's 10,000: trainer.max_epochs=10000)
+max_epochs: 10           # x 40 % of the windows: 2.6 h on 2 CPU cores (the paper's 10,000: trainer.max_epochs=10000)
 accelerator: cpu
 devices: 1
 strategy: auto
