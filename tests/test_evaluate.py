@@ -123,6 +123,16 @@ def test_bad_settings_fail_before_any_episode_naming_the_key(tmp_path, kw, key):
     assert not (tmp_path / "x").exists()
 
 
+def test_checking_an_evaluation_without_learned_drivers_does_not_import_torch():
+    # a DWA / oracle evaluation's start-up check (predict_precision included) stays torch-free
+    code = ("import sys; from observenet.eval.closed_loop import EvalSpec; "
+            "EvalSpec(scenarios=('overtake',), drivers=('dwa', 'oracle')).check(); "
+            "print('torch' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "False"
+
+
 def run_cli(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "observenet.evaluate", *args], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout, env={**os.environ, "HYDRA_FULL_ERROR": "0"})

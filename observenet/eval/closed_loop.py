@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from observenet.precision import PREDICT_PRECISIONS
 from sim_pybullet.rollout import EpisodeCsv, episode_stem
 
 # The drivers the evaluation can build, and whether each needs a trained ObserveNet.
@@ -101,8 +102,6 @@ class EvalSpec:
         need(self.lidar_noise_std_m >= 0, "lidar_noise_std_m", self.lidar_noise_std_m, "must be >= 0 m")
         need(self.oracle_horizon_s is None or self.oracle_horizon_s > 0, "oracle_horizon_s",
              self.oracle_horizon_s, "null or > 0 s")
-        from observenet.model.system import PREDICT_PRECISIONS
-
         need(self.predict_precision in PREDICT_PRECISIONS, "predict_precision", self.predict_precision,
              f"choose from {', '.join(PREDICT_PRECISIONS)}")
         learned = [d for d in self.drivers if d in LEARNED_DRIVERS]

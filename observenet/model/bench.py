@@ -14,7 +14,8 @@ import numpy as np
 import torch
 
 from ..memory import AugmentedMemory
-from .system import PREDICT_PRECISIONS, ObserveNetModule
+from ..precision import PREDICT_PRECISIONS
+from .system import ObserveNetModule
 
 
 def _batch(b: int, tau_i: int, k: int, cells: int, device: str, rng: np.random.Generator) -> dict:

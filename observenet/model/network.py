@@ -127,13 +127,9 @@ class ConvGRUCell(nn.Module):
         from_x = F.conv2d(xs.flatten(0, 1), w_x, bias, padding=1).unflatten(0, (b, t))  # (B, T, 3 Ch, h, w)
         w_gates_h = self.gates.weight[:, cx:].contiguous()
         w_cand_h = self.candidate.weight[:, cx:].contiguous()
-        h = None
-        for i in range(t):
+        h = torch.sigmoid(from_x[:, 0, :ch]) * torch.tanh(from_x[:, 0, 2 * ch:])  # z * n from h = 0
+        for i in range(1, t):
             gates_x, cand_x = from_x[:, i, :2 * ch], from_x[:, i, 2 * ch:]
-            if h is None:
-                z = torch.sigmoid(gates_x[:, :ch])
-                h = z * torch.tanh(cand_x)
-                continue
             z, r = torch.sigmoid(gates_x + F.conv2d(h, w_gates_h, padding=1)).chunk(2, 1)
             n = torch.tanh(cand_x + F.conv2d(r * h, w_cand_h, padding=1))
             h = h + z * (n - h)

@@ -24,12 +24,10 @@ from torch.nn import functional as F
 from ..data.dataset import frame_stride, horizon_frames, to_frame
 from ..perception import GridSpec, rasterise_route
 from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
+from ..precision import PREDICT_PRECISIONS
 from .network import ObserveNet, ObserveNetConfig, STATE_SCALE, count_parameters
 
 GRID_LOSSES = ("mse", "bce", "focal")
-# "bf16": the forward under a bfloat16 autocast, for CPUs with native bfloat16 matrix units
-# (Intel AMX, avx512_bf16): 1.3x faster for one window here; elsewhere it is emulated and slower
-PREDICT_PRECISIONS = ("32", "bf16")
 
 
 class CheckpointMismatch(ValueError):
