@@ -25,6 +25,7 @@ from .data.dataset import frame_stride, horizon_frames
 from .config import ConfigError, check_grid, check_train_config  # ConfigError re-exported
 from .model.system import GRID_LOSSES, ObserveNetModule
 from .perception import GridSpec, PerceptionConfig
+from .perception.motion import FLOWS
 
 ABLATIONS = ("none", "no_kalman", "next_state_only")
 LOGGERS = ("csv", "tensorboard")
@@ -76,6 +77,7 @@ def check_config(c: dict) -> None:
     except (TypeError, ValueError) as e:
         raise ConfigError(f"data.perception: {e}") from e
     need(m["core"] in CORES, "model.core", m["core"], f"choose from {', '.join(CORES)}")
+    need(m["prior_flow"] in FLOWS, "model.prior_flow", m["prior_flow"], f"choose from {', '.join(FLOWS)}")
     need(m["grid_loss"] in GRID_LOSSES, "model.grid_loss", m["grid_loss"], f"choose from {', '.join(GRID_LOSSES)}")
     for key in ("lr", "pos_weight", "state_loss_weight"):
         need(m[key] > 0 and math.isfinite(m[key]), f"model.{key}", m[key], "must be a finite number > 0")
@@ -319,7 +321,7 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         tau_i=c["tau_i"], horizon_s=horizon_s, frame_dt_s=c["frame_dt_s"], core=m["core"],
         enc_channels=tuple(m["enc_channels"]), hidden_channels=m["hidden_channels"],
         branch_channels=m["branch_channels"], next_state_only=next_state_only,
-        motion_prior=m["motion_prior"], grid_loss=m["grid_loss"],
+        motion_prior=m["motion_prior"], prior_flow=m["prior_flow"], grid_loss=m["grid_loss"],
         pos_weight=m["pos_weight"], focal_gamma=m["focal_gamma"], moving_weight=m["moving_weight"],
         moving_weight_exponent=m["moving_weight_exponent"], state_loss_weight=m["state_loss_weight"],
         lr=m["lr"], weight_decay=m["weight_decay"])
@@ -329,7 +331,7 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         frame_dt_s=c["frame_dt_s"], batch_size=d["batch_size"], num_workers=d["num_workers"],
         pin_memory=d["pin_memory"], split_seed=d["split_seed"], generate_workers=d["generate_workers"],
         test_scenarios=tuple(c["eval_scenarios"]), eval_window_stride=d["eval_window_stride"],
-        motion_prior=m["motion_prior"] and not next_state_only, with_moving=module.uses_moving_layer)
+        motion_prior=m["motion_prior"] and not next_state_only, prior_flow=m["prior_flow"], with_moving=module.uses_moving_layer)
     module.run_dir = run_dir
     ckpt_dir = run_dir / "checkpoints"
     cb = c["callbacks"]["checkpoint"]

@@ -247,6 +247,32 @@ def test_predict_is_the_network_on_the_memory_in_the_newest_frame():
         module.predict(memory, route, precision="fp16")
 
 
+def test_the_prior_flow_feeds_the_network_and_the_baseline_stays_full_farneback():
+    torch.manual_seed(0)
+    module = ObserveNetModule(**SMALL, horizon_s=2.0, prior_flow="farneback_half").eval()
+    b = batch(k=4, seed=5)
+    past = torch.zeros(2, 5, 32, 32)
+    for i in range(5):  # a 3 x 4 car moving diagonally, (1, 1) cell per frame: the two flows differ
+        past[:, i, 4 + i:7 + i, 2 + i:6 + i] = 1
+    b["past_grids"] = past
+    from observenet.model.metrics import constant_velocity_batch
+    half, full = (constant_velocity_batch(past, 4, f) for f in ("farneback_half", "farneback"))
+    assert not torch.equal(half, full)
+    with torch.no_grad():
+        own = module(past, b["route"], b["past_states"])[0]
+        assert torch.equal(own, module(past, b["route"], b["past_states"], half)[0])
+        assert not torch.equal(own, module(past, b["route"], b["past_states"], full)[0])
+    # test_step's const_vel baseline is full-resolution Farneback even when the batch's prior is not
+    module.on_test_epoch_start()
+    module.log = lambda *a, **k: None
+    module.test_step({**b, "motion_prior": half}, 0)
+    want = StepAccumulator(4)
+    want.update(full, b["future_grids"], b["future_moving"])
+    assert module._acc["const_vel"].compute() == want.compute()
+    with pytest.raises(ValueError, match="prior_flow='dis'"):
+        ObserveNetModule(**SMALL, prior_flow="dis")
+
+
 def test_iou_and_dynamic_iou_on_hand_made_grids():
     target = torch.zeros(1, 1, 4, 4)
     target[0, 0, 0, :] = 1  # a static wall: 4 cells
@@ -268,12 +294,13 @@ def test_iou_and_dynamic_iou_on_hand_made_grids():
     assert acc.compute()["dyn_iou"][0] == 1.0 and acc.compute()["iou"][0] == 1.0
 
 
-def test_copy_last_and_constant_velocity_baselines():
+@pytest.mark.parametrize("flow", ["farneback", "farneback_half"])
+def test_copy_last_and_constant_velocity_baselines(flow):
     g = np.zeros((2, 64, 64), np.uint8)
     g[0, 30:33, 10:16] = 1
     g[1, 30:33, 14:20] = 1  # 4 cells to the right per frame
     g[:, 5, :] = 1  # a static wall
-    out = constant_velocity(g, 3)
+    out = constant_velocity(g, 3, flow)
     for j in range(3):
         rows, cols = np.nonzero(out[j, 20:])
         assert abs(cols.min() - (14 + 4 * (j + 1))) <= 1 and abs(cols.max() - (19 + 4 * (j + 1))) <= 1
@@ -281,6 +308,8 @@ def test_copy_last_and_constant_velocity_baselines():
     past = torch.from_numpy(g[None].astype(np.float32))
     assert torch.equal(copy_last(past, 3)[0, 2], past[0, -1])
     assert math.isclose(float(out.sum()) / 3, float(g[1].sum()), rel_tol=0.15)
+    with pytest.raises(ValueError, match="flow='dis'"):
+        constant_velocity(g, 3, "dis")
 
 
 @pytest.mark.parametrize("shape", [(5, 2, 128, 128), (10, 1, 128, 128), (3, 2, 64, 32)])

@@ -57,6 +57,7 @@ def test_horizon_and_ablation_options_set_what_they_say():
     ("data.grid.size_m=100.0", "data.grid"),
     ("model.grid_loss=l1", "model.grid_loss"),
     ("model.core=lstm", "model.core"),
+    ("model.prior_flow=dis", "model.prior_flow"),
     ("model.lr=-0.1", "model.lr"),
     ("data.batch_size=0", "data.batch_size"),
     ("tau_i=1", "tau_i"),

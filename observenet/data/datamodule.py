@@ -20,7 +20,7 @@ class ObserveNetDataModule(L.LightningDataModule):
                  num_workers: int = 0, pin_memory: bool = False, split_seed: int = 0,
                  generate_workers: int = 2, test_scenarios: tuple[str, ...] = (),
                  eval_window_stride: int = 1, motion_prior: bool = False,
-                 with_moving: bool = False):
+                 prior_flow: str = "farneback", with_moving: bool = False):
         super().__init__()
         frame_stride(frame_dt_s)
         horizon_frames(horizon_s, frame_dt_s)
@@ -36,7 +36,7 @@ class ObserveNetDataModule(L.LightningDataModule):
         if eval_window_stride < 1:
             raise ValueError(f"eval_window_stride={eval_window_stride} must be >= 1")
         self.eval_window_stride = eval_window_stride
-        self.motion_prior = motion_prior
+        self.motion_prior, self.prior_flow = motion_prior, prior_flow
         self.with_moving = with_moving  # every split carries future_moving (the loss's moving_weight)
         self.splits = None
 
@@ -49,7 +49,8 @@ class ObserveNetDataModule(L.LightningDataModule):
             self.splits = open_splits(self.data_dir, grid=self.spec.grid, tau_i=self.tau_i,
                                       horizon_s=self.horizon_s, frame_dt_s=self.frame_dt_s,
                                       split_seed=self.split_seed, test_scenarios=self.test_scenarios,
-                                      motion_prior=self.motion_prior, with_moving=self.with_moving)
+                                      motion_prior=self.motion_prior, prior_flow=self.prior_flow,
+                                      with_moving=self.with_moving)
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         data = self.splits[split]

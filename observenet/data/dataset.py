@@ -101,13 +101,13 @@ class WindowDataset(Dataset):
       past_grids (tau_i, H, W), future_grids (K, H, W), route (H, W) in {0, 1};
       past_states (tau_i, 4), future_states (K, 4): ``[x, y, v, phi]`` in the anchor frame;
       future_moving (K, H, W) only with ``with_moving`` (evaluation label, never an input);
-      motion_prior (K, H, W) only with ``motion_prior``: ``constant_velocity(past_grids, K)``.
+      motion_prior (K, H, W) only with ``motion_prior``: ``constant_velocity(past_grids, K, prior_flow)``.
     Shards are memory-mapped lazily in each DataLoader worker.
     """
 
     def __init__(self, root: str | Path, episodes: list[EpisodeRef], *, shard_paths: list[Path],
                  grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float, with_moving: bool = False,
-                 motion_prior: bool = False):
+                 motion_prior: bool = False, prior_flow: str = "farneback"):
         if tau_i < 1:
             raise ValueError(f"tau_i={tau_i} must be >= 1")
         self.root = Path(root)
@@ -117,6 +117,7 @@ class WindowDataset(Dataset):
         self.k = horizon_frames(horizon_s, frame_dt_s)
         self.with_moving = with_moving
         self.motion_prior = motion_prior
+        self.prior_flow = prior_flow
         self.shard_paths = list(shard_paths)
         before, after = (tau_i - 1) * self.stride, self.k * self.stride
         anchors = [np.stack([np.full(e.length - before - after, e.shard),
@@ -161,7 +162,7 @@ class WindowDataset(Dataset):
             "future_states": torch.from_numpy(to_frame(states[future - off], anchor).astype(np.float32)),
         }
         if self.motion_prior:  # the network's input, computed in the DataLoader's workers
-            out["motion_prior"] = torch.from_numpy(constant_velocity(warped[:self.tau_i], self.k).astype(np.float32))
+            out["motion_prior"] = torch.from_numpy(constant_velocity(warped[:self.tau_i], self.k, self.prior_flow).astype(np.float32))
         if self.with_moving:
             moving = unpack_grids(np.asarray(a["moving"][future]), w)
             out["future_moving"] = torch.from_numpy(
@@ -171,7 +172,8 @@ class WindowDataset(Dataset):
 
 def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float,
                 split_seed: int = 0, with_moving: bool = False,
-                test_scenarios: tuple[str, ...] = (), motion_prior: bool = False) -> dict[str, WindowDataset]:
+                test_scenarios: tuple[str, ...] = (), motion_prior: bool = False,
+                prior_flow: str = "farneback") -> dict[str, WindowDataset]:
     """Train/val/test WindowDatasets (the test split with the moving layer); ``test_scenarios``
     keeps only those scenarios' episodes in the test split (empty: all)."""
     paths, refs = list_episodes(Path(root))
@@ -190,7 +192,7 @@ def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: floa
         splits["test"] = [e for e in splits["test"] if e.scenario in test_scenarios]
     return {name: WindowDataset(root, eps, shard_paths=paths, grid=grid, tau_i=tau_i, horizon_s=horizon_s,
                                 frame_dt_s=frame_dt_s, with_moving=with_moving or name == "test",
-                                motion_prior=motion_prior)
+                                motion_prior=motion_prior, prior_flow=prior_flow)
             for name, eps in splits.items()}
 
 

@@ -2,7 +2,9 @@
 line with ObserveNet's training throughput (samples/s on synthetic batches, all threads) and
 the latency of ``ObserveNetModule.predict`` for one window on one CPU thread (warping the
 Augmented Memory, rasterising the route, the motion prior and the forward pass), in float32 and
-under a bfloat16 autocast (``predict(..., precision="bf16")``)."""
+under a bfloat16 autocast (``predict(..., precision="bf16")``), with the motion prior's flow of
+``--prior-flow`` (``predict_*`` keys) and, as the baseline measured in the same run, each other
+flow (``predict_<flow>_*`` keys)."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import numpy as np
 import torch
 
 from ..memory import AugmentedMemory
+from ..perception.motion import FLOWS
 from ..precision import PREDICT_PRECISIONS
 from .system import ObserveNetModule
 
@@ -86,19 +89,24 @@ def main(argv=None) -> dict:
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", default="32", choices=["32", "bf16"])
+    p.add_argument("--prior-flow", default="farneback_half", choices=FLOWS)
     a = p.parse_args(argv)
     torch.manual_seed(0)
-    module = ObserveNetModule(horizon_s=a.horizon_s, core=a.core)
-    out = {"core": a.core, "horizon_s": a.horizon_s, "n_parameters": module.n_parameters,
+    module = ObserveNetModule(horizon_s=a.horizon_s, core=a.core, prior_flow=a.prior_flow)
+    out = {"core": a.core, "horizon_s": a.horizon_s, "prior_flow": a.prior_flow, "n_parameters": module.n_parameters,
            "device": a.device, "precision": a.precision, "batch_size": a.batch_size,
            "train_threads": torch.get_num_threads(),
            "train_samples_per_s": round(train_throughput(module, a.batch_size, a.steps, a.device, a.precision), 1)}
     if a.device == "cpu":
         out["predict_threads"] = 1
-        for precision in PREDICT_PRECISIONS:  # the float32 baseline and bfloat16, measured in turn
-            median, p95 = predict_latency_ms(module, a.repeats, precision)
-            tag = "" if precision == "32" else f"_{precision}"
-            out.update({f"predict{tag}_ms_median": round(median, 2), f"predict{tag}_ms_p95": round(p95, 2)})
+        flows = [a.prior_flow] + [f for f in FLOWS if f != a.prior_flow]
+        for flow in flows:  # the flow asked for, then the others as baselines: all in this run
+            timed = module if flow == a.prior_flow else ObserveNetModule(
+                horizon_s=a.horizon_s, core=a.core, prior_flow=flow)
+            for precision in PREDICT_PRECISIONS:  # float32 and bfloat16, measured in turn
+                median, p95 = predict_latency_ms(timed, a.repeats, precision)
+                tag = ("" if flow == a.prior_flow else f"_{flow}") + ("" if precision == "32" else f"_{precision}")
+                out.update({f"predict{tag}_ms_median": round(median, 2), f"predict{tag}_ms_p95": round(p95, 2)})
     print(json.dumps(out))
     return out
 

@@ -37,7 +37,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ..perception.motion import constant_velocity_batch
+from ..perception.motion import FLOWS, constant_velocity_batch
 
 SPACE_TO_DEPTH = 4
 # x, y (m), v (m/s), phi (rad) -> order one: positions within the 5 s horizon reach ~100 m
@@ -58,6 +58,7 @@ class ObserveNetConfig:
     branch_channels: int = 16  # per output branch
     next_state_only: bool = False  # the paper's third ablation: only the t+1 branch, states only
     motion_prior: bool = True  # branch k also sees the constant-velocity extrapolation of the input
+    prior_flow: str = "farneback"  # the prior's dense flow (``motion.FLOWS``); not a weight: no shape change
 
     def __post_init__(self) -> None:
         def positive_int(name, value):
@@ -65,6 +66,8 @@ class ObserveNetConfig:
                 raise ValueError(f"ObserveNetConfig.{name} must be an integer >= 1, got {value!r}")
         for name in ("grid_cells", "tau_i", "horizon_frames", "hidden_channels", "branch_channels"):
             positive_int(name, getattr(self, name))
+        if self.prior_flow not in FLOWS:
+            raise ValueError(f"ObserveNetConfig.prior_flow={self.prior_flow!r}: choose from {', '.join(FLOWS)}")
         if self.grid_cells % (2 * SPACE_TO_DEPTH):
             raise ValueError(f"ObserveNetConfig.grid_cells must be a multiple of {2 * SPACE_TO_DEPTH}, "
                              f"got {self.grid_cells}")
@@ -197,8 +200,8 @@ class ObserveNet(nn.Module):
 
     def forward(self, past_grids: torch.Tensor, route: torch.Tensor, past_states: torch.Tensor,
                 motion_prior: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor]:
-        """motion_prior: (B, K, H, W) ``constant_velocity`` of ``past_grids`` (computed here, on
-        the CPU, when not given; the DataLoader's workers give it in training)."""
+        """motion_prior: (B, K, H, W) ``constant_velocity(..., flow=prior_flow)`` of ``past_grids``
+        (computed here, on the CPU, when not given; the DataLoader's workers give it in training)."""
         cfg = self.config
         b, t, h, w = past_grids.shape
         if t != cfg.tau_i or h != cfg.grid_cells or w != cfg.grid_cells:
@@ -232,7 +235,7 @@ class ObserveNet(nn.Module):
         y = F.relu(self.branch_up(y))
         if cfg.motion_prior:
             if motion_prior is None:
-                motion_prior = constant_velocity_batch(past_grids, k).to(past_grids.device)
+                motion_prior = constant_velocity_batch(past_grids, k, cfg.prior_flow).to(past_grids.device)
             prior = space_to_depth(motion_prior.reshape(b * k, 1, h, w), SPACE_TO_DEPTH)
             y = torch.cat([y.reshape(b, k, -1, *y.shape[2:]), prior.reshape(b, k, -1, *prior.shape[2:])], 2)
             y = y.flatten(1, 2)  # branch-major channels for the grouped convolution

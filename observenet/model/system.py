@@ -55,7 +55,7 @@ class ObserveNetModule(L.LightningModule):
                  grid_forward_offset_m: float = 0.0, tau_i: int = 5, horizon_s: float = 5.0,
                  frame_dt_s: float = 0.5, core: str = "convgru", enc_channels: tuple[int, int] = (24, 48),
                  hidden_channels: int = 32, branch_channels: int = 16, next_state_only: bool = False,
-                 motion_prior: bool = True,
+                 motion_prior: bool = True, prior_flow: str = "farneback",
                  grid_loss: str = "bce", pos_weight: float = 1.0, focal_gamma: float = 2.0,
                  moving_weight: float = 20.0, moving_weight_exponent: float = 0.5,
                  state_loss_weight: float = 1.0, lr: float = 3e-4, weight_decay: float = 0.0,
@@ -78,7 +78,8 @@ class ObserveNetModule(L.LightningModule):
         self.net_config = ObserveNetConfig(
             grid_cells=self.grid.cells, tau_i=tau_i, horizon_frames=k, core=core,
             enc_channels=tuple(enc_channels), hidden_channels=hidden_channels,
-            branch_channels=branch_channels, next_state_only=next_state_only, motion_prior=motion_prior)
+            branch_channels=branch_channels, next_state_only=next_state_only, motion_prior=motion_prior,
+            prior_flow=prior_flow)
         self.net = net if net is not None else ObserveNet(self.net_config)
         self.k = k
         self.steps_s = steps_s(k, frame_dt_s)
@@ -215,7 +216,9 @@ class ObserveNetModule(L.LightningModule):
         prob = torch.sigmoid(out["_logits"])
         self._acc["model"].update(prob, target, moving)
         self._acc["copy_last"].update(copy_last(past, self.k), target, moving)
-        const_vel = batch["motion_prior"] if "motion_prior" in batch else constant_velocity_batch(past, self.k)
+        # the baseline is full-resolution Farneback whatever flow the network's prior uses
+        same = "motion_prior" in batch and self.net_config.prior_flow == "farneback"
+        const_vel = batch["motion_prior"] if same else constant_velocity_batch(past, self.k, "farneback")
         self._acc["const_vel"].update(const_vel, target, moving)
         if self._example is None:
             moving_sum = moving.flatten(1).sum(1)

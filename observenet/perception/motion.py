@@ -4,7 +4,12 @@ ahead (forward splatting, so a moving car keeps its shape instead of smearing).
 
 It is both the ``const_vel`` baseline of the prediction metrics and ObserveNet's motion prior
 (``ObserveNetConfig.motion_prior``): one function, so the network's input in training and in the
-closed loop is exactly the baseline it is compared with.
+closed loop is the same extrapolation. ``flow`` picks the dense flow:
+  "farneback": Farneback on the full grid; the baseline of the prediction metrics, always;
+  "farneback_half": Farneback on the grid at half resolution, flow scaled back up: about 1 ms
+    instead of 3.6 ms on a 128-cell grid (one thread), the default prior since the 10 ms
+    ``predict`` budget; as a baseline its dynamic IoU is 0.0118 against 0.0136 at 0.5 s
+    (600 test windows, README's training section).
 """
 
 from __future__ import annotations
@@ -17,16 +22,38 @@ import torch
 # so a 3-level pyramid and a 15-cell window are needed to see the motion at all.
 _FLOW_BLUR_KSIZE = (5, 5)
 _FARNEBACK = dict(pyr_scale=0.5, levels=3, winsize=15, iterations=3, poly_n=5, poly_sigma=1.2, flags=0)
+# at half resolution cars move up to ~5 cells per frame: 2 levels and a 7-cell window suffice
+_HALF_BLUR_KSIZE = (3, 3)
+_FARNEBACK_HALF = dict(pyr_scale=0.5, levels=2, winsize=7, iterations=2, poly_n=5, poly_sigma=1.2, flags=0)
+FLOWS = ("farneback", "farneback_half")
 
 
-def constant_velocity(past_grids: np.ndarray, k: int) -> np.ndarray:
+def _blurred_u8(grid: np.ndarray, ksize: tuple[int, int], half: bool) -> np.ndarray:
+    img = (grid * 255).astype(np.uint8)
+    if half:
+        img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    return cv2.GaussianBlur(img, ksize, 0)
+
+
+def backward_flow(prev: np.ndarray, last: np.ndarray, flow: str = "farneback") -> np.ndarray:
+    """(H, W), (H, W) -> (H, W, 2) float32 displacement, in cells, from each cell of ``last`` to
+    where it was in ``prev``."""
+    if flow == "farneback":
+        a, b = _blurred_u8(last, _FLOW_BLUR_KSIZE, False), _blurred_u8(prev, _FLOW_BLUR_KSIZE, False)
+        return cv2.calcOpticalFlowFarneback(a, b, None, **_FARNEBACK)
+    if flow == "farneback_half":
+        a, b = _blurred_u8(last, _HALF_BLUR_KSIZE, True), _blurred_u8(prev, _HALF_BLUR_KSIZE, True)
+        half = cv2.calcOpticalFlowFarneback(a, b, None, **_FARNEBACK_HALF)
+        return 2.0 * cv2.resize(half, (last.shape[1], last.shape[0]), interpolation=cv2.INTER_LINEAR)
+    raise ValueError(f"flow={flow!r}: choose from {', '.join(FLOWS)}")
+
+
+def constant_velocity(past_grids: np.ndarray, k: int, flow: str = "farneback") -> np.ndarray:
     """(T >= 2, H, W) in {0, 1} -> (K, H, W) uint8: each occupied cell of the newest frame moved
     by ``j`` times its optical-flow displacement for ``j = 1..K``."""
     prev, last = past_grids[-2], past_grids[-1]
     h, w = last.shape
-    a = cv2.GaussianBlur((last * 255).astype(np.uint8), _FLOW_BLUR_KSIZE, 0)
-    b = cv2.GaussianBlur((prev * 255).astype(np.uint8), _FLOW_BLUR_KSIZE, 0)
-    back = cv2.calcOpticalFlowFarneback(a, b, None, **_FARNEBACK)  # last -> prev, at last's cells
+    back = backward_flow(prev, last, flow)  # last -> prev, at last's cells
     rows, cols = np.nonzero(last > 0.5)
     out = np.zeros((k, h, w), np.uint8)
     if len(rows) == 0:
@@ -41,9 +68,9 @@ def constant_velocity(past_grids: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def constant_velocity_batch(past_grids: torch.Tensor, k: int) -> torch.Tensor:
+def constant_velocity_batch(past_grids: torch.Tensor, k: int, flow: str = "farneback") -> torch.Tensor:
     """(B, T, H, W) -> (B, K, H, W) float."""
-    g = past_grids.cpu().numpy()
-    return torch.from_numpy(np.stack([constant_velocity(x, k) for x in g]).astype(np.float32))
+    g = past_grids.float().cpu().numpy()
+    return torch.from_numpy(np.stack([constant_velocity(x, k, flow) for x in g]).astype(np.float32))
 
 
