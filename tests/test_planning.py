@@ -633,3 +633,63 @@ def test_alternatives_cost_nothing_while_no_step_is_blocked():
     res = TemporalPlanner().plan(pred, straight_path(), 0.5, state=10.0, past_grids=grid[None])
     assert res.alternatives_tried == 0 and res.n_fallback == greedy.n_fallback == 0
     assert np.array_equal(res.frames, greedy.frames)
+
+
+def test_reference_path_offset_is_parallel_at_the_offset():
+    straight = ReferencePath(straight_path(), 2.0)
+    left = straight.offset(3.5)
+    assert np.allclose(left.points[:, 1], 3.5) and np.allclose(left.points[:, 0], straight.points[:, 0])
+    assert straight.offset(0.0) is straight
+    theta = np.linspace(0.0, math.pi, 200)  # counter-clockwise half circle of radius 30 m
+    arc = ReferencePath(np.stack([30 * np.sin(theta), 30 - 30 * np.cos(theta)], 1), 1.0)
+    inner, outer = arc.offset(2.0), arc.offset(-2.0)  # left of a left turn is its inside
+    assert np.allclose(np.hypot(inner.points[:, 0], inner.points[:, 1] - 30), 28.0, atol=0.01)
+    assert np.allclose(np.hypot(outer.points[:, 0], outer.points[:, 1] - 30), 32.0, atol=0.01)
+
+
+def test_offset_alternatives_swerve_around_an_oncoming_car_in_the_ego_lane():
+    from observenet.planning.temporal import TemporalConfig
+
+    # A car comes head-on in the ego's lane at 10 m/s on a two-lane road; the other lane is free.
+    # Every greedy step prefers the ego lane and the blockage shows only steps later: without
+    # the shifted paths the chain ends blocked (the meeting is unavoidable by braking alone).
+    walls = corridor(-2.6, 7.0)
+    frame_dt, k = 0.5, 10
+
+    def oncoming(t):
+        return box(80.0 - 10.0 * t, 0.0, math.pi)
+
+    grids = [rasterise_footprints(np.stack([oncoming(frame_dt * i)] + walls), (0, 0, 0), SPEC)
+             for i in range(k + 1)]
+    kw = dict(state=10.0, delta_rad=0.0, past_grids=np.stack(grids[:1] * 2))
+    pred = np.stack(grids[1:]).astype(np.float32)
+    lane_bound = TemporalPlanner(TemporalConfig(offset_alternatives_m=())).plan(pred, straight_path(), frame_dt, **kw)
+    res = TemporalPlanner().plan(pred, straight_path(), frame_dt, **kw)
+    assert lane_bound.n_fallback > 0 and lane_bound.path_offset_m == 0.0
+    assert res.n_fallback == 0 and res.path_offset_m == 3.5
+    dense = res.desired.sample(np.arange(0.0, res.desired.t_s[-1], 0.05))
+    assert not any(overlap(box(x, y, phi), o) for t, (x, y, _, phi) in zip(dense.t_s, dense.states)
+                   for o in [oncoming(t)] + walls)
+    assert res.frames[:, 1].max() > 2.5  # in the other lane when they meet
+    check_dynamics(res.desired)
+    with pytest.raises(ValueError, match="offset_alternatives_m"):
+        TemporalConfig(offset_alternatives_m=(0.0,))
+
+
+def test_offset_alternatives_pass_a_stopped_car_instead_of_waiting_behind_it():
+    from observenet.planning.temporal import TemporalConfig
+
+    # The stopped car of the lane-change test, default weights: stopping behind it is feasible,
+    # so only the progress rule (less than 70 % of the target speed's way) tries the other lane.
+    car = box(30.0, 0.0, 0.0)
+    walls = corridor(-2.6, 7.0)
+    grid = rasterise_footprints(np.stack([car] + walls), (0, 0, 0), SPEC)
+    pred = np.stack([grid] * 10).astype(np.float32)
+    kw = dict(state=10.0, delta_rad=0.0, past_grids=np.stack([grid, grid]))
+    waits = TemporalPlanner(TemporalConfig(offset_slow_fraction=0.0)).plan(pred, straight_path(), 0.5, **kw)
+    res = TemporalPlanner().plan(pred, straight_path(), 0.5, **kw)
+    assert waits.n_fallback == 0 and waits.frames[-1, 0] < 25.0 and waits.path_offset_m == 0.0
+    assert res.n_fallback == 0 and res.path_offset_m == 3.5
+    assert res.frames[-1, 0] > 32.0 and res.desired.states[:, 1].max() > 3.0  # past it, in the other lane
+    assert not any(overlap(b, o) for b in ego_boxes(res.desired) for o in [car] + walls)
+    check_dynamics(res.desired)

@@ -295,6 +295,18 @@ class ReferencePath:
     def length_m(self) -> float:
         return float(self.s[-1])
 
+    def offset(self, lateral_m: float) -> "ReferencePath":
+        """The path shifted ``lateral_m`` to its left (negative: right), along the normal at
+        each point (the mean of the adjacent segments' directions), resampled as this one."""
+        if len(self._seg) == 0 or lateral_m == 0.0:
+            return self
+        u = self._seg / self._seg_len[:, None]
+        tangent = np.concatenate([u[:1], u[:-1] + u[1:], u[-1:]])
+        tangent /= np.maximum(np.hypot(tangent[:, 0], tangent[:, 1]), 1e-9)[:, None]
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+        spacing = self.length_m / max(len(self._seg), 1)
+        return ReferencePath(self.points + lateral_m * normal, spacing)
+
     def _closest(self, p: np.ndarray, lo: int = 0, hi: int | None = None, arc: bool = True,
                  signed: bool = False):
         """Distances (N,) of points p (N, 2) to the segments between path points lo .. hi - 1,

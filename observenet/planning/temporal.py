@@ -82,6 +82,20 @@ class TemporalConfig:
     # step: its whole sim_time_s); a step that leads into a dead end shows as blocked steps
     # after it (see alternatives). None: every step checked over its whole sim_time_s.
     step_check_s: float | None = 1.5
+    # A chain still blocked after those alternatives is chained again toward the reference
+    # path shifted sideways by each of these offsets (m, positive left: +3.5 is the next lane
+    # to the left, the oncoming lane of a two-lane road); the one with the fewest blocked
+    # steps wins, ties keep the unshifted chain. The greedy steps above pull every chain back
+    # to the route, so without this an overtake or a swerve around an oncoming car whose path
+    # crosses the ego lane is never found: each step prefers the lane, and the blockage shows
+    # only steps later. Empty: off.
+    offset_alternatives_m: tuple[float, ...] = (3.5, -1.75)
+    # The shifted paths are also tried when nothing is blocked but the chain gets less than
+    # this fraction of the way that ``target_speed`` would cover in the horizon (stuck behind
+    # a slow car): an unblocked shifted chain then wins if it gets ``offset_min_gain_m``
+    # further along the route. 0: only blocked chains try them.
+    offset_slow_fraction: float = 0.7
+    offset_min_gain_m: float = 5.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.predicted_occupied_threshold < 1.0:
@@ -97,6 +111,15 @@ class TemporalConfig:
             raise ValueError(f"TemporalConfig.step_check_s must be null or > 0 s, got {self.step_check_s!r}")
         if not (isinstance(self.alternatives, int) and self.alternatives >= 0):
             raise ValueError(f"TemporalConfig.alternatives must be an integer >= 0, got {self.alternatives!r}")
+        offsets = tuple(self.offset_alternatives_m)
+        if not all(isinstance(o, (int, float)) and math.isfinite(o) and o != 0 for o in offsets):
+            raise ValueError("TemporalConfig.offset_alternatives_m must be finite non-zero offsets (m), got "
+                             f"{self.offset_alternatives_m!r}")
+        object.__setattr__(self, "offset_alternatives_m", tuple(float(o) for o in offsets))
+        if not 0.0 <= self.offset_slow_fraction <= 1.0:
+            raise ValueError(f"TemporalConfig.offset_slow_fraction must lie in [0, 1], got {self.offset_slow_fraction!r}")
+        if not (math.isfinite(self.offset_min_gain_m) and self.offset_min_gain_m >= 0):
+            raise ValueError(f"TemporalConfig.offset_min_gain_m must be >= 0 m, got {self.offset_min_gain_m!r}")
 
 
 @dataclass(frozen=True)
@@ -105,7 +128,9 @@ class TemporalResult:
     steering). frames: (K, 4) z_d^{<t+1 .. t+K>}; frame_delta_rad: (K,) steering there.
     steps: the K per-step DWA results (candidates for plots). n_fallback: steps whose DWA found
     nothing feasible. frame_times_s: (F,) times of the obstacle fields used. alternatives_tried:
-    other first steps chained because the greedy chain was blocked (``TemporalConfig``)."""
+    other first steps and shifted paths chained because the greedy chain was blocked
+    (``TemporalConfig``); path_offset_m: the lateral shift of the reference path the chosen
+    chain followed (0: the route itself)."""
 
     desired: Trajectory
     frames: np.ndarray
@@ -114,6 +139,7 @@ class TemporalResult:
     n_fallback: int
     frame_times_s: np.ndarray
     alternatives_tried: int = 0
+    path_offset_m: float = 0.0
 
 
 def steering_from_states(states: np.ndarray, wheelbase_m: float, max_steer_rad: float) -> float:
@@ -227,7 +253,7 @@ class TemporalPlanner:
         # Eq. 7: step k from the state step k-1 reached, at time (k-1) dt_f.
         n_steps = max(n_pred, 1)
 
-        def plan_step(k: int, z: np.ndarray, delta: float) -> DWAResult:
+        def plan_step(k: int, z: np.ndarray, delta: float, path: ReferencePath = path) -> DWAResult:
             prior = None
             if zhat is not None and cfg.prior_weight_per_m > 0:  # ẑ^{<t+k..t+K>}
                 prior = StatePrior(prior_t[k:], zhat[k:, :2], cfg.prior_weight_per_m)
@@ -246,13 +272,34 @@ class TemporalPlanner:
                     chain = alt
                 if chain[0] == 0:
                     break
+        offset = 0.0
+        s0 = path.project(start[:2])
+
+        def progress(c) -> float:  # along the route itself, whichever path the chain followed
+            return path.project(c[5][-1, :2]) - s0
+
+        v_goal = dwa.config.target_speed_mps if target_speed_mps is None else float(target_speed_mps)
+        slow = chain[0] == 0 and progress(chain) < cfg.offset_slow_fraction * v_goal * n_steps * dt_f
+        if cfg.offset_alternatives_m and (chain[0] > 0 or slow) and not chain[1][0].fallback:
+            for off in cfg.offset_alternatives_m:
+                shifted = path.offset(off)
+                alt = self._chain(lambda k, z, d: plan_step(k, z, d, shifted), n_steps, start,
+                                  float(delta_rad), dt_f)
+                tried += 1
+                # fewer blocked steps; or, both unblocked, clearly further: costs against
+                # different paths do not compare
+                if alt[0] < chain[0] or (alt[0] == chain[0] == 0 and
+                                         progress(alt) > progress(chain) + cfg.offset_min_gain_m):
+                    chain, offset = alt, off
+                if chain[0] == 0 and not slow:
+                    break
         n_fallback, steps, segments, seg_delta, seg_t, frames, frame_delta, _ = chain
         t_all = np.concatenate(seg_t + [[n_steps * dt_f]])
         desired = Trajectory(t_all, np.concatenate(segments + [frames[-1:]]),
                              np.concatenate(seg_delta + [frame_delta[-1:]]), "ego")
         return TemporalResult(desired=desired, frames=frames, frame_delta_rad=frame_delta,
                               steps=tuple(steps), n_fallback=n_fallback,
-                              frame_times_s=times, alternatives_tried=tried)
+                              frame_times_s=times, alternatives_tried=tried, path_offset_m=offset)
 
     def _chain(self, plan_step, n_steps: int, z: np.ndarray, delta: float, dt_f: float,
                first: DWAResult | None = None):
