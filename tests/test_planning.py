@@ -208,8 +208,38 @@ def test_dwa_beyond_the_kerb_may_drive_back_but_not_further_out():
     res = DWAPlanner().plan(np.array([0.0, -4.0, 10.0, 0.0]), np.zeros(SPEC.shape, np.uint8), straight_path())
     assert not res.fallback
     y = res.candidates[res.feasible][:, DWAPlanner()._path_idx, 1]
-    assert y.min() >= -4.0 - 1e-6
+    assert y.min() >= -4.0 - DWAConfig().escape_tolerance_m - 1e-6
     assert res.trajectory.states[-1, 1] > -4.0
+
+
+def test_dwa_at_the_kerb_heading_out_may_still_stop_or_turn_back():
+    # Body edge on the 3.75 m kerb, heading 0.25 rad outward at 1 m/s: even stopping moves the
+    # body a few mm further out, so without the tolerance every candidate is off the road.
+    start = np.array([0.0, -(3.75 - LIM.width_m / 2), 1.0, -0.25])
+    grid = np.zeros(SPEC.shape, np.uint8)
+    strict = DWAPlanner(DWAConfig(escape_tolerance_m=0.0)).plan(start, grid, straight_path())
+    assert strict.fallback and strict.n_feasible == 0
+    res = DWAPlanner().plan(start, grid, straight_path())
+    assert not res.fallback
+    y = res.candidates[res.feasible][:, DWAPlanner()._path_idx, 1] - LIM.width_m / 2
+    assert y.min() >= -3.75 - DWAConfig().escape_tolerance_m - 1e-6
+
+
+def test_dwa_closer_than_the_margin_to_a_wall_drives_on_without_getting_closer():
+    # A wall along the path whose cells' edge is 1.5 m right of the axle line: the 1.38 m discs
+    # clear it by 0.12 m, inside the 0.3 m margin, though the 1.16 m half-body does not touch it.
+    grid = np.zeros(SPEC.shape, np.uint8)
+    rows, cols = SPEC.xy_to_cell(np.stack([np.arange(-20.0, 60.0, 0.4), np.full(200, -1.9)], 1))
+    grid[rows, cols] = 1
+    planner = DWAPlanner(NO_ROAD)
+    field = planner.distance_field(grid)
+    start = np.array([0.0, 0.0, 3.0, 0.0])
+    c0 = planner._start_clearance(start, field[None], np.array([0.0]), 0.0)
+    assert 0.0 < c0 < DWAConfig().collision_margin_m
+    res = planner.plan(start, grid, straight_path())
+    assert not res.fallback and res.v_target_mps > 0
+    assert res.clearance_m[res.best_index] >= c0 - DWAConfig().escape_tolerance_m
+    assert res.clearance_m[res.best_index] < DWAConfig().collision_margin_m  # accepted within the margin
 
 
 def test_dwa_never_samples_faster_than_the_speed_cap():

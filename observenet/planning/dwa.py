@@ -18,6 +18,8 @@ left, metres):
    ``radius + collision_margin_m`` to an occupied cell. With a stack of fields at frame times
    (``plan_in_time``) a candidate's state at time ``t0 + tau`` is checked against the field for
    that time, linearly interpolated between the two nearest frames (space-time checking).
+   A start already closer than that (the discs overhang the body) relaxes the bound to "no
+   closer than the start, less ``escape_tolerance_m``", so that there is always a way out.
 4. **Costs** (weights in ``DWAConfig``, natural units): mean distance to the reference path,
    distance of the end point to the local goal (``lookahead_m`` ahead along the path),
    clearance (obstacle proximity below ``clearance_scale_m``), speed preference (mean
@@ -96,6 +98,14 @@ class DWAConfig:
     # 18). Checked at the path-cost steps (every 0.5 s and the end).
     road_right_m: float | None = 3.75
     road_left_m: float | None = 6.75
+    # A start that already breaks a rule must still have a way out: with the start closer than
+    # collision_margin_m to an obstacle (the discs overhang the body by up to 0.4 m, so a car
+    # that pulled over beside a barrier is "inside" it), a candidate is feasible if it gets no
+    # closer than the start's clearance minus this; with the body within this of a kerb or
+    # beyond it, the kerb moves out to the start minus this. Without it every candidate, even
+    # stopping, was infeasible there (a heading toward the kerb moves the body outward while
+    # it stops), and the braking fallback crawled along the barrier for 10 s (rear_passby).
+    escape_tolerance_m: float = 0.1
 
     def __post_init__(self) -> None:
         positive = ("sim_time_s", "dt_s", "window_s", "target_speed_mps", "max_lat_accel_mps2",
@@ -112,7 +122,7 @@ class DWAConfig:
                 raise ValueError(f"DWAConfig.{name} must be an integer >= 1, got {value!r}")
         for name in ("collision_margin_m", "path_weight_per_m", "goal_weight_per_m",
                      "speed_weight_per_mps", "obstacle_weight", "steer_change_weight_per_rad",
-                     "late_contact_cost"):
+                     "late_contact_cost", "escape_tolerance_m"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"DWAConfig.{name} must be a finite number >= 0, got {value!r}")
@@ -473,13 +483,17 @@ class DWAPlanner:
         states, deltas = self._simulate(start, delta0, samples)
         clear_t = self._clearance(states, fields, ft, t0_s)  # (S, T)
         min_clear = clear_t.min(axis=1)
+        margin = cfg.collision_margin_m
+        start_clear = self._start_clearance(start, fields, ft, t0_s)
+        if start_clear < margin:  # already too close: feasible is "no closer" (escape_tolerance_m)
+            margin = start_clear - cfg.escape_tolerance_m
         if check_time_s is None:
-            feasible = min_clear >= cfg.collision_margin_m
+            feasible = min_clear >= margin
         else:
             n_check = min(max(int(round(check_time_s / cfg.dt_s)), 1), clear_t.shape[1])
-            feasible = clear_t[:, :n_check].min(axis=1) >= cfg.collision_margin_m
+            feasible = clear_t[:, :n_check].min(axis=1) >= margin
         terms, lateral = self._cost_terms(start, delta0, samples, states, path, v_pref, min_clear, t0_s, prior)
-        late = min_clear < cfg.collision_margin_m  # meets an obstacle (only used with check_time_s)
+        late = min_clear < margin  # meets an obstacle (only used with check_time_s)
         if cfg.road_right_m is not None or cfg.road_left_m is not None:
             off = self._off_road(path, start, lateral)  # (S, checked steps), like a contact
             if check_time_s is None:
@@ -501,7 +515,7 @@ class DWAPlanner:
         is_fallback = not feasible_s.any()
         best = int(np.argmin(costs)) if not is_fallback else n
         if is_fallback and fallback == "latest":
-            first_hit = np.argmax(clear_t < cfg.collision_margin_m, axis=1)  # (S,) step index
+            first_hit = np.argmax(clear_t < margin, axis=1)  # (S,) step index
             # Within one step of the latest contact, the slowest at its contact (head-on, the
             # contact time hardly depends on the ego's choice, its speed does), then the cheapest.
             near = np.flatnonzero(first_hit >= first_hit.max() - 1)
@@ -578,6 +592,13 @@ class DWAPlanner:
         1..T (the start state cannot be changed)."""
         return self._clearance(states, fields, ft, t0_s).min(axis=1)
 
+    def _start_clearance(self, start: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> float:
+        """Smallest disc clearance of the start pose, against the field at t0_s."""
+        i0, i1, w = frame_weights(ft, np.array([t0_s]))
+        heading = np.array([math.cos(start[3]), math.sin(start[3])])
+        xy = start[:2] + self.disc_offsets_m[:, None] * heading  # (D, 2)
+        return float(sample_fields(fields, self.grid_spec, xy[None, None], i0, i1, w).min()) - self.disc_radius_m
+
     def _clearance(self, states: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> np.ndarray:
         """(S, T) smallest disc clearance at each of steps 1..T.
 
@@ -606,16 +627,18 @@ class DWAPlanner:
 
     def _off_road(self, path: ReferencePath, start: np.ndarray, lateral: np.ndarray) -> np.ndarray:
         """(S, steps) True where the body is beyond a kerb at a path-cost step (``lateral``: the
-        signed offsets there); a start already beyond a kerb moves that kerb out to the start,
-        so that driving back stays feasible."""
+        signed offsets there); a start within ``escape_tolerance_m`` of a kerb or beyond it
+        moves that kerb out to the start minus the tolerance, so that stopping or driving back
+        stays feasible."""
         cfg = self.config
         hw = 0.5 * self.limits.width_m
+        tol = cfg.escape_tolerance_m
         lat0 = float(path.distance(start[None, :2], signed=True)[0])
         off = np.zeros(lateral.shape, bool)
         if cfg.road_right_m is not None:
-            off |= lateral - hw < min(-cfg.road_right_m, lat0 - hw)
+            off |= lateral - hw < min(-cfg.road_right_m, lat0 - hw - tol)
         if cfg.road_left_m is not None:
-            off |= lateral + hw > max(cfg.road_left_m, lat0 + hw)
+            off |= lateral + hw > max(cfg.road_left_m, lat0 + hw + tol)
         return off
 
     def _cost_terms(self, start, delta0, samples, states, path: ReferencePath, v_pref, min_clear,
