@@ -710,14 +710,15 @@ def test_offset_alternatives_pass_a_stopped_car_instead_of_waiting_behind_it():
     from observenet.planning.temporal import TemporalConfig
 
     # The stopped car of the lane-change test, default weights: stopping behind it is feasible,
-    # so only the progress rule (less than 70 % of the target speed's way) tries the other lane.
+    # so only the progress rule (here: less than 70 % of the target speed's way; off by
+    # default) tries the other lane.
     car = box(30.0, 0.0, 0.0)
     walls = corridor(-2.6, 7.0)
     grid = rasterise_footprints(np.stack([car] + walls), (0, 0, 0), SPEC)
     pred = np.stack([grid] * 10).astype(np.float32)
     kw = dict(state=10.0, delta_rad=0.0, past_grids=np.stack([grid, grid]))
-    waits = TemporalPlanner(TemporalConfig(offset_slow_fraction=0.0)).plan(pred, straight_path(), 0.5, **kw)
-    res = TemporalPlanner().plan(pred, straight_path(), 0.5, **kw)
+    waits = TemporalPlanner().plan(pred, straight_path(), 0.5, **kw)
+    res = TemporalPlanner(TemporalConfig(offset_slow_fraction=0.7)).plan(pred, straight_path(), 0.5, **kw)
     assert waits.n_fallback == 0 and waits.frames[-1, 0] < 25.0 and waits.path_offset_m == 0.0
     assert res.n_fallback == 0 and res.path_offset_m == 3.5
     assert res.frames[-1, 0] > 32.0 and res.desired.states[:, 1].max() > 3.0  # past it, in the other lane

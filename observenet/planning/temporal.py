@@ -90,11 +90,14 @@ class TemporalConfig:
     # crosses the ego lane is never found: each step prefers the lane, and the blockage shows
     # only steps later. Empty: off.
     offset_alternatives_m: tuple[float, ...] = (3.5, -1.75)
-    # The shifted paths are also tried when nothing is blocked but the chain gets less than
-    # this fraction of the way that ``target_speed`` would cover in the horizon (stuck behind
-    # a slow car): an unblocked shifted chain then wins if it gets ``offset_min_gain_m``
-    # further along the route. 0: only blocked chains try them.
-    offset_slow_fraction: float = 0.7
+    # With this > 0 the shifted paths are also tried when nothing is blocked but the chain gets
+    # less than this fraction of the way that ``target_speed`` would cover in the horizon
+    # (stuck behind a slow car): an unblocked shifted chain then wins if it gets
+    # ``offset_min_gain_m`` further along the route. Off by default: the grid reaches 51 m
+    # ahead, so a pass is started before an oncoming car 2-3 s away can be seen, let alone
+    # predicted (0.7 on seeds 0-19: the oracle completed 20/20 overtakes, ObserveNet Control
+    # collided in 12/20; README, closed-loop section).
+    offset_slow_fraction: float = 0.0
     offset_min_gain_m: float = 5.0
 
     def __post_init__(self) -> None:
