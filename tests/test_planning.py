@@ -687,7 +687,7 @@ def test_offset_alternatives_swerve_around_an_oncoming_car_in_the_ego_lane():
     frame_dt, k = 0.5, 10
 
     def oncoming(t):
-        return box(80.0 - 10.0 * t, 0.0, math.pi)
+        return box(60.0 - 10.0 * t, 0.0, math.pi)
 
     grids = [rasterise_footprints(np.stack([oncoming(frame_dt * i)] + walls), (0, 0, 0), SPEC)
              for i in range(k + 1)]
@@ -702,6 +702,17 @@ def test_offset_alternatives_swerve_around_an_oncoming_car_in_the_ego_lane():
                    for o in [oncoming(t)] + walls)
     assert res.frames[:, 1].max() > 2.5  # in the other lane when they meet
     check_dynamics(res.desired)
+    # The shifted paths are tried only because stopping would not avoid the car; behind a
+    # stopped car braking is clear, and a blocked chain there keeps to its lane.
+    from observenet.planning.dwa import free_distance_field
+
+    planner, times = TemporalPlanner(), np.arange(k + 1) * frame_dt
+    head_on = np.stack([free_distance_field(g == 0, SPEC) for g in grids])
+    parked = np.stack([free_distance_field(rasterise_footprints(np.stack([box(30.0, 0.0, 0.0)] + walls),
+                                                                (0, 0, 0), SPEC) == 0, SPEC)] * (k + 1))
+    start = planner.dwa._start(10.0)
+    assert not planner._stop_is_clear(start, 0.0, head_on, times, k * frame_dt)
+    assert planner._stop_is_clear(start, 0.0, parked, times, k * frame_dt)
     with pytest.raises(ValueError, match="offset_alternatives_m"):
         TemporalConfig(offset_alternatives_m=(0.0,))
 

@@ -82,13 +82,16 @@ class TemporalConfig:
     # step: its whole sim_time_s); a step that leads into a dead end shows as blocked steps
     # after it (see alternatives). None: every step checked over its whole sim_time_s.
     step_check_s: float | None = 1.5
-    # A chain still blocked after those alternatives is chained again toward the reference
-    # path shifted sideways by each of these offsets (m, positive left: +3.5 is the next lane
-    # to the left, the oncoming lane of a two-lane road); the one with the fewest blocked
-    # steps wins, ties keep the unshifted chain. The greedy steps above pull every chain back
-    # to the route, so without this an overtake or a swerve around an oncoming car whose path
-    # crosses the ego lane is never found: each step prefers the lane, and the blockage shows
-    # only steps later. Empty: off.
+    # A chain still blocked after those alternatives, where braking to a stop would not stay
+    # clear either (something comes at the ego), is chained again toward the reference path
+    # shifted sideways by each of these offsets (m, positive left: +3.5 is the next lane to
+    # the left, the oncoming lane of a two-lane road); the one with the fewest blocked steps
+    # wins, ties keep the unshifted chain. The greedy steps above pull every chain back to the
+    # route, so without this a swerve around an oncoming car whose path crosses the ego lane is
+    # never found: each step prefers the lane, and the blockage shows only steps later. Where
+    # stopping is clear the ego stays in its lane: a blocked chain behind a slow car then
+    # pulled ObserveNet Control into the oncoming lane before the oncoming car was in view
+    # (README, closed-loop section). Empty: off.
     offset_alternatives_m: tuple[float, ...] = (3.5, -1.75)
     # With this > 0 the shifted paths are also tried when nothing is blocked but the chain gets
     # less than this fraction of the way that ``target_speed`` would cover in the horizon
@@ -283,7 +286,9 @@ class TemporalPlanner:
 
         v_goal = dwa.config.target_speed_mps if target_speed_mps is None else float(target_speed_mps)
         slow = chain[0] == 0 and progress(chain) < cfg.offset_slow_fraction * v_goal * n_steps * dt_f
-        if cfg.offset_alternatives_m and (chain[0] > 0 or slow) and not chain[1][0].fallback:
+        cornered = (chain[0] > 0 and not chain[1][0].fallback and cfg.offset_alternatives_m
+                    and not self._stop_is_clear(start, float(delta_rad), fields, times, n_steps * dt_f))
+        if cfg.offset_alternatives_m and (cornered or slow):
             for off in cfg.offset_alternatives_m:
                 shifted = path.offset(off)
                 alt = self._chain(lambda k, z, d: plan_step(k, z, d, shifted), n_steps, start,
@@ -332,6 +337,26 @@ class TemporalPlanner:
             frames[k], frame_delta[k] = z, delta
         n_fallback = sum(r.fallback for r in steps)
         return n_fallback, steps, segments, seg_delta, seg_t, frames, frame_delta, cost
+
+    def _stop_is_clear(self, start: np.ndarray, delta_rad: float, fields: np.ndarray, times: np.ndarray,
+                       horizon_s: float) -> bool:
+        """Whether braking at the limit, steering held, keeps the DWA's clearance margin (or,
+        from a start already inside it, gets no closer: ``escape_tolerance_m``) until
+        ``horizon_s``: over the DWA's ``sim_time_s``, then standing still."""
+        dwa = self.dwa
+        dc = dwa.config
+        states, _ = dwa._simulate(start, delta_rad, np.array([[0.0, delta_rad]]))
+        if states[0, -1, 2] > 1e-6:  # still moving after sim_time_s
+            return False
+        clear = float(dwa._clearance(states, fields, times, 0.0).min())
+        held = np.repeat(states[:, -1:], states.shape[1], axis=1)
+        t = dc.sim_time_s
+        while t < horizon_s - 1e-9:  # the stopped pose against the later frames
+            clear = min(clear, float(dwa._clearance(held, fields, times, t).min()))
+            t += dc.sim_time_s
+        start_clear = dwa._start_clearance(start, fields, times, 0.0)
+        margin = dc.collision_margin_m if start_clear >= dc.collision_margin_m else start_clear - dc.escape_tolerance_m
+        return clear >= margin
 
     def _alternative_firsts(self, res: DWAResult, v0_mps: float, delta0_rad: float):
         """Other first steps than ``res``'s choice, cheapest first: the cheapest feasible
