@@ -285,7 +285,8 @@ class TemporalPlanner:
             return path.project(c[5][-1, :2]) - s0
 
         v_goal = dwa.config.target_speed_mps if target_speed_mps is None else float(target_speed_mps)
-        slow = chain[0] == 0 and progress(chain) < cfg.offset_slow_fraction * v_goal * n_steps * dt_f
+        slow = (cfg.offset_slow_fraction > 0 and chain[0] == 0
+                and progress(chain) < cfg.offset_slow_fraction * v_goal * n_steps * dt_f)
         cornered = (chain[0] > 0 and not chain[1][0].fallback and cfg.offset_alternatives_m
                     and not self._stop_is_clear(start, float(delta_rad), fields, times, n_steps * dt_f))
         if cfg.offset_alternatives_m and (cornered or slow):
