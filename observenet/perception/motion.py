@@ -23,29 +23,31 @@ import torch
 _FLOW_BLUR_KSIZE = (5, 5)
 _FARNEBACK = dict(pyr_scale=0.5, levels=3, winsize=15, iterations=3, poly_n=5, poly_sigma=1.2, flags=0)
 # at half resolution cars move up to ~5 cells per frame: 2 levels and a 7-cell window suffice
-_HALF_BLUR_KSIZE = (3, 3)
 _FARNEBACK_HALF = dict(pyr_scale=0.5, levels=2, winsize=7, iterations=2, poly_n=5, poly_sigma=1.2, flags=0)
-FLOWS = ("farneback", "farneback_half")
-
-
-def _blurred_u8(grid: np.ndarray, ksize: tuple[int, int], half: bool) -> np.ndarray:
-    img = (grid * 255).astype(np.uint8)
-    if half:
-        img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
-    return cv2.GaussianBlur(img, ksize, 0)
+# flow -> (downsampling factor, blur kernel, Farneback parameters)
+_FLOW_SETTINGS = {"farneback": (1, _FLOW_BLUR_KSIZE, _FARNEBACK),
+                  "farneback_half": (2, (3, 3), _FARNEBACK_HALF)}
+FLOWS = tuple(_FLOW_SETTINGS)
 
 
 def backward_flow(prev: np.ndarray, last: np.ndarray, flow: str = "farneback") -> np.ndarray:
     """(H, W), (H, W) -> (H, W, 2) float32 displacement, in cells, from each cell of ``last`` to
     where it was in ``prev``."""
-    if flow == "farneback":
-        a, b = _blurred_u8(last, _FLOW_BLUR_KSIZE, False), _blurred_u8(prev, _FLOW_BLUR_KSIZE, False)
-        return cv2.calcOpticalFlowFarneback(a, b, None, **_FARNEBACK)
-    if flow == "farneback_half":
-        a, b = _blurred_u8(last, _HALF_BLUR_KSIZE, True), _blurred_u8(prev, _HALF_BLUR_KSIZE, True)
-        half = cv2.calcOpticalFlowFarneback(a, b, None, **_FARNEBACK_HALF)
-        return 2.0 * cv2.resize(half, (last.shape[1], last.shape[0]), interpolation=cv2.INTER_LINEAR)
-    raise ValueError(f"flow={flow!r}: choose from {', '.join(FLOWS)}")
+    if flow not in _FLOW_SETTINGS:
+        raise ValueError(f"flow={flow!r}: choose from {', '.join(FLOWS)}")
+    scale, ksize, params = _FLOW_SETTINGS[flow]
+    h, w = last.shape
+
+    def prepared(grid):
+        img = (grid * 255).astype(np.uint8)
+        if scale > 1:
+            img = cv2.resize(img, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+        return cv2.GaussianBlur(img, ksize, 0)
+
+    back = cv2.calcOpticalFlowFarneback(prepared(last), prepared(prev), None, **params)
+    if scale == 1:
+        return back
+    return scale * cv2.resize(back, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def constant_velocity(past_grids: np.ndarray, k: int, flow: str = "farneback") -> np.ndarray:

@@ -483,10 +483,7 @@ class DWAPlanner:
         states, deltas = self._simulate(start, delta0, samples)
         clear_t = self._clearance(states, fields, ft, t0_s)  # (S, T)
         min_clear = clear_t.min(axis=1)
-        margin = cfg.collision_margin_m
-        start_clear = self._start_clearance(start, fields, ft, t0_s)
-        if start_clear < margin:  # already too close: feasible is "no closer" (escape_tolerance_m)
-            margin = start_clear - cfg.escape_tolerance_m
+        margin = self.feasible_margin(start, fields, ft, t0_s)
         if check_time_s is None:
             feasible = min_clear >= margin
         else:
@@ -591,6 +588,15 @@ class DWAPlanner:
         """(S,) smallest disc clearance (distance to obstacles minus the disc radius) over steps
         1..T (the start state cannot be changed)."""
         return self._clearance(states, fields, ft, t0_s).min(axis=1)
+
+    def feasible_margin(self, start: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> float:
+        """The clearance a candidate from ``start`` must keep: ``collision_margin_m``, or from a
+        start already inside it, the start's clearance less ``escape_tolerance_m``."""
+        cfg = self.config
+        start_clear = self._start_clearance(start, fields, ft, t0_s)
+        if start_clear < cfg.collision_margin_m:  # already too close: feasible is "no closer"
+            return start_clear - cfg.escape_tolerance_m
+        return cfg.collision_margin_m
 
     def _start_clearance(self, start: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> float:
         """Smallest disc clearance of the start pose, against the field at t0_s."""

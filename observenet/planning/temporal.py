@@ -287,9 +287,9 @@ class TemporalPlanner:
         v_goal = dwa.config.target_speed_mps if target_speed_mps is None else float(target_speed_mps)
         slow = (cfg.offset_slow_fraction > 0 and chain[0] == 0
                 and progress(chain) < cfg.offset_slow_fraction * v_goal * n_steps * dt_f)
-        cornered = (chain[0] > 0 and not chain[1][0].fallback and cfg.offset_alternatives_m
+        cornered = (chain[0] > 0 and not chain[1][0].fallback
                     and not self._stop_is_clear(start, float(delta_rad), fields, times, n_steps * dt_f))
-        if cfg.offset_alternatives_m and (cornered or slow):
+        if cfg.offset_alternatives_m and (slow or cornered):
             for off in cfg.offset_alternatives_m:
                 shifted = path.offset(off)
                 alt = self._chain(lambda k, z, d: plan_step(k, z, d, shifted), n_steps, start,
@@ -355,9 +355,7 @@ class TemporalPlanner:
         while t < horizon_s - 1e-9:  # the stopped pose against the later frames
             clear = min(clear, float(dwa._clearance(held, fields, times, t).min()))
             t += dc.sim_time_s
-        start_clear = dwa._start_clearance(start, fields, times, 0.0)
-        margin = dc.collision_margin_m if start_clear >= dc.collision_margin_m else start_clear - dc.escape_tolerance_m
-        return clear >= margin
+        return clear >= dwa.feasible_margin(start, fields, times, 0.0)
 
     def _alternative_firsts(self, res: DWAResult, v0_mps: float, delta0_rad: float):
         """Other first steps than ``res``'s choice, cheapest first: the cheapest feasible
