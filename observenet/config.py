@@ -84,6 +84,7 @@ class ModelConfig:
     state_loss_weight: float = 1.0
     lr: float = 3.0e-4  # Adam, as in the paper
     weight_decay: float = 0.0
+    lr_decay_epochs: int = 0  # cosine decay of lr to 0 over the last N of trainer.max_epochs (0: constant)
 
 
 @dataclass

@@ -86,6 +86,10 @@ def check_config(c: dict) -> None:
     need(0 <= m["moving_weight_exponent"] <= 2, "model.moving_weight_exponent", m["moving_weight_exponent"],
          "must be in [0, 2]")
     need(m["weight_decay"] >= 0, "model.weight_decay", m["weight_decay"], "must be >= 0")
+    max_epochs = c["trainer"]["max_epochs"]
+    need(m["lr_decay_epochs"] >= 0, "model.lr_decay_epochs", m["lr_decay_epochs"], "must be >= 0 (0: constant lr)")
+    need(m["lr_decay_epochs"] == 0 or 1 <= m["lr_decay_epochs"] <= max_epochs, "model.lr_decay_epochs",
+         m["lr_decay_epochs"], f"must be at most trainer.max_epochs={max_epochs} (and 0 with max_epochs=-1)")
     need(len(m["enc_channels"]) == 2 and all(x >= 1 for x in m["enc_channels"]), "model.enc_channels",
          m["enc_channels"], "two channel counts >= 1")
     for key in ("hidden_channels", "branch_channels"):
@@ -324,7 +328,7 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         motion_prior=m["motion_prior"], prior_flow=m["prior_flow"], grid_loss=m["grid_loss"],
         pos_weight=m["pos_weight"], focal_gamma=m["focal_gamma"], moving_weight=m["moving_weight"],
         moving_weight_exponent=m["moving_weight_exponent"], state_loss_weight=m["state_loss_weight"],
-        lr=m["lr"], weight_decay=m["weight_decay"])
+        lr=m["lr"], weight_decay=m["weight_decay"], lr_decay_epochs=m["lr_decay_epochs"])
     from .data.datamodule import ObserveNetDataModule
     datamodule = ObserveNetDataModule(
         spec=_generation_spec(d), data_dir=d["data_dir"], tau_i=c["tau_i"], horizon_s=horizon_s,
@@ -345,6 +349,9 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
                                every_n_train_steps=cb["every_n_train_steps"] or None)
     throughput = Throughput(run_dir)
     callbacks = [checkpoint, rolling, throughput, FlushLogsOnCheckpoint()]
+    if m["lr_decay_epochs"]:
+        from lightning.pytorch.callbacks import LearningRateMonitor
+        callbacks.append(LearningRateMonitor(logging_interval="epoch"))  # lr-Adam in the logs
     if c["callbacks"]["progress_bar"]:
         callbacks.append(TQDMProgressBar(refresh_rate=10))
     closed_loop = None

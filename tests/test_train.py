@@ -59,6 +59,8 @@ def test_horizon_and_ablation_options_set_what_they_say():
     ("model.core=lstm", "model.core"),
     ("model.prior_flow=dis", "model.prior_flow"),
     ("model.lr=-0.1", "model.lr"),
+    ("model.lr_decay_epochs=11", "model.lr_decay_epochs"),  # more than trainer.max_epochs=10
+    ("model.lr_decay_epochs=-1", "model.lr_decay_epochs"),
     ("data.batch_size=0", "data.batch_size"),
     ("tau_i=1", "tau_i"),
     ("logger.name=wandb", "logger.name"),
@@ -119,3 +121,43 @@ def test_next_state_only_trains_states_only(tiny_dataset, tmp_path):
     # the same network without the grid branches of a one-frame model
     assert result["n_parameters"] == ObserveNetModule(next_state_only=True).n_parameters
     assert result["n_parameters"] < ObserveNetModule(horizon_s=0.5).n_parameters - 10_000
+
+
+def test_lr_decay_is_constant_then_a_cosine_to_zero_over_the_last_epochs():
+    from types import SimpleNamespace
+    module = ObserveNetModule(horizon_s=1.0, lr=3e-4, lr_decay_epochs=2)
+    # 4 epochs of 10 steps: constant for epochs 0-1, half way down at step 30, 0 at the end
+    module.trainer = SimpleNamespace(max_epochs=4, estimated_stepping_batches=40, global_step=0)
+    config = module.configure_optimizers()
+    optimizer, scheduler = config["optimizer"], config["lr_scheduler"]["scheduler"]
+    lrs = {}
+    for step in range(1, 41):
+        module.trainer.global_step = step
+        optimizer.step()
+        scheduler.step()
+        lrs[step] = optimizer.param_groups[0]["lr"]
+    assert lrs[20] == pytest.approx(3e-4)
+    assert lrs[25] == pytest.approx(3e-4 * 0.5 * (1 + 0.7071068), rel=1e-5)
+    assert lrs[30] == pytest.approx(1.5e-4)
+    assert lrs[40] == pytest.approx(0.0, abs=1e-12)
+    assert all(lrs[s] >= lrs[s + 1] for s in range(20, 40))
+    with pytest.raises(ValueError, match="lr_decay_epochs"):
+        ObserveNetModule(lr_decay_epochs=-1)
+
+
+def test_lr_decay_added_on_resume_follows_the_global_step(tiny_dataset, tmp_path):
+    import torch
+    common = ("trainer.limit_train_batches=3", "trainer.limit_val_batches=1", "run_test=false")
+    train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=1", *common))
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    saved = torch.load(last, map_location="cpu", weights_only=False)
+    assert saved["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(3e-4)
+    assert saved["lr_schedulers"] == []
+    # a checkpoint without the scheduler resumed with it: the lr reaches 0 at the last step of
+    # epoch 2, as if the run had started with lr_decay_epochs=2 (the scheduler's own counter would not)
+    train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=3", "model.lr_decay_epochs=2",
+                   "ckpt_path=last", *common))
+    resumed = torch.load(last, map_location="cpu", weights_only=False)
+    assert resumed["global_step"] == 9
+    assert resumed["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(0.0, abs=1e-12)
+    assert len(resumed["lr_schedulers"]) == 1

@@ -13,3 +13,4 @@ moving_weight_exponent: 0.5  # ... times (t_k / 1 s)^this at future step t_k (me
 state_loss_weight: 1.0
 lr: 3.0e-4               # Adam, as in the paper
 weight_decay: 0.0
+lr_decay_epochs: 0       # cosine decay of lr to 0 over the last N of trainer.max_epochs; 0: constant lr

@@ -4,7 +4,7 @@ the latency of ``ObserveNetModule.predict`` for one window on one CPU thread (wa
 Augmented Memory, rasterising the route, the motion prior and the forward pass), in float32 and
 under a bfloat16 autocast (``predict(..., precision="bf16")``), with the motion prior's flow of
 ``--prior-flow`` (``predict_*`` keys) and, as the baseline measured in the same run, each other
-flow (``predict_<flow>_*`` keys)."""
+flow (``predict_<flow>_*`` keys), all timed round-robin in one loop."""
 
 from __future__ import annotations
 
@@ -56,28 +56,44 @@ def train_throughput(module: ObserveNetModule, batch_size: int, steps: int, devi
     return batch_size / float(np.median(times))
 
 
-def predict_latency_ms(module: ObserveNetModule, repeats: int, precision: str = "32") -> tuple[float, float]:
-    module.to("cpu").eval()
+def _filled_memory(module: ObserveNetModule) -> AugmentedMemory:
+    """An Augmented Memory holding ``tau_i`` frames of random grids (about 1.2 % occupied)."""
     cells = module.grid.cells
     rng = np.random.default_rng(1)
     memory = AugmentedMemory(module.hparams.tau_i, module.hparams.frame_dt_s)
-    stride = memory.stride
-    for i in range(module.hparams.tau_i * stride):
+    for i in range(module.hparams.tau_i * memory.stride):
         grid = (rng.random((cells, cells)) < 0.012).astype(np.uint8)
         memory.push(0.1 * i, grid, [1.0 * i, 0.1 * i, 10.0, 0.01 * i])
+    return memory
+
+
+def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str]], repeats: int) -> dict[str, tuple[float, float]]:
+    """(median, p95) ms of one ``predict`` on one CPU thread for each variant (name: (module, precision)).
+
+    The variants are timed round-robin, one call each per round in a rotating order, so that
+    warm-up and the host's load drifts fall on all of them alike rather than on the first one timed.
+    """
     route = np.stack([np.linspace(-50, 150, 200), np.zeros(200)], 1)
+    calls = []
+    for name, (module, precision) in variants.items():
+        module.to("cpu").eval()
+        calls.append((name, module, precision, _filled_memory(module)))
+    times: dict[str, list[float]] = {name: [] for name in variants}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        module.predict(memory, route, precision=precision)
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            module.predict(memory, route, precision=precision)
-            times.append((time.perf_counter() - t0) * 1e3)
+        for _, module, precision, memory in calls:  # warm-up: allocations, kernel selection
+            for _ in range(2):
+                module.predict(memory, route, precision=precision)
+        for r in range(repeats):
+            for j in range(len(calls)):
+                name, module, precision, memory = calls[(r + j) % len(calls)]
+                t0 = time.perf_counter()
+                module.predict(memory, route, precision=precision)
+                times[name].append((time.perf_counter() - t0) * 1e3)
     finally:
         torch.set_num_threads(threads)
-    return float(np.median(times)), float(np.percentile(times, 95))
+    return {name: (float(np.median(t)), float(np.percentile(t, 95))) for name, t in times.items()}
 
 
 def main(argv=None) -> dict:
@@ -99,14 +115,15 @@ def main(argv=None) -> dict:
            "train_samples_per_s": round(train_throughput(module, a.batch_size, a.steps, a.device, a.precision), 1)}
     if a.device == "cpu":
         out["predict_threads"] = 1
-        flows = [a.prior_flow] + [f for f in FLOWS if f != a.prior_flow]
-        for flow in flows:  # the flow asked for, then the others as baselines: all in this run
+        variants = {}
+        for flow in [a.prior_flow] + [f for f in FLOWS if f != a.prior_flow]:  # the others: baselines
             timed = module if flow == a.prior_flow else ObserveNetModule(
                 horizon_s=a.horizon_s, core=a.core, prior_flow=flow)
-            for precision in PREDICT_PRECISIONS:  # float32 and bfloat16, measured in turn
-                median, p95 = predict_latency_ms(timed, a.repeats, precision)
+            for precision in PREDICT_PRECISIONS:  # float32 and bfloat16
                 tag = ("" if flow == a.prior_flow else f"_{flow}") + ("" if precision == "32" else f"_{precision}")
-                out.update({f"predict{tag}_ms_median": round(median, 2), f"predict{tag}_ms_p95": round(p95, 2)})
+                variants[tag] = (timed, precision)
+        for tag, (median, p95) in predict_latency_ms(variants, a.repeats).items():
+            out.update({f"predict{tag}_ms_median": round(median, 2), f"predict{tag}_ms_p95": round(p95, 2)})
     print(json.dumps(out))
     return out
 

@@ -59,7 +59,7 @@ class ObserveNetModule(L.LightningModule):
                  grid_loss: str = "bce", pos_weight: float = 1.0, focal_gamma: float = 2.0,
                  moving_weight: float = 20.0, moving_weight_exponent: float = 0.5,
                  state_loss_weight: float = 1.0, lr: float = 3e-4, weight_decay: float = 0.0,
-                 net: torch.nn.Module | None = None):
+                 lr_decay_epochs: int = 0, net: torch.nn.Module | None = None):
         super().__init__()
         self.save_hyperparameters(ignore=["net"])
         if grid_loss not in GRID_LOSSES:
@@ -67,6 +67,8 @@ class ObserveNetModule(L.LightningModule):
         for name, value in (("pos_weight", pos_weight), ("lr", lr), ("state_loss_weight", state_loss_weight)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value} must be a finite number > 0")
+        if not (isinstance(lr_decay_epochs, int) and lr_decay_epochs >= 0):
+            raise ValueError(f"lr_decay_epochs={lr_decay_epochs!r} must be an integer >= 0")
         if not (math.isfinite(moving_weight) and moving_weight >= 0):
             raise ValueError(f"moving_weight={moving_weight} must be a finite number >= 0")
         if not (math.isfinite(moving_weight_exponent) and 0 <= moving_weight_exponent <= 2):
@@ -267,7 +269,27 @@ class ObserveNetModule(L.LightningModule):
                 plt.close(fig)
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        optimizer = torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        decay_epochs = self.hparams.get("lr_decay_epochs", 0)  # absent from older checkpoints: constant lr
+        if not decay_epochs:
+            return optimizer
+        max_epochs = self.trainer.max_epochs
+        if max_epochs is None or max_epochs < 1:
+            raise ValueError(f"lr_decay_epochs={decay_epochs} needs a finite trainer.max_epochs (got {max_epochs})")
+        total_steps = max(float(self.trainer.estimated_stepping_batches), 1.0)
+        start = max(0.0, 1.0 - decay_epochs / max_epochs)  # fraction of training at which the decay starts
+        trainer = self.trainer
+
+        def factor(_) -> float:
+            # a function of the trainer's global step, not of the scheduler's own counter, so that a
+            # resume from a checkpoint saved without this scheduler lands on the right lr too
+            progress = min(trainer.global_step / total_steps, 1.0)
+            if progress <= start:
+                return 1.0
+            return 0.5 * (1.0 + math.cos(math.pi * (progress - start) / (1.0 - start)))
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
     # -- the closed loop -------------------------------------------------------------------
     @torch.inference_mode()  # no autograd bookkeeping at all: ~1 ms of the ~11 ms forward
