@@ -12,6 +12,7 @@ import argparse
 import json
 import time
 
+import cv2
 import numpy as np
 import torch
 
@@ -79,8 +80,9 @@ def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str]], repeat
         module.to("cpu").eval()
         calls.append((name, module, precision, _filled_memory(module)))
     times: dict[str, list[float]] = {name: [] for name in variants}
-    threads = torch.get_num_threads()
+    threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)  # the motion prior's Farneback too: one thread means one (as observenet.bench)
     try:
         for _, module, precision, memory in calls:  # warm-up: allocations, kernel selection
             for _ in range(2):
@@ -93,6 +95,7 @@ def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str]], repeat
                 times[name].append((time.perf_counter() - t0) * 1e3)
     finally:
         torch.set_num_threads(threads)
+        cv2.setNumThreads(cv_threads)
     return {name: (float(np.median(t)), float(np.percentile(t, 95))) for name, t in times.items()}
 
 
@@ -105,7 +108,7 @@ def main(argv=None) -> dict:
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", default="32", choices=["32", "bf16"])
-    p.add_argument("--prior-flow", default="farneback_half", choices=FLOWS)
+    p.add_argument("--prior-flow", default="farneback", choices=FLOWS)
     a = p.parse_args(argv)
     torch.manual_seed(0)
     module = ObserveNetModule(horizon_s=a.horizon_s, core=a.core, prior_flow=a.prior_flow)

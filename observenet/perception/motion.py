@@ -5,11 +5,13 @@ ahead (forward splatting, so a moving car keeps its shape instead of smearing).
 It is both the ``const_vel`` baseline of the prediction metrics and ObserveNet's motion prior
 (``ObserveNetConfig.motion_prior``): one function, so the network's input in training and in the
 closed loop is the same extrapolation. ``flow`` picks the dense flow:
-  "farneback": Farneback on the full grid; the baseline of the prediction metrics, always;
+  "farneback": Farneback on the full grid; the baseline of the prediction metrics, always, and
+    the default prior;
   "farneback_half": Farneback on the grid at half resolution, flow scaled back up: about 1 ms
-    instead of 3.6 ms on a 128-cell grid (one thread), the default prior since the 10 ms
-    ``predict`` budget; as a baseline its dynamic IoU is 0.0118 against 0.0136 at 0.5 s
-    (600 test windows, README's training section).
+    instead of 3.6 ms on a 128-cell grid (one thread); as a baseline its dynamic IoU is 0.0118
+    against 0.0136 at 0.5 s (600 test windows). Trained from scratch with it, the network missed
+    the MSE target at 0.5 s and collided more often in the closed loop (README's training
+    section), so it is the option for a tighter ``predict`` budget, not the default.
 """
 
 from __future__ import annotations
