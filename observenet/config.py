@@ -75,7 +75,7 @@ class ModelConfig:
     hidden_channels: int = 32
     branch_channels: int = 16
     motion_prior: bool = True  # branches see the constant-velocity extrapolation of the input
-    prior_flow: str = "farneback"  # its dense flow: farneback | farneback_half (~1 ms, half resolution)
+    prior_flow: str = "farneback"  # its dense flow: farneback | farneback_half | dis (README)
     grid_loss: str = "bce"  # mse (the paper's) | bce | focal
     pos_weight: float = 1.0  # weight of occupied cells in bce / focal
     focal_gamma: float = 2.0

@@ -269,8 +269,8 @@ def test_the_prior_flow_feeds_the_network_and_the_baseline_stays_full_farneback(
     want = StepAccumulator(4)
     want.update(full, b["future_grids"], b["future_moving"])
     assert module._acc["const_vel"].compute() == want.compute()
-    with pytest.raises(ValueError, match="prior_flow='dis'"):
-        ObserveNetModule(**SMALL, prior_flow="dis")
+    with pytest.raises(ValueError, match="prior_flow='lucas_kanade'"):
+        ObserveNetModule(**SMALL, prior_flow="lucas_kanade")
 
 
 def test_iou_and_dynamic_iou_on_hand_made_grids():
@@ -294,7 +294,7 @@ def test_iou_and_dynamic_iou_on_hand_made_grids():
     assert acc.compute()["dyn_iou"][0] == 1.0 and acc.compute()["iou"][0] == 1.0
 
 
-@pytest.mark.parametrize("flow", ["farneback", "farneback_half"])
+@pytest.mark.parametrize("flow", ["farneback", "farneback_half", "dis"])
 def test_copy_last_and_constant_velocity_baselines(flow):
     g = np.zeros((2, 64, 64), np.uint8)
     g[0, 30:33, 10:16] = 1
@@ -308,8 +308,8 @@ def test_copy_last_and_constant_velocity_baselines(flow):
     past = torch.from_numpy(g[None].astype(np.float32))
     assert torch.equal(copy_last(past, 3)[0, 2], past[0, -1])
     assert math.isclose(float(out.sum()) / 3, float(g[1].sum()), rel_tol=0.15)
-    with pytest.raises(ValueError, match="flow='dis'"):
-        constant_velocity(g, 3, "dis")
+    with pytest.raises(ValueError, match="flow='lucas_kanade'"):
+        constant_velocity(g, 3, "lucas_kanade")
 
 
 @pytest.mark.parametrize("shape", [(5, 2, 128, 128), (10, 1, 128, 128), (3, 2, 64, 32)])

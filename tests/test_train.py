@@ -57,7 +57,7 @@ def test_horizon_and_ablation_options_set_what_they_say():
     ("data.grid.size_m=100.0", "data.grid"),
     ("model.grid_loss=l1", "model.grid_loss"),
     ("model.core=lstm", "model.core"),
-    ("model.prior_flow=dis", "model.prior_flow"),
+    ("model.prior_flow=lucas_kanade", "model.prior_flow"),
     ("model.lr=-0.1", "model.lr"),
     ("model.lr_decay_epochs=11", "model.lr_decay_epochs"),  # more than trainer.max_epochs=10
     ("model.lr_decay_epochs=-1", "model.lr_decay_epochs"),

@@ -4,7 +4,7 @@ enc_channels: [24, 48]   # encoder channels at 1/4 and 1/8 of the grid resolutio
 hidden_channels: 32      # recurrent state
 branch_channels: 16      # per output branch k
 motion_prior: true       # branch k also sees the constant-velocity (optical flow) extrapolation of the input
-prior_flow: farneback   # its flow: farneback (full resolution, ~3.6 ms) | farneback_half (half, ~1 ms; README)
+prior_flow: farneback   # its flow: farneback (~3.6 ms) | farneback_half (~1 ms) | dis (~0.8 ms; README)
 grid_loss: bce           # mse (the paper's) | bce (weighted) | focal
 pos_weight: 1.0          # weight of occupied cells (about 1 % of the grid) in bce / focal (measured, see README)
 focal_gamma: 2.0

@@ -12,6 +12,9 @@ closed loop is the same extrapolation. ``flow`` picks the dense flow:
     against 0.0136 at 0.5 s (600 test windows). Trained from scratch with it, the network missed
     the MSE target at 0.5 s and collided more often in the closed loop (README's training
     section), so it is the option for a tighter ``predict`` budget, not the default.
+  "dis": OpenCV's DIS flow (ultrafast preset, patches matched down to half resolution): about
+    0.8 ms; a network trained with the Farneback prior and given this one instead predicts as
+    well (README's training section).
 """
 
 from __future__ import annotations
@@ -26,30 +29,47 @@ _FLOW_BLUR_KSIZE = (5, 5)
 _FARNEBACK = dict(pyr_scale=0.5, levels=3, winsize=15, iterations=3, poly_n=5, poly_sigma=1.2, flags=0)
 # at half resolution cars move up to ~5 cells per frame: 2 levels and a 7-cell window suffice
 _FARNEBACK_HALF = dict(pyr_scale=0.5, levels=2, winsize=7, iterations=2, poly_n=5, poly_sigma=1.2, flags=0)
-# flow -> (downsampling factor, blur kernel, Farneback parameters)
-_FLOW_SETTINGS = {"farneback": (1, _FLOW_BLUR_KSIZE, _FARNEBACK),
-                  "farneback_half": (2, (3, 3), _FARNEBACK_HALF)}
-FLOWS = tuple(_FLOW_SETTINGS)
+# DIS's "ultrafast" preset stops at scale 2 (patches matched on a quarter-resolution grid);
+# stopping at scale 1 keeps a car's few cells apart from the wall beside it
+_DIS_FINEST_SCALE = 1
+
+
+def _blurred(grid: np.ndarray, ksize: tuple[int, int], scale: int = 1) -> np.ndarray:
+    img = (grid * 255).astype(np.uint8)
+    if scale > 1:
+        h, w = grid.shape
+        img = cv2.resize(img, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    return cv2.GaussianBlur(img, ksize, 0)
+
+
+def _farneback(prev: np.ndarray, last: np.ndarray) -> np.ndarray:
+    return cv2.calcOpticalFlowFarneback(_blurred(last, _FLOW_BLUR_KSIZE), _blurred(prev, _FLOW_BLUR_KSIZE),
+                                        None, **_FARNEBACK)
+
+
+def _farneback_half(prev: np.ndarray, last: np.ndarray) -> np.ndarray:
+    h, w = last.shape
+    back = cv2.calcOpticalFlowFarneback(_blurred(last, (3, 3), 2), _blurred(prev, (3, 3), 2), None, **_FARNEBACK_HALF)
+    return 2 * cv2.resize(back, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def _dis(prev: np.ndarray, last: np.ndarray) -> np.ndarray:
+    # a new object per call: it costs ~7 us and keeps no state between windows or processes
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+    dis.setFinestScale(_DIS_FINEST_SCALE)
+    return dis.calc(_blurred(last, _FLOW_BLUR_KSIZE), _blurred(prev, _FLOW_BLUR_KSIZE), None)
+
+
+_FLOW_FUNCTIONS = {"farneback": _farneback, "farneback_half": _farneback_half, "dis": _dis}
+FLOWS = tuple(_FLOW_FUNCTIONS)
 
 
 def backward_flow(prev: np.ndarray, last: np.ndarray, flow: str = "farneback") -> np.ndarray:
     """(H, W), (H, W) -> (H, W, 2) float32 displacement, in cells, from each cell of ``last`` to
     where it was in ``prev``."""
-    if flow not in _FLOW_SETTINGS:
+    if flow not in _FLOW_FUNCTIONS:
         raise ValueError(f"flow={flow!r}: choose from {', '.join(FLOWS)}")
-    scale, ksize, params = _FLOW_SETTINGS[flow]
-    h, w = last.shape
-
-    def prepared(grid):
-        img = (grid * 255).astype(np.uint8)
-        if scale > 1:
-            img = cv2.resize(img, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
-        return cv2.GaussianBlur(img, ksize, 0)
-
-    back = cv2.calcOpticalFlowFarneback(prepared(last), prepared(prev), None, **params)
-    if scale == 1:
-        return back
-    return scale * cv2.resize(back, (w, h), interpolation=cv2.INTER_LINEAR)
+    return _FLOW_FUNCTIONS[flow](prev, last)
 
 
 def constant_velocity(past_grids: np.ndarray, k: int, flow: str = "farneback") -> np.ndarray:
