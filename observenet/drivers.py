@@ -204,6 +204,8 @@ class ObserveNetDriver(_ClosedLoopDriver):
     ``hparams`` holding ``tau_i`` and ``frame_dt_s``.
     kalman: False is the ``no_kalman`` ablation.
     predict_precision: "32", or "bf16" (``ObserveNetModule.predict``'s bfloat16 autocast).
+    predict_prior_flow: None (the flow the model was trained with), or a flow of
+    ``motion.FLOWS`` for its motion prior (``ObserveNetModule.predict``'s ``prior_flow``).
     torch_threads: intra-op threads of the prediction (torch's setting is process-wide); one
     thread is the fastest for a single window, and parallel episodes run in separate processes.
     """
@@ -212,7 +214,7 @@ class ObserveNetDriver(_ClosedLoopDriver):
 
     def __init__(self, module, *, kalman: bool = True, temporal: TemporalConfig = TemporalConfig(),
                  ekf: EKFConfig = EKFConfig(), profile=None, torch_threads: int | None = 1,
-                 predict_precision: str = "32", **kwargs):
+                 predict_precision: str = "32", predict_prior_flow: str | None = None, **kwargs):
         super().__init__(**kwargs)
         if torch_threads:
             import torch
@@ -224,6 +226,10 @@ class ObserveNetDriver(_ClosedLoopDriver):
         self.frame_dt_s = float(module.hparams.frame_dt_s)
         self.kalman = kalman
         self.predict_precision = predict_precision
+        # passed only when set, so that stand-in modules with predict(memory, route, precision=) still work
+        self.predict_kwargs = {"precision": predict_precision}
+        if predict_prior_flow is not None:
+            self.predict_kwargs["prior_flow"] = predict_prior_flow
         self.temporal = TemporalPlanner(temporal, self.dwa)
         self.ekf = AckermannEKF(ekf, self.limits)
         self.profiler = SpeedProfiler(profile, self.limits) if profile is not None else SpeedProfiler(limits=self.limits)
@@ -246,8 +252,7 @@ class ObserveNetDriver(_ClosedLoopDriver):
             self.stats.counters["warmup_ticks"] += 1
             return self.track(obs, self.plain_dwa(obs, grid, path))
         with _Timer(self.stats, "predict"):
-            pred_grids, pred_states = self.module.predict(memory, obs.route.points,
-                                                          precision=self.predict_precision)
+            pred_grids, pred_states = self.module.predict(memory, obs.route.points, **self.predict_kwargs)
         self.last_prediction = (pred_grids, pred_states)
         return self.plan_and_track(obs, memory, path, pred_grids, pred_states)
 

@@ -69,6 +69,20 @@ def test_observenet_driver_runs_the_whole_pipeline_with_an_untrained_network():
     assert_commands_within_limits(a, driver)
 
 
+@pytest.mark.parametrize("flow", [None, "dis"])
+def test_observenet_driver_passes_its_prior_flow_to_predict(flow):
+    module = ObserveNetModule(horizon_s=2.0)
+    calls, real = [], module.predict
+
+    def predict(memory, route, **kw):
+        calls.append(kw)
+        return real(memory, route, **kw)
+
+    module.predict = predict
+    drive(scenarios.build("overtake", 0), ObserveNetDriver(module, predict_prior_flow=flow, **UNTIMED), 21)
+    assert calls == [{"precision": "32"} if flow is None else {"precision": "32", "prior_flow": flow}]
+
+
 def test_no_kalman_ablation_skips_the_ekf():
     driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0), kalman=False, **UNTIMED)
     drive(scenarios.build("overtake", 0), driver, 25)

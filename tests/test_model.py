@@ -245,6 +245,20 @@ def test_predict_is_the_network_on_the_memory_in_the_newest_frame():
     np.testing.assert_allclose(states16, states, atol=0.01)
     with pytest.raises(ValueError, match="precision='fp16'"):
         module.predict(memory, route, precision="fp16")
+    # another flow for the motion prior: the network on that flow's extrapolation of the memory
+    frames = memory.frames_in(spec=module.grid).astype(np.float32)
+    with torch.no_grad():
+        logits_dis, _ = module.net(
+            torch.from_numpy(frames)[None],
+            torch.from_numpy(rasterise_route(route, anchor, module.grid).astype(np.float32))[None],
+            torch.from_numpy(to_frame(np.asarray(states_w, np.float64), anchor).astype(np.float32))[None],
+            torch.from_numpy(constant_velocity(frames, 4, "dis").astype(np.float32))[None])
+    grids_dis, states_dis = module.predict(memory, route, prior_flow="dis")
+    np.testing.assert_allclose(grids_dis, torch.sigmoid(logits_dis[0]).numpy(), atol=1e-6)
+    assert not np.allclose(grids_dis, grids, atol=1e-3)  # the flows differ on these random grids
+    np.testing.assert_array_equal(module.predict(memory, route, prior_flow="farneback")[0], grids)
+    with pytest.raises(ValueError, match="prior_flow='lucas_kanade'"):
+        module.predict(memory, route, prior_flow="lucas_kanade")
 
 
 def test_the_prior_flow_feeds_the_network_and_the_baseline_stays_full_farneback():

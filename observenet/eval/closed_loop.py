@@ -78,6 +78,7 @@ class EvalSpec:
     # NMPCConfig.max_solve_time_s of wall and CPU time, as a car's controller would be.
     real_time: bool = False
     predict_precision: str = "32"  # "bf16": ObserveNetModule.predict under a bfloat16 autocast
+    predict_prior_flow: str | None = None  # None: the checkpoint's motion-prior flow; else one of motion.FLOWS
     module: Any = None
 
     def check(self, *, need_model: bool = True) -> None:
@@ -104,6 +105,11 @@ class EvalSpec:
              self.oracle_horizon_s, "null or > 0 s")
         need(self.predict_precision in PREDICT_PRECISIONS, "predict_precision", self.predict_precision,
              f"choose from {', '.join(PREDICT_PRECISIONS)}")
+        if self.predict_prior_flow is not None:  # motion imports torch: only when asked
+            from ..perception.motion import FLOWS
+
+            need(self.predict_prior_flow in FLOWS, "predict_prior_flow", self.predict_prior_flow,
+                 f"null (the checkpoint's) or one of {', '.join(FLOWS)}")
         learned = [d for d in self.drivers if d in LEARNED_DRIVERS]
         if learned and self.module is None and need_model:
             need(self.ckpt is not None, "ckpt", self.ckpt,
@@ -136,10 +142,10 @@ def _load_module(ckpt: str):
 
 
 def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False,
-                predict_precision: str = "32"):
+                predict_precision: str = "32", predict_prior_flow: str | None = None):
     """A fresh driver by registry name; ``module`` is the trained ObserveNetModule of the learned
-    drivers (its grid, history and frame spacing set the drivers' own); ``real_time`` and
-    ``predict_precision``: see ``EvalSpec``."""
+    drivers (its grid, history and frame spacing set the drivers' own); ``real_time``,
+    ``predict_precision`` and ``predict_prior_flow``: see ``EvalSpec``."""
     from observenet import drivers as d
     from observenet.control import NMPCConfig
     from sim_pybullet.runner import ReferenceDriver
@@ -159,6 +165,7 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
     if module is None:
         raise EvalConfigError(f"driver {name!r} needs a trained ObserveNet checkpoint (ckpt=)")
     kw["predict_precision"] = predict_precision
+    kw["predict_prior_flow"] = predict_prior_flow
     if name == "observenet":
         return d.ObserveNetDriver(module, kalman=True, **kw)
     if name == "no_kalman":
@@ -196,7 +203,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         if module is None and driver_name in LEARNED_DRIVERS + ("oracle",) and spec.ckpt:
             module = _load_module(str(spec.ckpt))
         driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
-                             predict_precision=spec.predict_precision)
+                             predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow)
         lidar = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
                             region=perception_ray_region(PerceptionConfig()))
         video = None

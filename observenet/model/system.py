@@ -25,6 +25,7 @@ from ..data.dataset import frame_stride, horizon_frames, to_frame
 from ..perception import GridSpec, rasterise_route
 from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
 from ..precision import PREDICT_PRECISIONS
+from ..perception.motion import FLOWS, constant_velocity
 from .network import ObserveNet, ObserveNetConfig, STATE_SCALE, count_parameters
 
 GRID_LOSSES = ("mse", "bce", "focal")
@@ -293,18 +294,24 @@ class ObserveNetModule(L.LightningModule):
 
     # -- the closed loop -------------------------------------------------------------------
     @torch.inference_mode()  # no autograd bookkeeping at all: ~1 ms of the ~11 ms forward
-    def predict(self, memory, route_xy_world, *, precision: str = "32") -> tuple[np.ndarray | None, np.ndarray]:
+    def predict(self, memory, route_xy_world, *, precision: str = "32",
+                prior_flow: str | None = None) -> tuple[np.ndarray | None, np.ndarray]:
         """One prediction from an ``AugmentedMemory`` holding ``tau_i`` frames.
 
         route_xy_world: (N, 2) world-frame reference route (or a ``Route``).
         precision: "32", or "bf16": the forward under a bfloat16 autocast (the state head stays
         float32); the README's model benchmark compares both on the test split.
+        prior_flow: the motion prior's flow (``motion.FLOWS``) in place of the one the model was
+        trained with (None: that one); the prior is an input, not a weight, and the README's
+        training section measures what a swap costs ("dis" for a Farneback-trained model: nothing).
         Returns (grids (K, H, W) float32 occupancy probabilities, or None with
         ``next_state_only``; states (K, 4) float32 ``[x, y, v, phi]``), both in the ego frame
         of the newest frame in memory, for t + frame_dt_s .. t + K frame_dt_s.
         """
         if precision not in PREDICT_PRECISIONS:
             raise ValueError(f"predict precision={precision!r}; choose from {', '.join(PREDICT_PRECISIONS)}")
+        if prior_flow is not None and prior_flow not in FLOWS:
+            raise ValueError(f"predict prior_flow={prior_flow!r}; choose from {', '.join(FLOWS)}")
         if not memory.ready:
             raise ValueError(f"the memory holds {len(memory)} frames; ObserveNet needs tau_i="
                              f"{self.hparams.tau_i} (push more ticks first)")
@@ -319,9 +326,12 @@ class ObserveNetModule(L.LightningModule):
         was_training = self.training
         self.eval()
         dev = self.device
+        prior = None  # None: the network computes its own, with the flow it was trained with
+        if prior_flow is not None and self.net_config.motion_prior and not self.net_config.next_state_only:
+            prior = torch.from_numpy(constant_velocity(grids, self.k, prior_flow).astype(np.float32))[None].to(dev)
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
             logits, pred = self(torch.from_numpy(grids)[None].to(dev), torch.from_numpy(route)[None].to(dev),
-                                torch.from_numpy(states)[None].to(dev))
+                                torch.from_numpy(states)[None].to(dev), prior)
         if was_training:
             self.train()
         prob = None if logits is None else torch.sigmoid(logits[0].float()).cpu().numpy()

@@ -13,8 +13,9 @@ closed loop is the same extrapolation. ``flow`` picks the dense flow:
     the MSE target at 0.5 s and collided more often in the closed loop (README's training
     section), so it is the option for a tighter ``predict`` budget, not the default.
   "dis": OpenCV's DIS flow (ultrafast preset, patches matched down to half resolution): about
-    0.8 ms; a network trained with the Farneback prior and given this one instead predicts as
-    well (README's training section).
+    0.8 ms. The default model, trained with the Farneback prior, predicts as well given this one
+    instead; trained from scratch with it, the network missed the MSE target at 0.5 and 1 s by
+    less than 0.01 (README's training section).
 """
 
 from __future__ import annotations
