@@ -225,7 +225,6 @@ class ObserveNetDriver(_ClosedLoopDriver):
         self.tau_i = int(module.hparams.tau_i)
         self.frame_dt_s = float(module.hparams.frame_dt_s)
         self.kalman = kalman
-        self.predict_precision = predict_precision
         # passed only when set, so that stand-in modules with predict(memory, route, precision=) still work
         self.predict_kwargs = {"precision": predict_precision}
         if predict_prior_flow is not None:

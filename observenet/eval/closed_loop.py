@@ -105,11 +105,10 @@ class EvalSpec:
              self.oracle_horizon_s, "null or > 0 s")
         need(self.predict_precision in PREDICT_PRECISIONS, "predict_precision", self.predict_precision,
              f"choose from {', '.join(PREDICT_PRECISIONS)}")
-        if self.predict_prior_flow is not None:  # motion imports torch: only when asked
-            from ..perception.motion import FLOWS
+        from ..perception.motion import FLOWS
 
-            need(self.predict_prior_flow in FLOWS, "predict_prior_flow", self.predict_prior_flow,
-                 f"null (the checkpoint's) or one of {', '.join(FLOWS)}")
+        need(self.predict_prior_flow is None or self.predict_prior_flow in FLOWS, "predict_prior_flow",
+             self.predict_prior_flow, f"null (the checkpoint's) or one of {', '.join(FLOWS)}")
         learned = [d for d in self.drivers if d in LEARNED_DRIVERS]
         if learned and self.module is None and need_model:
             need(self.ckpt is not None, "ckpt", self.ckpt,

@@ -82,7 +82,7 @@ def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str]], repeat
     times: dict[str, list[float]] = {name: [] for name in variants}
     threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
     torch.set_num_threads(1)
-    cv2.setNumThreads(1)  # the motion prior's Farneback too: one thread means one (as observenet.bench)
+    cv2.setNumThreads(1)  # the motion prior's flow too: one thread means one (as observenet.bench)
     try:
         for _, module, precision, memory in calls:  # warm-up: allocations, kernel selection
             for _ in range(2):

@@ -326,9 +326,10 @@ class ObserveNetModule(L.LightningModule):
         was_training = self.training
         self.eval()
         dev = self.device
-        prior = None  # None: the network computes its own, with the flow it was trained with
-        if prior_flow is not None and self.net_config.motion_prior and not self.net_config.next_state_only:
-            prior = torch.from_numpy(constant_velocity(grids, self.k, prior_flow).astype(np.float32))[None].to(dev)
+        prior = None
+        if self.net_config.motion_prior and not self.net_config.next_state_only:
+            flow = prior_flow or self.net_config.prior_flow
+            prior = torch.from_numpy(constant_velocity(grids, self.k, flow).astype(np.float32))[None].to(dev)
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
             logits, pred = self(torch.from_numpy(grids)[None].to(dev), torch.from_numpy(route)[None].to(dev),
                                 torch.from_numpy(states)[None].to(dev), prior)

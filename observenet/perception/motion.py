@@ -20,9 +20,13 @@ closed loop is the same extrapolation. ``flow`` picks the dense flow:
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # torch only for the batch helper: FLOWS stays importable by torch-free config checks
+    import torch
 
 # Farneback on blurred grids: cars are a few cells wide and move up to ~10 cells per 0.5 s frame,
 # so a 3-level pyramid and a 15-cell window are needed to see the motion at all.
@@ -95,6 +99,8 @@ def constant_velocity(past_grids: np.ndarray, k: int, flow: str = "farneback") -
 
 def constant_velocity_batch(past_grids: torch.Tensor, k: int, flow: str = "farneback") -> torch.Tensor:
     """(B, T, H, W) -> (B, K, H, W) float."""
+    import torch
+
     g = past_grids.float().cpu().numpy()
     return torch.from_numpy(np.stack([constant_velocity(x, k, flow) for x in g]).astype(np.float32))
 
