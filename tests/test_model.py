@@ -7,6 +7,7 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
+from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from observenet.data.dataset import to_frame
@@ -66,7 +67,7 @@ def test_branches_are_independent():
 def test_fast_paths_are_the_plain_layers():
     """ConvGRUCell.scan is T calls of its forward from h = 0, and the branch head's batched
     product is the grouped 1x1 convolution it replaces, on a batch of 3 and of 1."""
-    from observenet.model.network import ConvGRUCell
+    from observenet.model.network import ConvGRUCell, space_to_depth
 
     torch.manual_seed(0)
     cell = ConvGRUCell(6, 4)
@@ -83,6 +84,47 @@ def test_fast_paths_are_the_plain_layers():
         y = torch.randn(b, conv.in_channels, 8, 8)
         plain = conv(y).reshape(b, 3, -1, 8, 8)
         assert torch.allclose(net._branch_out(y), plain, atol=1e-6)
+        y = torch.randn(b, net.branch_up.in_channels, 4, 4)
+        up = F.relu(net.branch_up(y))
+        assert torch.allclose(net._branch_up(y), up, atol=1e-6)
+        # with the motion prior: each branch's up-sampled maps, then its space_to_depth sub-pixels
+        prior = torch.rand(b, 3, 32, 32)
+        both = torch.cat([up.unflatten(1, (3, -1)), space_to_depth(prior.flatten(0, 1)[:, None], 4).unflatten(0, (b, 3))], 2)
+        assert torch.allclose(net._branch_up(y, prior), both.flatten(1, 2), atol=1e-6)
+        # and the same gradients, in place or not
+        y.requires_grad_(True)
+        weights = torch.randn_like(both.flatten(1, 2))
+        grads = []
+        for out in (lambda: net._branch_up(y, prior), lambda: torch.cat(
+                [F.relu(net.branch_up(y)).unflatten(1, (3, -1)),
+                 space_to_depth(prior.flatten(0, 1)[:, None], 4).unflatten(0, (b, 3))], 2).flatten(1, 2)):
+            net.zero_grad()
+            y.grad = None
+            (out() * weights).sum().backward()
+            grads.append((y.grad.clone(), net.branch_up.weight.grad.clone(), net.branch_up.bias.grad.clone()))
+        for fast, plain in zip(*grads):
+            assert torch.allclose(fast, plain, atol=1e-5)
+
+
+def test_encoder_is_the_plain_layers_on_each_frames_grid_and_route():
+    """``encode`` runs enc1's route share once per window; the result is enc1 and enc2 on each
+    frame's stacked [grid, route] pair, as the layers are written."""
+    from observenet.model.network import space_to_depth
+
+    torch.manual_seed(0)
+    net = ObserveNet(ObserveNetConfig(grid_cells=32, tau_i=5, horizon_frames=2))
+    b = batch(b=3, k=2)
+    b["route"] = (torch.rand(3, 32, 32) < 0.1).float()
+    grids, route, states = b["past_grids"], b["route"], b["past_states"]
+    stacked = torch.stack([grids, route.unsqueeze(1).expand_as(grids)], 2).flatten(0, 1)  # (B*T, 2, H, W)
+    x = F.relu(net.enc1(space_to_depth(stacked, 4)))
+    plain = F.relu(net.enc2(x) + net.enc_state(states.flatten(0, 1) / net.state_scale)[:, :, None, None])
+    fast = net.encode(grids, route, states)
+    assert fast.shape == plain.shape == (15, 48, 4, 4)
+    assert torch.allclose(fast, plain, atol=1e-5)
+    # the route matters, once per window: a different route changes every frame's features
+    other = net.encode(grids, torch.zeros_like(route), states)
+    assert (other - fast).abs().flatten(1).amax(1).min() > 1e-4
 
 
 def test_wrong_input_shape_names_the_expected_one():
@@ -328,7 +370,6 @@ def test_copy_last_and_constant_velocity_baselines(flow):
 
 @pytest.mark.parametrize("shape", [(5, 2, 128, 128), (10, 1, 128, 128), (3, 2, 64, 32)])
 def test_space_to_depth_is_pixel_unshuffle_and_depth_to_space_its_inverse(shape):
-    from torch.nn import functional as F
     from observenet.model.network import depth_to_space, space_to_depth
 
     x = torch.rand(shape)

@@ -116,6 +116,7 @@ class ConvGRUCell(nn.Module):
 
     def scan(self, xs: torch.Tensor) -> torch.Tensor:
         """xs (B, T, Cx, h, w) -> the hidden map after ``forward`` over the T frames from h = 0.
+        A channels-last ``xs`` (the encoder's) keeps that layout for the inputs' convolution.
 
         The same arithmetic as T calls of ``forward``, reordered: a convolution of ``[x, h]`` is
         the sum of one of ``x`` and one of ``h``, so the inputs' share of both convolutions runs
@@ -127,7 +128,8 @@ class ConvGRUCell(nn.Module):
         ch = self.candidate.out_channels
         w_x = torch.cat([self.gates.weight[:, :cx], self.candidate.weight[:, :cx]], 0)
         bias = torch.cat([self.gates.bias, self.candidate.bias])
-        from_x = F.conv2d(xs.flatten(0, 1), w_x, bias, padding=1).unflatten(0, (b, t))  # (B, T, 3 Ch, h, w)
+        from_x = F.conv2d(xs.flatten(0, 1), w_x, bias, padding=1)
+        from_x = from_x.contiguous().unflatten(0, (b, t))  # (B, T, 3 Ch, h, w); per-step slices contiguous
         w_gates_h = self.gates.weight[:, cx:].contiguous()
         w_cand_h = self.candidate.weight[:, cx:].contiguous()
         h = torch.sigmoid(from_x[:, 0, :ch]) * torch.tanh(from_x[:, 0, 2 * ch:])  # z * n from h = 0
@@ -189,14 +191,24 @@ class ObserveNet(nn.Module):
         self.state_out = nn.Linear(128, k * 4)
 
     def encode(self, past_grids: torch.Tensor, route: torch.Tensor, past_states: torch.Tensor) -> torch.Tensor:
-        """(B, T, H, W), (B, H, W), (B, T, 4) -> per-frame features (B, T, c2, H/8, W/8)."""
+        """(B, T, H, W), (B, H, W), (B, T, 4) -> per-frame features (B*T, c2, H/8, W/8), channels-last.
+
+        ``enc1`` sees each frame's [grid, route] pair, but the route is the same in all T frames:
+        a convolution of the pair is the sum of one of the grid and one of the route, so the
+        route's share runs once per window instead of T times (the same arithmetic, reordered).
+        From ``enc1`` on the maps are channels-last, where oneDNN runs ``enc2`` and the core's
+        input convolution at about half their time in the default layout.
+        """
         b, t, h, w = past_grids.shape
-        x = torch.stack([past_grids, route.unsqueeze(1).expand(b, t, h, w)], 2).reshape(b * t, 2, h, w)
-        x = space_to_depth(x, SPACE_TO_DEPTH)
-        x = F.relu(self.enc1(x))
-        x = self.enc2(x) + self.enc_state(past_states.reshape(b * t, 4) / self.state_scale)[:, :, None, None]
-        x = F.relu(x)
-        return x.reshape(b, t, *x.shape[1:])
+        s, n = SPACE_TO_DEPTH, SPACE_TO_DEPTH ** 2
+        grids = space_to_depth(past_grids.reshape(b * t, 1, h, w), s)  # (B*T, s*s, H/4, W/4)
+        weight = self.enc1.weight  # (c1, 2 s*s, 3, 3): the grid's s*s input channels, then the route's
+        x = F.conv2d(grids, weight[:, :n], padding=1)
+        from_route = F.conv2d(space_to_depth(route.unsqueeze(1), s), weight[:, n:], self.enc1.bias, padding=1)
+        x = F.relu(x.unflatten(0, (b, t)) + from_route.unsqueeze(1), inplace=True).flatten(0, 1)
+        x = self.enc2(x.contiguous(memory_format=torch.channels_last))
+        x = x + self.enc_state(past_states.reshape(b * t, 4) / self.state_scale)[:, :, None, None]
+        return F.relu(x, inplace=True)
 
     def forward(self, past_grids: torch.Tensor, route: torch.Tensor, past_states: torch.Tensor,
                 motion_prior: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor]:
@@ -207,7 +219,7 @@ class ObserveNet(nn.Module):
         if t != cfg.tau_i or h != cfg.grid_cells or w != cfg.grid_cells:
             raise ValueError(f"past_grids has shape {tuple(past_grids.shape)}; this ObserveNet expects "
                              f"(B, {cfg.tau_i}, {cfg.grid_cells}, {cfg.grid_cells})")
-        feats = self.encode(past_grids, route, past_states)
+        feats = self.encode(past_grids, route, past_states).unflatten(0, (b, t))  # (B, T, c2, H/8, W/8)
         ch = cfg.hidden_channels
         if cfg.core == "convgru":
             core_map = self.core.scan(feats)
@@ -231,25 +243,51 @@ class ObserveNet(nn.Module):
         if cfg.next_state_only:
             return None, states
         k = cfg.horizon_frames
-        y = F.relu(self.branch1(joint))
-        y = F.relu(self.branch_up(y))
-        if cfg.motion_prior:
-            if motion_prior is None:
-                motion_prior = constant_velocity_batch(past_grids, k, cfg.prior_flow).to(past_grids.device)
-            prior = space_to_depth(motion_prior.reshape(b * k, 1, h, w), SPACE_TO_DEPTH)
-            y = torch.cat([y.reshape(b, k, -1, *y.shape[2:]), prior.reshape(b, k, -1, *prior.shape[2:])], 2)
-            y = y.flatten(1, 2)  # branch-major channels for the grouped convolution
-        y = F.relu(self.branch2(y))
+        # in place where autograd allows it (on a convolution's or a copy's output): each fresh
+        # tensor of this size costs page faults, which on this CPU take longer than the arithmetic
+        y = F.relu(self.branch1(joint), inplace=True)
+        if cfg.motion_prior and motion_prior is None:
+            motion_prior = constant_velocity_batch(past_grids, k, cfg.prior_flow).to(past_grids.device)
+        y = self._branch_up(y, motion_prior if cfg.motion_prior else None)
+        y = F.relu(self.branch2(y), inplace=True)
         y = self._branch_out(y)  # (B, K, s*s, H/4, W/4)
         logits = depth_to_space(y.flatten(0, 1), SPACE_TO_DEPTH).reshape(b, k, h, w)
         # + skip_gain (2 I^t - 1) + skip_bias [+ prior_gain (2 C - 1)], with the constants gathered
         newest = past_grids[:, -1:]  # (B, 1, H, W)
         offset = self.skip_bias - self.skip_gain
-        logits = torch.addcmul(logits, (2 * self.skip_gain).view(1, k, 1, 1), newest)
         if cfg.motion_prior:
             offset = offset - self.prior_gain
-            logits = torch.addcmul(logits, (2 * self.prior_gain).view(1, k, 1, 1), motion_prior)
-        return logits + offset.view(1, k, 1, 1), states
+        logits = logits.add_(offset.view(1, k, 1, 1)).addcmul_((2 * self.skip_gain).view(1, k, 1, 1), newest)
+        if cfg.motion_prior:
+            logits = logits.addcmul_((2 * self.prior_gain).view(1, k, 1, 1), motion_prior)
+        return logits, states
+
+    def _branch_up(self, y: torch.Tensor, motion_prior: torch.Tensor | None = None) -> torch.Tensor:
+        """relu(branch_up(y)), each branch's maps followed by its share of
+        ``space_to_depth(motion_prior)`` when that is given: the grouped ``branch2``'s input.
+        (B, K*cb, h, w), (B, K, 8h, 8w) or None -> (B, K*(cb [+ s*s]), 2h, 2w), branch-major channels.
+
+        ``branch_up`` (a 2x2, stride-2 transposed convolution with groups=K) runs as one batched
+        matrix product: its kernel never overlaps itself, so each input cell maps to its own 2x2
+        output block. Both parts are copied straight into their channels of one tensor, where a
+        ``torch.cat`` would copy them once more.
+        """
+        conv = self.branch_up
+        b, _, hh, ww = y.shape
+        k = self.config.horizon_frames
+        cb = conv.out_channels // k
+        s = SPACE_TO_DEPTH
+        weight = conv.weight.reshape(k, -1, cb * 4).transpose(1, 2)  # (K, cb_out*2*2, cb_in)
+        up = torch.matmul(weight, y.reshape(b, k, -1, hh * ww))  # (B, K, cb_out*2*2, h*w)
+        up = up.view(b, k, cb, 4, hh * ww).add_(conv.bias.view(1, k, cb, 1, 1)).relu_()
+        out = y.new_empty(b, k, cb + (0 if motion_prior is None else s * s), 2 * hh, 2 * ww)
+        # the 2x2 blocks into place: channel (c, i, j) at (row, col) -> channel c at (2 row + i, 2 col + j)
+        out[:, :, :cb].unflatten(3, (hh, 2)).unflatten(5, (ww, 2)).copy_(
+            up.view(b, k, cb, 2, 2, hh, ww).permute(0, 1, 2, 5, 3, 6, 4))
+        if motion_prior is not None:  # space_to_depth of s, into the last s*s channels
+            out[:, :, cb:].unflatten(2, (s, s)).copy_(
+                motion_prior.reshape(b, k, 2 * hh, s, 2 * ww, s).permute(0, 1, 3, 5, 2, 4))
+        return out.flatten(1, 2)
 
     def _branch_out(self, y: torch.Tensor) -> torch.Tensor:
         """``branch_out`` (a 1x1 convolution with groups=K) as one batched matrix product:
@@ -259,7 +297,7 @@ class ObserveNet(nn.Module):
         b, _, hh, ww = y.shape
         k = self.config.horizon_frames
         weight = conv.weight.reshape(k, conv.out_channels // k, -1)  # (K, s*s, cb)
-        out = torch.matmul(weight, y.reshape(b, k, -1, hh * ww)) + conv.bias.view(k, -1, 1)
+        out = torch.matmul(weight, y.reshape(b, k, -1, hh * ww)).add_(conv.bias.view(k, -1, 1))
         return out.reshape(b, k, -1, hh, ww)
 
 
