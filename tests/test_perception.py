@@ -427,6 +427,13 @@ def test_warp_channels_dtypes_and_batches():
     many = warp_grids(stack, poses, b, SPEC)
     for t in range(3):
         np.testing.assert_array_equal(many[t], warp_grid(stack[t], poses[t], b, SPEC))
+    # a frame at the destination pose is copied, not warped: the warp would give the same cells
+    for pose_to in poses:
+        for grids, interpolation in ((stack, cv2.INTER_NEAREST), (stack.astype(np.float32) * 0.7, cv2.INTER_LINEAR)):
+            many = warp_grids(grids, poses, pose_to, SPEC, interpolation=interpolation)
+            for t in range(3):
+                np.testing.assert_array_equal(many[t], warp_grid(grids[t], poses[t], pose_to, SPEC,
+                                                                 interpolation=interpolation))
     with pytest.raises(ValueError):
         warp_grid(np.zeros((10, 10), np.uint8), a, b, SPEC)
     with pytest.raises(ValueError):

@@ -324,7 +324,8 @@ class ObserveNetModule(L.LightningModule):
         states = to_frame(np.asarray(states_w, np.float64), anchor).astype(np.float32)
         route = rasterise_route(route_xy_world, anchor, self.grid).astype(np.float32)
         was_training = self.training
-        self.eval()
+        if was_training:  # eval() walks every submodule: ~0.2 ms, so only when needed
+            self.eval()
         dev = self.device
         prior = None
         if self.net_config.motion_prior and not self.net_config.next_state_only:
@@ -335,7 +336,7 @@ class ObserveNetModule(L.LightningModule):
                                 torch.from_numpy(states)[None].to(dev), prior)
         if was_training:
             self.train()
-        prob = None if logits is None else torch.sigmoid(logits[0].float()).cpu().numpy()
+        prob = None if logits is None else logits[0].float().sigmoid_().cpu().numpy()  # logits: ours to overwrite
         return prob, pred[0].cpu().numpy()
 
     # -- loading with checks ------------------------------------------------------------------

@@ -102,14 +102,20 @@ def warp_grid(grid: np.ndarray, pose_from, pose_to, spec: GridSpec, *,
 def warp_grids(grids: np.ndarray, poses_from: np.ndarray, pose_to, spec: GridSpec, *,
                interpolation: int = cv2.INTER_NEAREST) -> np.ndarray:
     """(T, H, W) grids, grid t recorded at ``poses_from[t] = (x, y, phi)`` -> (T, H, W), all in
-    the ego frame at ``pose_to``. One cv2 call per frame (each has its own transform)."""
+    the ego frame at ``pose_to``. One cv2 call per frame (each has its own transform), none for a
+    frame recorded at ``pose_to`` itself (the newest one of a window): its warp is the identity,
+    to the cell (tested), so it is copied."""
     g = np.asarray(grids)
     poses = np.asarray(poses_from, dtype=np.float64)
     if g.ndim != 3:
         raise ValueError(f"grids must have shape (T, H, W), got {g.shape}")
     if poses.shape != (len(g), 3):
         raise ValueError(f"poses_from must have shape ({len(g)}, 3), got {poses.shape}")
+    to = _check_pose(pose_to)
     out = np.empty_like(g)
     for t in range(len(g)):  # over frames (tau_i of them), not cells
-        out[t] = warp_grid(g[t], poses[t], pose_to, spec, interpolation=interpolation)
+        if np.array_equal(poses[t], to):
+            out[t] = g[t]
+        else:
+            out[t] = warp_grid(g[t], poses[t], to, spec, interpolation=interpolation)
     return out
