@@ -49,6 +49,7 @@ from sim_pybullet.state import Command
 
 from .control import NMPC, NMPCConfig
 from .data.dataset import to_frame
+from .malloc import keep_freed_memory as _keep_freed_memory
 from .dynamics import VehicleLimits
 from .memory import AugmentedMemory
 from .perception import GridSpec, Perception, PerceptionConfig, rasterise_footprints, sensor_to_ego, world_to_ego
@@ -208,17 +209,23 @@ class ObserveNetDriver(_ClosedLoopDriver):
     ``motion.FLOWS`` for its motion prior (``ObserveNetModule.predict``'s ``prior_flow``).
     torch_threads: intra-op threads of the prediction (torch's setting is process-wide); one
     thread is the fastest for a single window, and parallel episodes run in separate processes.
+    keep_freed_memory: glibc's malloc keeps the prediction's freed temporaries mapped for the
+    next tick instead of faulting fresh pages in every tick (``observenet.malloc``; also
+    process-wide, about 1.5 ms of each ``predict``).
     """
 
     name = "observenet"
 
     def __init__(self, module, *, kalman: bool = True, temporal: TemporalConfig = TemporalConfig(),
                  ekf: EKFConfig = EKFConfig(), profile=None, torch_threads: int | None = 1,
-                 predict_precision: str = "32", predict_prior_flow: str | None = None, **kwargs):
+                 predict_precision: str = "32", predict_prior_flow: str | None = None,
+                 keep_freed_memory: bool = True, **kwargs):
         super().__init__(**kwargs)
         if torch_threads:
             import torch
             torch.set_num_threads(int(torch_threads))
+        if keep_freed_memory:
+            _keep_freed_memory()
         from .planning import SpeedProfiler  # toppra: imported only by the drivers that profile
 
         self.module = module

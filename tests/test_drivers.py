@@ -83,6 +83,16 @@ def test_observenet_driver_passes_its_prior_flow_to_predict(flow):
     assert calls == [{"precision": "32"} if flow is None else {"precision": "32", "prior_flow": flow}]
 
 
+@pytest.mark.parametrize("keep", [True, False])
+def test_observenet_driver_keeps_freed_memory_unless_told_not_to(monkeypatch, keep):
+    import observenet.drivers as drivers
+
+    calls = []
+    monkeypatch.setattr(drivers, "_keep_freed_memory", lambda: calls.append(1) or True)
+    ObserveNetDriver(ObserveNetModule(horizon_s=2.0), keep_freed_memory=keep, **UNTIMED)
+    assert calls == ([1] if keep else [])
+
+
 def test_no_kalman_ablation_skips_the_ekf():
     driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0), kalman=False, **UNTIMED)
     drive(scenarios.build("overtake", 0), driver, 25)

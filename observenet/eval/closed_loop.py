@@ -26,7 +26,6 @@ with the trim 374 -> 378 MB, and the same metrics). ``rss_mb`` is measured after
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import sys
@@ -41,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from observenet.malloc import malloc_trim as _malloc_trim
 from observenet.precision import PREDICT_PRECISIONS
 from sim_pybullet.rollout import EpisodeCsv, episode_stem
 
@@ -262,17 +262,6 @@ def _rss_mb() -> float:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError):
         return float("nan")
-
-
-@lru_cache(maxsize=1)
-def _malloc_trim():
-    """glibc's ``malloc_trim``, or None (another C library, another system)."""
-    try:
-        trim = ctypes.CDLL(None).malloc_trim
-    except (OSError, AttributeError, TypeError):
-        return None
-    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
-    return trim
 
 
 def release_memory() -> bool:

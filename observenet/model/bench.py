@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..malloc import keep_freed_memory
 from ..memory import AugmentedMemory
 from ..perception.motion import FLOWS
 from ..precision import PREDICT_PRECISIONS
@@ -69,7 +70,8 @@ def _filled_memory(module: ObserveNetModule) -> AugmentedMemory:
 
 
 def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str]], repeats: int) -> dict[str, tuple[float, float]]:
-    """(median, p95) ms of one ``predict`` on one CPU thread for each variant (name: (module, precision)).
+    """(median, p95) ms of one ``predict`` on one CPU thread for each variant (name: (module, precision)),
+    with glibc's malloc keeping freed memory (``observenet.malloc``) as the closed loop's driver does.
 
     The variants are timed round-robin, one call each per round in a rotating order, so that
     warm-up and the host's load drifts fall on all of them alike rather than on the first one timed.
@@ -80,6 +82,7 @@ def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str]], repeat
         module.to("cpu").eval()
         calls.append((name, module, precision, _filled_memory(module)))
     times: dict[str, list[float]] = {name: [] for name in variants}
+    keep_freed_memory()  # as ObserveNetDriver does: no fresh pages faulted in every call
     threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # the motion prior's flow too: one thread means one (as observenet.bench)
