@@ -210,8 +210,8 @@ class ObserveNetDriver(_ClosedLoopDriver):
     torch_threads: intra-op threads of the prediction (torch's setting is process-wide); one
     thread is the fastest for a single window, and parallel episodes run in separate processes.
     keep_freed_memory: glibc's malloc keeps the prediction's freed temporaries mapped for the
-    next tick instead of faulting fresh pages in every tick (``observenet.malloc``; also
-    process-wide, about 1.5 ms of each ``predict``).
+    next tick instead of faulting in fresh pages every tick (``observenet.malloc``; also
+    process-wide; where the heap's layout made a process fault, a 10-12 ms forward became 8.5-9 ms).
     """
 
     name = "observenet"

@@ -243,8 +243,8 @@ class ObserveNet(nn.Module):
         if cfg.next_state_only:
             return None, states
         k = cfg.horizon_frames
-        # in place where autograd allows it (on a convolution's or a copy's output): each fresh
-        # tensor of this size costs page faults, which on this CPU take longer than the arithmetic
+        # in place where autograd allows it (on a convolution's or a copy's output): for these
+        # element-wise steps a fresh tensor's memory costs more than the arithmetic
         y = F.relu(self.branch1(joint), inplace=True)
         if cfg.motion_prior and motion_prior is None:
             motion_prior = constant_velocity_batch(past_grids, k, cfg.prior_flow).to(past_grids.device)
