@@ -2,10 +2,16 @@
 ObserveNet, test its predictions. The work is ``observenet.training.train(cfg)``."""
 
 import json
+import os
 import sys
 
-import hydra
-from omegaconf import DictConfig
+# OpenMP threads that spin-wait between parallel regions compete with the DataLoader's workers
+# for the same cores: sleeping threads train 10-24 % faster on 2 cores (README). Read when torch
+# loads, so before any import of it; an OMP_WAIT_POLICY already set wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import hydra  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 import observenet.config  # noqa: F401  (registers the config schemas)
 

@@ -427,6 +427,15 @@ def test_warp_channels_dtypes_and_batches():
     many = warp_grids(stack, poses, b, SPEC)
     for t in range(3):
         np.testing.assert_array_equal(many[t], warp_grid(stack[t], poses[t], b, SPEC))
+    # frames of several channels: each frame's channels warp together, as each channel alone
+    layers = np.stack([stack, 1 - stack], 1)  # (T, 2, H, W)
+    many = warp_grids(layers, poses, b, SPEC)
+    assert many.shape == layers.shape
+    for t in range(3):
+        np.testing.assert_array_equal(many[t], warp_grid(layers[t], poses[t], b, SPEC))
+        np.testing.assert_array_equal(many[t, 1], warp_grid(layers[t, 1], poses[t], b, SPEC))
+    with pytest.raises(ValueError, match="finite"):
+        warp_grids(stack, poses * np.array([1.0, np.nan, 1.0]), b, SPEC)
     # a frame at the destination pose is copied, not warped: the warp would give the same cells
     for pose_to in poses:
         for grids, interpolation in ((stack, cv2.INTER_NEAREST), (stack.astype(np.float32) * 0.7, cv2.INTER_LINEAR)):

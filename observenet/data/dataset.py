@@ -151,7 +151,13 @@ class WindowDataset(Dataset):
         w = self.grid.cells
         rows = np.concatenate([past, future])
         grids = unpack_grids(np.asarray(a["grids"][rows]), w)
-        warped = warp_grids(grids, poses[rows - off], anchor, self.grid)
+        if self.with_moving:  # each future grid and its moving layer in one warp, as two channels
+            moving = unpack_grids(np.asarray(a["moving"][future]), w)
+            past_w = warp_grids(grids[:self.tau_i], poses[past - off], anchor, self.grid)
+            future_w = warp_grids(np.stack([grids[self.tau_i:], moving], 1), poses[future - off], anchor, self.grid)
+            warped = np.concatenate([past_w, future_w[:, 0]])
+        else:
+            warped = warp_grids(grids, poses[rows - off], anchor, self.grid)
         e = shard.meta["episodes"][ep]
         route = np.asarray(a["routes"][e["route_start"]:e["route_start"] + e["route_length"]], np.float64)
         out = {
@@ -164,9 +170,7 @@ class WindowDataset(Dataset):
         if self.motion_prior:  # the network's input, computed in the DataLoader's workers
             out["motion_prior"] = torch.from_numpy(constant_velocity(warped[:self.tau_i], self.k, self.prior_flow).astype(np.float32))
         if self.with_moving:
-            moving = unpack_grids(np.asarray(a["moving"][future]), w)
-            out["future_moving"] = torch.from_numpy(
-                warp_grids(moving, poses[future - off], anchor, self.grid).astype(np.float32))
+            out["future_moving"] = torch.from_numpy(future_w[:, 1].astype(np.float32))
         return out
 
 

@@ -37,9 +37,15 @@ def cv_max_channels() -> int:
 
 def warp_matrix(pose_from, pose_to, spec: GridSpec) -> np.ndarray:
     """2x3 map from destination pixel (u, v) to source pixel, for WARP_INVERSE_MAP."""
-    m = (spec.ego_to_pixel() @ np.linalg.inv(pose_matrix(pose_from)) @ pose_matrix(pose_to)
-         @ spec.pixel_to_ego())
-    return m[:2]
+    return warp_matrices(np.asarray(pose_from, np.float64).reshape(1, -1), pose_to, spec)[0]
+
+
+def warp_matrices(poses_from: np.ndarray, pose_to, spec: GridSpec) -> np.ndarray:
+    """(T, 3) poses -> (T, 2, 3): ``warp_matrix`` of each, as stacked products (the same
+    operations in the same order for each matrix, one numpy call for all)."""
+    from_world = np.linalg.inv(np.stack([pose_matrix(p) for p in poses_from]))
+    m = spec.ego_to_pixel() @ from_world @ pose_matrix(pose_to) @ spec.pixel_to_ego()
+    return m[:, :2]
 
 
 # OpenCV 5 warps 1-, 3- and 4-channel images with a float32 SIMD kernel and other channel
@@ -76,16 +82,24 @@ def warp_grid(grid: np.ndarray, pose_from, pose_to, spec: GridSpec, *,
     """
     _check_pose(pose_from)
     _check_pose(pose_to)
-    g = np.asarray(grid)
-    if g.ndim not in (2, 3) or g.shape[-2:] != spec.shape:
-        raise ValueError(f"grid must have shape (H, W) or (C, H, W) with H = W = {spec.cells}, "
-                         f"got {g.shape}")
+    g = _checked_grids(grid, (2, 3), "(H, W) or (C, H, W)", spec)
+    return _warp_one(g, warp_matrix(pose_from, pose_to, spec), interpolation)
+
+
+def _checked_grids(grids, ndims: tuple[int, ...], layout: str, spec: GridSpec) -> np.ndarray:
+    g = np.asarray(grids)
+    if g.ndim not in ndims or g.shape[-2:] != spec.shape:
+        raise ValueError(f"grid must have shape {layout} with H = W = {spec.cells}, got {g.shape}")
+    if g.dtype != np.bool_ and g.dtype.type not in _CV_DTYPES:
+        raise ValueError(f"warp_grid supports dtypes {[d.__name__ for d in _CV_DTYPES]} and bool, got {g.dtype}")
+    return g
+
+
+def _warp_one(g: np.ndarray, m: np.ndarray, interpolation: int) -> np.ndarray:
+    """A checked (H, W) or (C, H, W) grid through the 2x3 map ``m``."""
     dtype = g.dtype
     if dtype == np.bool_:
         g = g.view(np.uint8)
-    elif dtype.type not in _CV_DTYPES:
-        raise ValueError(f"warp_grid supports dtypes {[d.__name__ for d in _CV_DTYPES]} and bool, got {dtype}")
-    m = warp_matrix(pose_from, pose_to, spec)
     if g.ndim == 2:
         out = _warp_hwc(np.ascontiguousarray(g), m, interpolation)
     elif g.shape[0] == 0:
@@ -101,21 +115,21 @@ def warp_grid(grid: np.ndarray, pose_from, pose_to, spec: GridSpec, *,
 
 def warp_grids(grids: np.ndarray, poses_from: np.ndarray, pose_to, spec: GridSpec, *,
                interpolation: int = cv2.INTER_NEAREST) -> np.ndarray:
-    """(T, H, W) grids, grid t recorded at ``poses_from[t] = (x, y, phi)`` -> (T, H, W), all in
-    the ego frame at ``pose_to``. One cv2 call per frame (each has its own transform), none for a
-    frame recorded at ``pose_to`` itself (the newest one of a window): its warp is the identity,
-    to the cell (tested), so it is copied."""
-    g = np.asarray(grids)
+    """(T, H, W) or (T, C, H, W) grids, grid t recorded at ``poses_from[t] = (x, y, phi)`` ->
+    the same shape, all in the ego frame at ``pose_to``: each exactly ``warp_grid`` of its own
+    (tested). One cv2 call per frame (each has its own transform; a frame's C channels go
+    together), none for a frame recorded at ``pose_to`` itself (the newest one of a window): its
+    warp is the identity, to the cell, so it is copied."""
+    g = _checked_grids(grids, (3, 4), "(T, H, W) or (T, C, H, W)", spec)
     poses = np.asarray(poses_from, dtype=np.float64)
-    if g.ndim != 3:
-        raise ValueError(f"grids must have shape (T, H, W), got {g.shape}")
     if poses.shape != (len(g), 3):
         raise ValueError(f"poses_from must have shape ({len(g)}, 3), got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError(f"a pose must be three finite numbers (x_m, y_m, phi_rad), got {poses}")
     to = _check_pose(pose_to)
-    out = np.empty_like(g)
-    for t in range(len(g)):  # over frames (tau_i of them), not cells
-        if np.array_equal(poses[t], to):
-            out[t] = g[t]
-        else:
-            out[t] = warp_grid(g[t], poses[t], to, spec, interpolation=interpolation)
+    moved = ~np.all(poses == to, axis=1)
+    out = g.copy()  # the frames at pose_to stay as they are
+    if moved.any():
+        for t, m in zip(np.flatnonzero(moved), warp_matrices(poses[moved], to, spec)):  # over frames, not cells
+            out[t] = _warp_one(g[t], m, interpolation)
     return out
