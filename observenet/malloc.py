@@ -45,11 +45,11 @@ def keep_freed_memory(mmap_threshold_bytes: int = 8 << 20, trim_threshold_bytes:
     ``mmap`` each) and keep up to ``trim_threshold_bytes`` of free heap top mapped for reuse.
     An explicit ``malloc_trim(0)`` (``observenet.eval.closed_loop.release_memory``) still
     returns the free pages. Returns whether glibc took both settings."""
-    mallopt = _function("mallopt", [ctypes.c_int, ctypes.c_int], ctypes.c_int)
-    if mallopt is None:
-        return False
     if not 0 < mmap_threshold_bytes <= 32 << 20 or trim_threshold_bytes < 0:  # glibc's own bounds
         raise ValueError(f"mmap_threshold_bytes must be in (0, 32 MiB] and trim_threshold_bytes >= 0, "
                          f"got {mmap_threshold_bytes} and {trim_threshold_bytes}")
+    mallopt = _function("mallopt", [ctypes.c_int, ctypes.c_int], ctypes.c_int)
+    if mallopt is None:
+        return False
     return bool(mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes))) and \
         bool(mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)))

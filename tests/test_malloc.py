@@ -12,8 +12,6 @@ GLIBC = sys.platform.startswith("linux") and malloc.malloc_trim() is not None
 
 
 def test_bad_thresholds_are_refused_naming_both():
-    if not GLIBC:
-        pytest.skip("glibc only")
     with pytest.raises(ValueError, match="mmap_threshold_bytes.*trim_threshold_bytes"):
         malloc.keep_freed_memory(mmap_threshold_bytes=64 << 20)
     with pytest.raises(ValueError, match="trim_threshold_bytes"):

@@ -149,26 +149,23 @@ class WindowDataset(Dataset):
         poses = states[:, [0, 1, 3]]
         anchor = poses[t - off]
         w = self.grid.cells
-        rows = np.concatenate([past, future])
-        grids = unpack_grids(np.asarray(a["grids"][rows]), w)
-        if self.with_moving:  # each future grid and its moving layer in one warp, as two channels
-            moving = unpack_grids(np.asarray(a["moving"][future]), w)
-            past_w = warp_grids(grids[:self.tau_i], poses[past - off], anchor, self.grid)
-            future_w = warp_grids(np.stack([grids[self.tau_i:], moving], 1), poses[future - off], anchor, self.grid)
-            warped = np.concatenate([past_w, future_w[:, 0]])
-        else:
-            warped = warp_grids(grids, poses[rows - off], anchor, self.grid)
+        grids = unpack_grids(np.asarray(a["grids"][np.concatenate([past, future])]), w)
+        layers = [grids[self.tau_i:]]  # the future frames' layers, warped together as channels
+        if self.with_moving:
+            layers.append(unpack_grids(np.asarray(a["moving"][future]), w))
+        future_w = warp_grids(np.stack(layers, 1), poses[future - off], anchor, self.grid)  # (K, layers, H, W)
+        past_w = warp_grids(grids[:self.tau_i], poses[past - off], anchor, self.grid)
         e = shard.meta["episodes"][ep]
         route = np.asarray(a["routes"][e["route_start"]:e["route_start"] + e["route_length"]], np.float64)
         out = {
-            "past_grids": torch.from_numpy(warped[:self.tau_i].astype(np.float32)),
-            "future_grids": torch.from_numpy(warped[self.tau_i:].astype(np.float32)),
+            "past_grids": torch.from_numpy(past_w.astype(np.float32)),
+            "future_grids": torch.from_numpy(future_w[:, 0].astype(np.float32)),
             "route": torch.from_numpy(rasterise_route(route, anchor, self.grid).astype(np.float32)),
             "past_states": torch.from_numpy(to_frame(states[past - off], anchor).astype(np.float32)),
             "future_states": torch.from_numpy(to_frame(states[future - off], anchor).astype(np.float32)),
         }
         if self.motion_prior:  # the network's input, computed in the DataLoader's workers
-            out["motion_prior"] = torch.from_numpy(constant_velocity(warped[:self.tau_i], self.k, self.prior_flow).astype(np.float32))
+            out["motion_prior"] = torch.from_numpy(constant_velocity(past_w, self.k, self.prior_flow).astype(np.float32))
         if self.with_moving:
             out["future_moving"] = torch.from_numpy(future_w[:, 1].astype(np.float32))
         return out

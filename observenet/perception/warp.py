@@ -124,11 +124,12 @@ def warp_grids(grids: np.ndarray, poses_from: np.ndarray, pose_to, spec: GridSpe
     poses = np.asarray(poses_from, dtype=np.float64)
     if poses.shape != (len(g), 3):
         raise ValueError(f"poses_from must have shape ({len(g)}, 3), got {poses.shape}")
-    if not np.all(np.isfinite(poses)):
-        raise ValueError(f"a pose must be three finite numbers (x_m, y_m, phi_rad), got {poses}")
+    for bad in poses[~np.all(np.isfinite(poses), axis=1)][:1]:
+        _check_pose(bad)  # raises, naming the pose
     to = _check_pose(pose_to)
     moved = ~np.all(poses == to, axis=1)
-    out = g.copy()  # the frames at pose_to stay as they are
+    out = np.empty_like(g)
+    out[~moved] = g[~moved]  # the frames at pose_to stay as they are
     if moved.any():
         for t, m in zip(np.flatnonzero(moved), warp_matrices(poses[moved], to, spec)):  # over frames, not cells
             out[t] = _warp_one(g[t], m, interpolation)
