@@ -23,6 +23,7 @@ oracle_horizon_s: null     # s; null: the checkpoint's horizon, or 5 s without o
 real_time: false           # true: NMPC solves also cut at 50 ms of wall/CPU time, as on a car (results then depend on load)
 predict_precision: "32"      # "bf16": ObserveNet's forward under a bfloat16 autocast (1.3x faster on AMX CPUs)
 predict_prior_flow: null     # null: the checkpoint's motion-prior flow; dis: ~3 ms less per predict, same metrics (README)
+predict_backend: torch       # onnxruntime: the same forward by ONNX Runtime in about half the time (float32 only; README)
 
 hydra:
   run:

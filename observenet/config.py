@@ -157,6 +157,7 @@ class EvaluateConfig:
     real_time: bool = False  # true: NMPC solves also bounded by wall/CPU time (results then depend on load)
     predict_precision: str = "32"  # "bf16": ObserveNet's forward under a bfloat16 autocast (faster on AMX CPUs)
     predict_prior_flow: Optional[str] = None  # null: the checkpoint's motion-prior flow; dis: ~3 ms faster (README)
+    predict_backend: str = "torch"  # onnxruntime: the forward by ONNX Runtime, about half its time (float32; README)
 
 
 @dataclass

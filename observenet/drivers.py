@@ -207,6 +207,8 @@ class ObserveNetDriver(_ClosedLoopDriver):
     predict_precision: "32", or "bf16" (``ObserveNetModule.predict``'s bfloat16 autocast).
     predict_prior_flow: None (the flow the model was trained with), or a flow of
     ``motion.FLOWS`` for its motion prior (``ObserveNetModule.predict``'s ``prior_flow``).
+    predict_backend: "torch", or "onnxruntime" (``ObserveNetModule.predict``'s ONNX Runtime
+    forward: the same outputs to float32 rounding in about half the time; float32 only).
     torch_threads: intra-op threads of the prediction (torch's setting is process-wide); one
     thread is the fastest for a single window, and parallel episodes run in separate processes.
     keep_freed_memory: glibc's malloc keeps the prediction's freed temporaries mapped for the
@@ -219,7 +221,7 @@ class ObserveNetDriver(_ClosedLoopDriver):
     def __init__(self, module, *, kalman: bool = True, temporal: TemporalConfig = TemporalConfig(),
                  ekf: EKFConfig = EKFConfig(), profile=None, torch_threads: int | None = 1,
                  predict_precision: str = "32", predict_prior_flow: str | None = None,
-                 keep_freed_memory: bool = True, **kwargs):
+                 predict_backend: str = "torch", keep_freed_memory: bool = True, **kwargs):
         super().__init__(**kwargs)
         if torch_threads:
             import torch
@@ -236,6 +238,8 @@ class ObserveNetDriver(_ClosedLoopDriver):
         self.predict_kwargs = {"precision": predict_precision}
         if predict_prior_flow is not None:
             self.predict_kwargs["prior_flow"] = predict_prior_flow
+        if predict_backend != "torch":
+            self.predict_kwargs["backend"] = predict_backend
         self.temporal = TemporalPlanner(temporal, self.dwa)
         self.ekf = AckermannEKF(ekf, self.limits)
         self.profiler = SpeedProfiler(profile, self.limits) if profile is not None else SpeedProfiler(limits=self.limits)

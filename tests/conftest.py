@@ -41,3 +41,17 @@ def tiny_dataset(tmp_path_factory):
 def tiny_cfg(data_dir, run_dir, *extra):
     return as_dict(compose_train(["data=tiny", f"data.data_dir={data_dir}", "horizon=2s", f"run_dir={run_dir}",
                                   "callbacks.progress_bar=false", *extra]))
+
+
+def turning_memory(cells: int = 32):
+    """An AugmentedMemory of tau_i = 5 random frames (5 % occupied) from a car moving and turning,
+    so that the frames are warped, and a straight route ahead: (memory, route (20, 2))."""
+    import numpy as np
+
+    from observenet.memory import AugmentedMemory
+
+    memory = AugmentedMemory(tau_i=5, frame_dt_s=0.5)
+    rng = np.random.default_rng(0)
+    for i in range(25):  # 2.5 s at the 10 Hz tick: 5 frames kept
+        memory.push(0.1 * i, (rng.random((cells, cells)) < 0.05).astype(np.uint8), [1.0 * i, 0.2 * i, 10.0, 0.02 * i])
+    return memory, np.stack([np.linspace(0, 50, 20), np.zeros(20)], 1)

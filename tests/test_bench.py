@@ -49,7 +49,7 @@ def test_main_prints_one_json_line(capsys, monkeypatch):
     _check(json.loads(lines[0]), 72)
 
 
-def test_model_bench_reports_every_flow_and_precision():
+def test_model_bench_reports_every_flow_precision_and_backend():
     from observenet.model import bench as model_bench
 
     out = model_bench.main(["--horizon-s", "1", "--steps", "1", "--repeats", "2", "--batch-size", "2"])
@@ -58,6 +58,8 @@ def test_model_bench_reports_every_flow_and_precision():
     assert out["prior_flow"] == ModelConfig().prior_flow == "farneback" and out["n_parameters"] > 1000
     for key in ("train_samples_per_s", "predict_ms_median", "predict_bf16_ms_p95",
                 "predict_dis_ms_median", "predict_dis_bf16_ms_median",
-                "predict_farneback_half_ms_median", "predict_farneback_half_bf16_ms_median"):
+                "predict_farneback_half_ms_median", "predict_farneback_half_bf16_ms_median",
+                "predict_onnxruntime_ms_median", "predict_dis_onnxruntime_ms_p95",
+                "predict_farneback_half_onnxruntime_ms_median"):
         assert math.isfinite(out[key]) and out[key] > 0, key
     assert out["predict_ms_median"] <= out["predict_ms_p95"]

@@ -69,8 +69,8 @@ def test_observenet_driver_runs_the_whole_pipeline_with_an_untrained_network():
     assert_commands_within_limits(a, driver)
 
 
-@pytest.mark.parametrize("flow", [None, "dis"])
-def test_observenet_driver_passes_its_prior_flow_to_predict(flow):
+@pytest.mark.parametrize("flow, backend", [(None, "torch"), ("dis", "torch"), (None, "onnxruntime")])
+def test_observenet_driver_passes_its_prior_flow_and_backend_to_predict(flow, backend):
     module = ObserveNetModule(horizon_s=2.0)
     calls, real = [], module.predict
 
@@ -79,8 +79,15 @@ def test_observenet_driver_passes_its_prior_flow_to_predict(flow):
         return real(memory, route, **kw)
 
     module.predict = predict
-    drive(scenarios.build("overtake", 0), ObserveNetDriver(module, predict_prior_flow=flow, **UNTIMED), 21)
-    assert calls == [{"precision": "32"} if flow is None else {"precision": "32", "prior_flow": flow}]
+    driver = ObserveNetDriver(module, predict_prior_flow=flow, predict_backend=backend, **UNTIMED)
+    drive(scenarios.build("overtake", 0), driver, 21)
+    want = {"precision": "32"}
+    if flow is not None:
+        want["prior_flow"] = flow
+    if backend != "torch":
+        want["backend"] = backend
+    assert calls == [want]
+    assert driver.last_prediction[0].shape == (4, 128, 128)
 
 
 @pytest.mark.parametrize("keep", [True, False])

@@ -115,6 +115,8 @@ def test_episodes_run_in_worker_processes(tmp_path):
     ({"workers": 0}, "workers"),
     ({"predict_precision": "fp16"}, "predict_precision"),
     ({"predict_prior_flow": "lucas_kanade"}, "predict_prior_flow"),
+    ({"predict_backend": "tvm"}, "predict_backend"),
+    ({"predict_backend": "onnxruntime", "predict_precision": "bf16"}, "predict_backend"),
 ])
 def test_bad_settings_fail_before_any_episode_naming_the_key(tmp_path, kw, key):
     spec = EvalSpec(**{"scenarios": ("overtake",), "out_dir": str(tmp_path / "x"), **kw})

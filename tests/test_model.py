@@ -16,6 +16,8 @@ from observenet.model import CheckpointMismatch, ObserveNet, ObserveNetConfig, O
 from observenet.model.metrics import StepAccumulator, constant_velocity, copy_last
 from observenet.perception import GridSpec, rasterise_route
 
+from conftest import turning_memory
+
 SMALL = dict(grid_size_m=25.6, grid_resolution_m=0.8)  # 32 x 32 cells: fast
 
 
@@ -263,11 +265,7 @@ def test_predict_from_the_augmented_memory(checkpoint):
 def test_predict_is_the_network_on_the_memory_in_the_newest_frame():
     torch.manual_seed(0)
     module = ObserveNetModule(**SMALL, horizon_s=2.0)
-    memory = AugmentedMemory(tau_i=5, frame_dt_s=0.5)
-    rng = np.random.default_rng(0)
-    for i in range(25):  # moving and turning, so that the frames are warped
-        memory.push(0.1 * i, (rng.random((32, 32)) < 0.05).astype(np.uint8), [1.0 * i, 0.2 * i, 10.0, 0.02 * i])
-    route = np.stack([np.linspace(0, 50, 20), np.zeros(20)], 1)
+    memory, route = turning_memory()
     grids, states = module.predict(memory, route)
     _, states_w, _ = memory.frames()
     anchor = np.asarray(states_w[-1], np.float64)[[0, 1, 3]]

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from observenet.malloc import malloc_trim as _malloc_trim
-from observenet.precision import PREDICT_PRECISIONS
+from observenet.precision import PREDICT_BACKENDS, PREDICT_PRECISIONS
 from sim_pybullet.rollout import EpisodeCsv, episode_stem
 
 # The drivers the evaluation can build, and whether each needs a trained ObserveNet.
@@ -79,6 +79,7 @@ class EvalSpec:
     real_time: bool = False
     predict_precision: str = "32"  # "bf16": ObserveNetModule.predict under a bfloat16 autocast
     predict_prior_flow: str | None = None  # None: the checkpoint's motion-prior flow; else one of motion.FLOWS
+    predict_backend: str = "torch"  # "onnxruntime": ObserveNetModule.predict's ONNX Runtime forward (float32)
     module: Any = None
 
     def check(self, *, need_model: bool = True) -> None:
@@ -105,6 +106,10 @@ class EvalSpec:
              self.oracle_horizon_s, "null or > 0 s")
         need(self.predict_precision in PREDICT_PRECISIONS, "predict_precision", self.predict_precision,
              f"choose from {', '.join(PREDICT_PRECISIONS)}")
+        need(self.predict_backend in PREDICT_BACKENDS, "predict_backend", self.predict_backend,
+             f"choose from {', '.join(PREDICT_BACKENDS)}")
+        need(self.predict_backend == "torch" or self.predict_precision == "32", "predict_backend",
+             self.predict_backend, f"runs float32 only: predict_precision=32 (got {self.predict_precision!r})")
         from ..perception.motion import FLOWS
 
         need(self.predict_prior_flow is None or self.predict_prior_flow in FLOWS, "predict_prior_flow",
@@ -141,10 +146,11 @@ def _load_module(ckpt: str):
 
 
 def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False,
-                predict_precision: str = "32", predict_prior_flow: str | None = None):
+                predict_precision: str = "32", predict_prior_flow: str | None = None,
+                predict_backend: str = "torch"):
     """A fresh driver by registry name; ``module`` is the trained ObserveNetModule of the learned
     drivers (its grid, history and frame spacing set the drivers' own); ``real_time``,
-    ``predict_precision`` and ``predict_prior_flow``: see ``EvalSpec``."""
+    ``predict_precision``, ``predict_prior_flow`` and ``predict_backend``: see ``EvalSpec``."""
     from observenet import drivers as d
     from observenet.control import NMPCConfig
     from sim_pybullet.runner import ReferenceDriver
@@ -165,6 +171,7 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
         raise EvalConfigError(f"driver {name!r} needs a trained ObserveNet checkpoint (ckpt=)")
     kw["predict_precision"] = predict_precision
     kw["predict_prior_flow"] = predict_prior_flow
+    kw["predict_backend"] = predict_backend
     if name == "observenet":
         return d.ObserveNetDriver(module, kalman=True, **kw)
     if name == "no_kalman":
@@ -202,7 +209,8 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         if module is None and driver_name in LEARNED_DRIVERS + ("oracle",) and spec.ckpt:
             module = _load_module(str(spec.ckpt))
         driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
-                             predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow)
+                             predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow,
+                             predict_backend=spec.predict_backend)
         lidar = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
                             region=perception_ray_region(PerceptionConfig()))
         video = None

@@ -2,7 +2,8 @@
 line with ObserveNet's training throughput (samples/s on synthetic batches, all threads) and
 the latency of ``ObserveNetModule.predict`` for one window on one CPU thread (warping the
 Augmented Memory, rasterising the route, the motion prior and the forward pass), in float32 and
-under a bfloat16 autocast (``predict(..., precision="bf16")``), with the motion prior's flow of
+under a bfloat16 autocast (``predict(..., precision="bf16")``) and by ONNX Runtime (``_onnxruntime``
+keys: ``predict(..., backend="onnxruntime")``), with the motion prior's flow of
 ``--prior-flow`` (``predict_*`` keys) and, as the baseline measured in the same run, each other
 flow (``predict_<flow>_*`` keys), all timed round-robin in one loop."""
 
@@ -69,8 +70,10 @@ def _filled_memory(module: ObserveNetModule) -> AugmentedMemory:
     return memory
 
 
-def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str]], repeats: int) -> dict[str, tuple[float, float]]:
-    """(median, p95) ms of one ``predict`` on one CPU thread for each variant (name: (module, precision)),
+def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str, str]],
+                       repeats: int) -> dict[str, tuple[float, float]]:
+    """(median, p95) ms of one ``predict`` on one CPU thread for each variant
+    (name: (module, precision, backend)),
     with glibc's malloc keeping freed memory (``observenet.malloc``) as the closed loop's driver does.
 
     The variants are timed round-robin, one call each per round in a rotating order, so that
@@ -78,23 +81,23 @@ def predict_latency_ms(variants: dict[str, tuple[ObserveNetModule, str]], repeat
     """
     route = np.stack([np.linspace(-50, 150, 200), np.zeros(200)], 1)
     calls = []
-    for name, (module, precision) in variants.items():
+    for name, (module, precision, backend) in variants.items():
         module.to("cpu").eval()
-        calls.append((name, module, precision, _filled_memory(module)))
+        calls.append((name, module, {"precision": precision, "backend": backend}, _filled_memory(module)))
     times: dict[str, list[float]] = {name: [] for name in variants}
     keep_freed_memory()  # as ObserveNetDriver does: no fresh pages faulted in every call
     threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # the motion prior's flow too: one thread means one (as observenet.bench)
     try:
-        for _, module, precision, memory in calls:  # warm-up: allocations, kernel selection
+        for _, module, kw, memory in calls:  # warm-up: allocations, kernel selection, the ONNX export
             for _ in range(2):
-                module.predict(memory, route, precision=precision)
+                module.predict(memory, route, **kw)
         for r in range(repeats):
             for j in range(len(calls)):
-                name, module, precision, memory = calls[(r + j) % len(calls)]
+                name, module, kw, memory = calls[(r + j) % len(calls)]
                 t0 = time.perf_counter()
-                module.predict(memory, route, precision=precision)
+                module.predict(memory, route, **kw)
                 times[name].append((time.perf_counter() - t0) * 1e3)
     finally:
         torch.set_num_threads(threads)
@@ -125,9 +128,10 @@ def main(argv=None) -> dict:
         for flow in [a.prior_flow] + [f for f in FLOWS if f != a.prior_flow]:  # the others: baselines
             timed = module if flow == a.prior_flow else ObserveNetModule(
                 horizon_s=a.horizon_s, core=a.core, prior_flow=flow)
-            for precision in PREDICT_PRECISIONS:  # float32 and bfloat16
-                tag = ("" if flow == a.prior_flow else f"_{flow}") + ("" if precision == "32" else f"_{precision}")
-                variants[tag] = (timed, precision)
+            flow_tag = "" if flow == a.prior_flow else f"_{flow}"
+            for precision in PREDICT_PRECISIONS:  # float32 and bfloat16, eager
+                variants[flow_tag + ("" if precision == "32" else f"_{precision}")] = (timed, precision, "torch")
+            variants[flow_tag + "_onnxruntime"] = (timed, "32", "onnxruntime")  # float32 by ONNX Runtime
         for tag, (median, p95) in predict_latency_ms(variants, a.repeats).items():
             out.update({f"predict{tag}_ms_median": round(median, 2), f"predict{tag}_ms_p95": round(p95, 2)})
     print(json.dumps(out))

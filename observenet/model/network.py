@@ -200,11 +200,19 @@ class ObserveNet(nn.Module):
         input convolution at about half their time in the default layout.
         """
         b, t, h, w = past_grids.shape
-        s, n = SPACE_TO_DEPTH, SPACE_TO_DEPTH ** 2
-        grids = space_to_depth(past_grids.reshape(b * t, 1, h, w), s)  # (B*T, s*s, H/4, W/4)
+        s = SPACE_TO_DEPTH
+        return self.encode_blocks(space_to_depth(past_grids.reshape(b * t, 1, h, w), s),
+                                  space_to_depth(route.unsqueeze(1), s), past_states)
+
+    def encode_blocks(self, grid_blocks: torch.Tensor, route_blocks: torch.Tensor,
+                      past_states: torch.Tensor) -> torch.Tensor:
+        """``encode`` after the space-to-depth of its grids and route:
+        (B*T, s*s, H/4, W/4), (B, s*s, H/4, W/4), (B, T, 4) -> (B*T, c2, H/8, W/8)."""
+        b, t = past_states.shape[:2]
+        n = SPACE_TO_DEPTH ** 2
         weight = self.enc1.weight  # (c1, 2 s*s, 3, 3): the grid's s*s input channels, then the route's
-        x = F.conv2d(grids, weight[:, :n], padding=1)
-        from_route = F.conv2d(space_to_depth(route.unsqueeze(1), s), weight[:, n:], self.enc1.bias, padding=1)
+        x = F.conv2d(grid_blocks, weight[:, :n], padding=1)
+        from_route = F.conv2d(route_blocks, weight[:, n:], self.enc1.bias, padding=1)
         x = F.relu(x.unflatten(0, (b, t)) + from_route.unsqueeze(1), inplace=True).flatten(0, 1)
         x = self.enc2(x.contiguous(memory_format=torch.channels_last))
         x = x + self.enc_state(past_states.reshape(b * t, 4) / self.state_scale)[:, :, None, None]
@@ -220,26 +228,8 @@ class ObserveNet(nn.Module):
             raise ValueError(f"past_grids has shape {tuple(past_grids.shape)}; this ObserveNet expects "
                              f"(B, {cfg.tau_i}, {cfg.grid_cells}, {cfg.grid_cells})")
         feats = self.encode(past_grids, route, past_states).unflatten(0, (b, t))  # (B, T, c2, H/8, W/8)
-        ch = cfg.hidden_channels
-        if cfg.core == "convgru":
-            core_map = self.core.scan(feats)
-        else:
-            hid = feats.new_zeros(b, ch * 8)
-            squeezed = self.core_squeeze(feats.flatten(0, 1))  # (B*T, GRU_SQUEEZE, H/8, W/8)
-            x = self.core_in(squeezed.reshape(b, t, -1))  # (B, T, ch*8)
-            for i in range(t):
-                hid = self.core(x[:, i], hid)
-            core_map = F.relu(self.core_expand(self.core_out(hid).reshape(b, GRU_SQUEEZE, self.low, self.low)))
-        last = feats[:, -1]
-        joint = torch.cat([core_map, last], 1)  # (B, ch + c2, H/8, W/8)
-        # the state head stays float32 under a bfloat16 autocast: an 8-bit mantissa would round
-        # a predicted position 60 m ahead to 0.25 m
-        with torch.autocast(past_grids.device.type, enabled=False):
-            pooled = torch.cat([joint.float().mean((2, 3)),
-                                past_states.float().reshape(b, -1) / self.state_scale.repeat(t)], 1)
-            states = self.state_out(self.state_trunk(pooled)).reshape(b, cfg.horizon_frames, 4)
-            # predicted positions relative to the anchor (the origin), v and phi as they are
-            states = states * self.state_scale
+        joint = self.joint_features(feats)
+        states = self.predict_states(joint, past_states)
         if cfg.next_state_only:
             return None, states
         k = cfg.horizon_frames
@@ -261,6 +251,34 @@ class ObserveNet(nn.Module):
         if cfg.motion_prior:
             logits = logits.addcmul_((2 * self.prior_gain).view(1, k, 1, 1), motion_prior)
         return logits, states
+
+    def joint_features(self, feats: torch.Tensor) -> torch.Tensor:
+        """(B, T, c2, H/8, W/8) per-frame features -> (B, ch + c2, H/8, W/8): the recurrent core's
+        last hidden map beside the newest frame's features, what every branch starts from."""
+        b, t = feats.shape[:2]
+        ch = self.config.hidden_channels
+        if self.config.core == "convgru":
+            core_map = self.core.scan(feats)
+        else:
+            hid = feats.new_zeros(b, ch * 8)
+            squeezed = self.core_squeeze(feats.flatten(0, 1))  # (B*T, GRU_SQUEEZE, H/8, W/8)
+            x = self.core_in(squeezed.reshape(b, t, -1))  # (B, T, ch*8)
+            for i in range(t):
+                hid = self.core(x[:, i], hid)
+            core_map = F.relu(self.core_expand(self.core_out(hid).reshape(b, GRU_SQUEEZE, self.low, self.low)))
+        return torch.cat([core_map, feats[:, -1]], 1)
+
+    def predict_states(self, joint: torch.Tensor, past_states: torch.Tensor) -> torch.Tensor:
+        """(B, ch + c2, H/8, W/8), (B, T, 4) -> (B, K, 4) future ``[x_m, y_m, v_mps, phi_rad]``."""
+        b, t = past_states.shape[:2]
+        # the state head stays float32 under a bfloat16 autocast: an 8-bit mantissa would round
+        # a predicted position 60 m ahead to 0.25 m
+        with torch.autocast(joint.device.type, enabled=False):
+            pooled = torch.cat([joint.float().mean((2, 3)),
+                                past_states.float().reshape(b, -1) / self.state_scale.repeat(t)], 1)
+            states = self.state_out(self.state_trunk(pooled)).reshape(b, self.config.horizon_frames, 4)
+            # predicted positions relative to the anchor (the origin), v and phi as they are
+            return states * self.state_scale
 
     def _branch_up(self, y: torch.Tensor, motion_prior: torch.Tensor | None = None) -> torch.Tensor:
         """relu(branch_up(y)), each branch's maps followed by its share of

@@ -24,7 +24,7 @@ from torch.nn import functional as F
 from ..data.dataset import frame_stride, horizon_frames, to_frame
 from ..perception import GridSpec, rasterise_route
 from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
-from ..precision import PREDICT_PRECISIONS
+from ..precision import PREDICT_BACKENDS, PREDICT_PRECISIONS
 from ..perception.motion import FLOWS, constant_velocity
 from .network import ObserveNet, ObserveNetConfig, STATE_SCALE, count_parameters
 
@@ -94,6 +94,7 @@ class ObserveNetModule(L.LightningModule):
         self.run_dir: Path | None = None  # where test metrics and plots go (train() sets it)
         self._acc: dict[str, StepAccumulator] = {}
         self._example: dict | None = None
+        self._onnx: tuple | None = None  # (parameter versions, OnnxForward) of predict's onnxruntime backend
 
     # -- the network -----------------------------------------------------------------------
     def forward(self, past_grids, route, past_states, motion_prior=None):
@@ -294,8 +295,8 @@ class ObserveNetModule(L.LightningModule):
 
     # -- the closed loop -------------------------------------------------------------------
     @torch.inference_mode()  # no autograd bookkeeping at all: ~1 ms of the ~11 ms forward
-    def predict(self, memory, route_xy_world, *, precision: str = "32",
-                prior_flow: str | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+    def predict(self, memory, route_xy_world, *, precision: str = "32", prior_flow: str | None = None,
+                backend: str = "torch") -> tuple[np.ndarray | None, np.ndarray]:
         """One prediction from an ``AugmentedMemory`` holding ``tau_i`` frames.
 
         route_xy_world: (N, 2) world-frame reference route (or a ``Route``).
@@ -304,12 +305,21 @@ class ObserveNetModule(L.LightningModule):
         prior_flow: the motion prior's flow (``motion.FLOWS``) in place of the one the model was
         trained with (None: that one); the prior is an input, not a weight, and the README's
         training section measures what a swap costs ("dis" for a Farneback-trained model: nothing).
+        backend: "torch" (the eager forward), or "onnxruntime": the same forward exported to ONNX
+        (``model.export``) and run by ONNX Runtime on ``torch.get_num_threads()`` threads, float32
+        only, about half the time for one window on one thread; the export (about 10 s) is kept
+        until the parameters change.
         Returns (grids (K, H, W) float32 occupancy probabilities, or None with
         ``next_state_only``; states (K, 4) float32 ``[x, y, v, phi]``), both in the ego frame
         of the newest frame in memory, for t + frame_dt_s .. t + K frame_dt_s.
         """
         if precision not in PREDICT_PRECISIONS:
             raise ValueError(f"predict precision={precision!r}; choose from {', '.join(PREDICT_PRECISIONS)}")
+        if backend not in PREDICT_BACKENDS:
+            raise ValueError(f"predict backend={backend!r}; choose from {', '.join(PREDICT_BACKENDS)}")
+        if backend == "onnxruntime" and (precision != "32" or self.device.type != "cpu"):
+            raise ValueError(f"predict backend='onnxruntime' runs float32 on the CPU; got precision={precision!r} "
+                             f"on {self.device.type} (use backend='torch')")
         if prior_flow is not None and prior_flow not in FLOWS:
             raise ValueError(f"predict prior_flow={prior_flow!r}; choose from {', '.join(FLOWS)}")
         if not memory.ready:
@@ -323,14 +333,19 @@ class ObserveNetModule(L.LightningModule):
         grids = memory.frames_in(spec=self.grid).astype(np.float32)
         states = to_frame(np.asarray(states_w, np.float64), anchor).astype(np.float32)
         route = rasterise_route(route_xy_world, anchor, self.grid).astype(np.float32)
+        prior = None
+        if self.net_config.motion_prior and not self.net_config.next_state_only:
+            prior = constant_velocity(grids, self.k, prior_flow or self.net_config.prior_flow).astype(np.float32)[None]
+        if backend == "onnxruntime":
+            logits, pred = self.onnx_forward()(grids[None], route[None], states[None], prior)
+            prob = None if logits is None else torch.from_numpy(logits[0]).sigmoid_().numpy()  # ours to overwrite
+            return prob, pred[0]
         was_training = self.training
         if was_training:  # eval() walks every submodule: ~0.2 ms, so only when needed
             self.eval()
         dev = self.device
-        prior = None
-        if self.net_config.motion_prior and not self.net_config.next_state_only:
-            flow = prior_flow or self.net_config.prior_flow
-            prior = torch.from_numpy(constant_velocity(grids, self.k, flow).astype(np.float32))[None].to(dev)
+        if prior is not None:
+            prior = torch.from_numpy(prior).to(dev)
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
             logits, pred = self(torch.from_numpy(grids)[None].to(dev), torch.from_numpy(route)[None].to(dev),
                                 torch.from_numpy(states)[None].to(dev), prior)
@@ -338,6 +353,17 @@ class ObserveNetModule(L.LightningModule):
             self.train()
         prob = None if logits is None else logits[0].float().sigmoid_().cpu().numpy()  # logits: ours to overwrite
         return prob, pred[0].cpu().numpy()
+
+    def onnx_forward(self):
+        """``predict``'s onnxruntime forward (``model.export.OnnxForward``) of the current weights:
+        exported again (about 10 s) only when a parameter has changed since, e.g. by an optimizer
+        step or ``load_state_dict`` (both bump the tensors' version counters)."""
+        from .export import OnnxForward
+
+        key = (id(self.net),) + tuple(p._version for p in self.net.parameters())
+        if self._onnx is None or self._onnx[0] != key:
+            self._onnx = (key, OnnxForward(self.net, threads=torch.get_num_threads()))
+        return self._onnx[1]
 
     # -- loading with checks ------------------------------------------------------------------
     @classmethod
