@@ -1,6 +1,8 @@
 """ObserveNet exported to ONNX (``observenet.model.export``) and ``predict(backend="onnxruntime")``:
 the same numbers as the eager forward, for every variant of the network."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -82,6 +84,8 @@ def test_predict_with_onnxruntime_is_predict_with_torch_and_follows_the_weights(
     np.testing.assert_allclose(fast_states, states, atol=1e-4)
     session = module.onnx_forward()
     assert module.onnx_forward() is session  # unchanged weights: no second export
+    twin = copy.deepcopy(module)  # the session stays behind; the copy exports its own
+    assert twin._onnx is None and module._onnx[1] is session
     # an optimizer step changes the weights: the next predict exports them again
     opt = torch.optim.Adam(module.parameters(), lr=1e-2)
     rng = np.random.default_rng(2)

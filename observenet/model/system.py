@@ -354,6 +354,13 @@ class ObserveNetModule(L.LightningModule):
         prob = None if logits is None else logits[0].float().sigmoid_().cpu().numpy()  # logits: ours to overwrite
         return prob, pred[0].cpu().numpy()
 
+    def __getstate__(self) -> dict:
+        # an InferenceSession cannot be pickled or deep-copied (DDP spawn, copy.deepcopy): the
+        # copy exports its own when its predict first asks for one
+        state = super().__getstate__()
+        state["_onnx"] = None
+        return state
+
     def onnx_forward(self):
         """``predict``'s onnxruntime forward (``model.export.OnnxForward``) of the current weights:
         exported again (about 10 s) only when a parameter has changed since, e.g. by an optimizer
