@@ -79,6 +79,7 @@ def test_predict_with_onnxruntime_is_predict_with_torch_and_follows_the_weights(
     memory, route = turning_memory()
     grids, states = module.predict(memory, route)
     fast_grids, fast_states = module.predict(memory, route, backend="onnxruntime")
+    assert module.training and module.net.training  # the export left the module's mode as it was
     assert fast_grids.dtype == np.float32 and fast_grids.shape == grids.shape
     np.testing.assert_allclose(fast_grids, grids, atol=1e-5)
     np.testing.assert_allclose(fast_states, states, atol=1e-4)

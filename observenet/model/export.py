@@ -106,7 +106,9 @@ def export_onnx(net: ObserveNet) -> bytes:
     if cfg.motion_prior and not cfg.next_state_only:
         args.append(torch.zeros(1, k, cells, cells))
     outputs = ["states"] if cfg.next_state_only else ["grid_logits", "states"]
-    form = ExportForm(net).eval()
+    form = ExportForm(net)
+    was_training = net.training
+    form.eval()  # the net with it: a module in training (the closed-loop callback) gets its mode back
     buffer = io.BytesIO()
     exporter_log = logging.getLogger("torch.onnx")
     level = exporter_log.level
@@ -120,6 +122,7 @@ def export_onnx(net: ObserveNet) -> bytes:
                 custom_translation_table={torch.ops.aten.pixel_unshuffle.default: _space_to_depth_one_channel})
     finally:
         exporter_log.setLevel(level)
+        net.train(was_training)
     program.save(buffer)
     return buffer.getvalue()
 
