@@ -240,6 +240,8 @@ class ObserveNetDriver(_ClosedLoopDriver):
             self.predict_kwargs["prior_flow"] = predict_prior_flow
         if predict_backend != "torch":
             self.predict_kwargs["backend"] = predict_backend
+            if hasattr(module, "onnx_forward"):  # the export (seconds) now, not in the first tick's time
+                module.onnx_forward()
         self.temporal = TemporalPlanner(temporal, self.dwa)
         self.ekf = AckermannEKF(ekf, self.limits)
         self.profiler = SpeedProfiler(profile, self.limits) if profile is not None else SpeedProfiler(limits=self.limits)

@@ -80,6 +80,7 @@ def test_observenet_driver_passes_its_prior_flow_and_backend_to_predict(flow, ba
 
     module.predict = predict
     driver = ObserveNetDriver(module, predict_prior_flow=flow, predict_backend=backend, **UNTIMED)
+    assert (module._onnx is not None) == (backend == "onnxruntime")  # exported before the first tick
     drive(scenarios.build("overtake", 0), driver, 21)
     want = {"precision": "32"}
     if flow is not None:
