@@ -56,11 +56,8 @@ class ExportForm(nn.Module):
             # convolution's (in = k*cb + c, out/groups = 1, i, j) kernel
             w_out = net.branch_out.weight.reshape(k, s, s, cb).permute(0, 3, 1, 2)
             self.register_buffer("w_out", w_out.reshape(k * cb, 1, s, s).clone())
-            offset = net.skip_bias - net.skip_gain
-            if cfg.motion_prior:
-                offset = offset - net.prior_gain
             sub_pixel_bias = net.branch_out.bias.reshape(k, s, s).repeat(1, cells // s, cells // s)
-            self.register_buffer("offset_map", (sub_pixel_bias + offset.view(k, 1, 1)).unsqueeze(0).clone())
+            self.register_buffer("offset_map", (sub_pixel_bias + net.skip_offset().view(k, 1, 1)).unsqueeze(0))
             self.register_buffer("skip_scale", (2 * net.skip_gain).view(1, k, 1, 1).clone())
             self.register_buffer("prior_scale", (2 * net.prior_gain).view(1, k, 1, 1).clone()
                                  if cfg.motion_prior else None)

@@ -244,13 +244,16 @@ class ObserveNet(nn.Module):
         logits = depth_to_space(y.flatten(0, 1), SPACE_TO_DEPTH).reshape(b, k, h, w)
         # + skip_gain (2 I^t - 1) + skip_bias [+ prior_gain (2 C - 1)], with the constants gathered
         newest = past_grids[:, -1:]  # (B, 1, H, W)
-        offset = self.skip_bias - self.skip_gain
-        if cfg.motion_prior:
-            offset = offset - self.prior_gain
-        logits = logits.add_(offset.view(1, k, 1, 1)).addcmul_((2 * self.skip_gain).view(1, k, 1, 1), newest)
+        logits = logits.add_(self.skip_offset().view(1, k, 1, 1)).addcmul_((2 * self.skip_gain).view(1, k, 1, 1), newest)
         if cfg.motion_prior:
             logits = logits.addcmul_((2 * self.prior_gain).view(1, k, 1, 1), motion_prior)
         return logits, states
+
+    def skip_offset(self) -> torch.Tensor:
+        """(K,) the skips' constant: ``skip_bias - skip_gain [- prior_gain]``, what
+        ``skip_gain (2 I - 1) + skip_bias [+ prior_gain (2 C - 1)]`` adds beside its two products."""
+        offset = self.skip_bias - self.skip_gain
+        return offset - self.prior_gain if self.config.motion_prior else offset
 
     def joint_features(self, feats: torch.Tensor) -> torch.Tensor:
         """(B, T, c2, H/8, W/8) per-frame features -> (B, ch + c2, H/8, W/8): the recurrent core's
