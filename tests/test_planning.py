@@ -214,15 +214,33 @@ def test_dwa_beyond_the_kerb_may_drive_back_but_not_further_out():
 
 def test_dwa_at_the_kerb_heading_out_may_still_stop_or_turn_back():
     # Body edge on the 3.75 m kerb, heading 0.25 rad outward at 1 m/s: even stopping moves the
-    # body a few mm further out, so without the tolerance every candidate is off the road.
+    # body a few mm further out, so with the kerb where it is every candidate is off the road.
     start = np.array([0.0, -(3.75 - LIM.width_m / 2), 1.0, -0.25])
     grid = np.zeros(SPEC.shape, np.uint8)
-    strict = DWAPlanner(DWAConfig(escape_tolerance_m=0.0)).plan(start, grid, straight_path())
-    assert strict.fallback and strict.n_feasible == 0
+    y_all = DWAPlanner().plan(start, grid, straight_path()).candidates[:, DWAPlanner()._path_idx, 1]
+    assert ((y_all - LIM.width_m / 2).min(axis=1) < -3.75).all()
     res = DWAPlanner().plan(start, grid, straight_path())
     assert not res.fallback
     y = res.candidates[res.feasible][:, DWAPlanner()._path_idx, 1] - LIM.width_m / 2
-    assert y.min() >= -3.75 - DWAConfig().escape_tolerance_m - 1e-6
+    excursion = LIM.wheelbase_m / math.tan(LIM.max_steer_rad) * (1 - math.cos(0.25))  # a turn back needs it
+    assert y.min() >= -3.75 - DWAConfig().escape_tolerance_m - excursion - 1e-6
+
+
+def test_dwa_stopped_beyond_the_kerb_heading_out_can_drive_back():
+    # rear_passby: the ego stopped 3.9 m right of its path, heading 0.31 rad toward the
+    # roadside. Every forward way back first moves the body further out, by up to
+    # R_min (1 - cos 0.31) = 0.23 m: with the bare 0.1 m tolerance only standing still was
+    # feasible, and the ego stood there until the episode timed out.
+    start = np.array([0.0, -3.93, 0.0, -0.31])
+    res = DWAPlanner().plan(start, np.zeros(SPEC.shape, np.uint8), straight_path())
+    assert not res.fallback and res.v_target_mps > 0 and res.delta_target_rad > 0.2
+    r_min = LIM.wheelbase_m / math.tan(LIM.max_steer_rad)
+    y = res.candidates[res.feasible][:, DWAPlanner()._path_idx, 1]
+    assert y.min() >= -3.93 - DWAConfig().escape_tolerance_m - r_min * (1 - math.cos(0.31)) - 1e-6
+    # Heading back toward the road, the tolerance is the bare one.
+    back = DWAPlanner().plan(np.array([0.0, -3.93, 0.0, 0.31]), np.zeros(SPEC.shape, np.uint8), straight_path())
+    y = back.candidates[back.feasible][:, DWAPlanner()._path_idx, 1]
+    assert y.min() >= -3.93 - DWAConfig().escape_tolerance_m - 1e-6
 
 
 def test_dwa_closer_than_the_margin_to_a_wall_drives_on_without_getting_closer():
@@ -428,6 +446,49 @@ def test_predicted_states_decide_which_side_to_pass(side):
     assert np.all(side * res.frames[:, 1] > -0.1)  # never on the other side
 
 
+def test_reachable_keeps_a_moving_car_and_the_border_and_nothing_else():
+    from observenet.planning.temporal import reachable
+
+    oldest = rasterise_footprints(box(30.0, 2.0, math.pi)[None], (0, 0, 0), SPEC) == 0  # free masks
+    newest = rasterise_footprints(box(26.0, 2.0, math.pi)[None], (0, 0, 0), SPEC) == 0  # 2 m/s over 2 s
+    times = 0.5 * np.arange(1, 11)
+    reach = reachable(oldest, newest, times, 10.0, 2.0, SPEC)
+    assert reach.shape == (10,) + SPEC.shape
+    for k, t in enumerate(times):  # the car's future cells, coming at the ego at 10 m/s
+        cells = rasterise_footprints(box(26.0 - 10.0 * t, 2.0, math.pi)[None], (0, 0, 0), SPEC).astype(bool)
+        assert reach[k][cells].all()
+    r, c = SPEC.xy_to_cell(np.array([[-30.0, -20.0]]))  # 32 m from the car, 21 m from the border
+    assert not reach[:3, r[0], c[0]].any() and reach[-1, r[0], c[0]]  # out of reach for 1.5 s
+    assert reach[:, 0, :].all() and reach[:, :, -1].all()  # something may drive in from outside
+    # A static wall (in both frames) is not a source: only the border is.
+    wall = np.ones(SPEC.shape, bool)
+    wall[SPEC.xy_to_cell(np.stack([np.arange(-20.0, 20.0, 0.4), np.full(100, -4.0)], 1))] = False
+    r, c = SPEC.xy_to_cell(np.array([[0.0, -2.0]]))
+    assert not reachable(wall, wall, times, 10.0, 2.0, SPEC)[:9, r[0], c[0]].any()  # 51 m from the border
+
+
+def test_reach_gate_lets_a_stopped_ego_drive_through_a_phantom_car():
+    from observenet.planning.temporal import TemporalConfig
+
+    # Nothing observed but a roadside wall; the network draws a car 8 m ahead in each of its
+    # four frames (2 s), nearer the ego than anything observed moving or the border can get.
+    wall = np.zeros(SPEC.shape, np.uint8)
+    wall[SPEC.xy_to_cell(np.stack([np.arange(-40.0, 40.0, 0.4), np.full(200, -5.0)], 1))] = 1
+    phantom = np.maximum(rasterise_footprints(box(8.0, 0.0, 0.0)[None], (0, 0, 0), SPEC), wall)
+    pred = np.stack([phantom] * 4).astype(np.float32)
+    past = np.stack([wall] * 5)
+    gated = TemporalPlanner().plan(pred, straight_path(), 0.5, state=0.0, delta_rad=0.0, past_grids=past)
+    raw = TemporalPlanner(TemporalConfig(reach_speed_mps=None)).plan(pred, straight_path(), 0.5, state=0.0,
+                                                                     delta_rad=0.0, past_grids=past)
+    assert raw.frames[-1, 0] < 1.0  # stands behind the phantom
+    assert gated.frames[-1, 0] > 3.0 and gated.n_fallback == 0
+    # A car really seen moving (it came 3 m closer over the memory) is kept in its frames.
+    moved = rasterise_footprints(box(11.0, 0.0, 0.0)[None], (0, 0, 0), SPEC)
+    seen = np.stack([np.maximum(moved, wall)] + [wall] * 3 + [phantom])
+    kept = TemporalPlanner().plan(pred, straight_path(), 0.5, state=0.0, delta_rad=0.0, past_grids=seen)
+    assert kept.frames[-1, 0] < 1.0
+
+
 def test_temporal_planner_without_predictions_is_plain_dwa():
     obstacle = box(20.0, 0.0, 0.0)
     grid = rasterise_footprints(obstacle[None], (0, 0, 0), SPEC)
@@ -522,6 +583,19 @@ def test_profile_honours_a_speed_cap_and_accelerates_at_the_limit():
     cap = np.full(50, 6.0)
     capped = SpeedProfiler().profile(xy, 0.0, v_cap_mps=cap)
     assert capped.feasible and capped.v_mps.max() <= 6.0 * (1 + 1e-3)
+
+
+def test_profile_follows_a_plan_that_starts_from_a_crawl():
+    # A plan speeding up from 0.1 m/s at 1 m/s^2, sampled every 0.1 s, its speeds the cap: the
+    # first samples lie centimetres apart, inside the first grid spacing. The profile must
+    # speed up with the plan (it held 0.1 m/s for seconds, and a stopped car never restarted).
+    t = np.arange(0.0, 5.01, 0.1)
+    v = 0.1 + 1.0 * t
+    xy = np.stack([0.1 * t + 0.5 * t ** 2, np.zeros_like(t)], -1)
+    pr = SpeedProfiler().profile(xy, 0.1, v_cap_mps=v)
+    assert pr.feasible
+    np.testing.assert_allclose(pr.to_trajectory().sample([0.5, 1.0, 2.0, 4.0]).v_mps, [0.6, 1.1, 2.1, 4.1], atol=0.05)
+    assert np.all(pr.v_mps <= np.interp(pr.s_m, xy[:, 0], v) + 1e-3)  # and not beyond the plan
 
 
 def test_profile_falls_back_when_the_bend_comes_too_fast():

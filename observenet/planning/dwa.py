@@ -633,18 +633,28 @@ class DWAPlanner:
 
     def _off_road(self, path: ReferencePath, start: np.ndarray, lateral: np.ndarray) -> np.ndarray:
         """(S, steps) True where the body is beyond a kerb at a path-cost step (``lateral``: the
-        signed offsets there); a start within ``escape_tolerance_m`` of a kerb or beyond it
-        moves that kerb out to the start minus the tolerance, so that stopping or driving back
-        stays feasible."""
-        cfg = self.config
-        hw = 0.5 * self.limits.width_m
-        tol = cfg.escape_tolerance_m
+        signed offsets there). A start within reach of a kerb or beyond it moves that kerb out
+        to the start, less ``escape_tolerance_m`` and less the excursion a forward turn back
+        needs, ``R_min (1 - cos psi)`` for a heading ``psi`` outward from the path's direction:
+        with only the tolerance a car that stopped on the shoulder heading outward had nothing
+        feasible but standing still (every way back first moves the body a little further out;
+        rear_passby, 0.23 m at 0.31 rad), and stood there until the episode timed out."""
+        cfg, lim = self.config, self.limits
+        hw = 0.5 * lim.width_m
         lat0 = float(path.distance(start[None, :2], signed=True)[0])
+        out_right, out_left = cfg.escape_tolerance_m, cfg.escape_tolerance_m
+        if len(path.s) > 1:
+            s0 = path.project(start[:2])
+            tangent = path.point_at(s0 + 1.0) - path.point_at(s0 - 1.0)
+            rel = (start[3] - math.atan2(tangent[1], tangent[0]) + math.pi) % (2 * math.pi) - math.pi
+            r_min = lim.wheelbase_m / math.tan(lim.max_steer_rad)
+            out_right += r_min * (1.0 - math.cos(min(max(-rel, 0.0), math.pi / 2)))
+            out_left += r_min * (1.0 - math.cos(min(max(rel, 0.0), math.pi / 2)))
         off = np.zeros(lateral.shape, bool)
         if cfg.road_right_m is not None:
-            off |= lateral - hw < min(-cfg.road_right_m, lat0 - hw - tol)
+            off |= lateral - hw < min(-cfg.road_right_m, lat0 - hw - out_right)
         if cfg.road_left_m is not None:
-            off |= lateral + hw > max(cfg.road_left_m, lat0 + hw + tol)
+            off |= lateral + hw > max(cfg.road_left_m, lat0 + hw + out_left)
         return off
 
     def _cost_terms(self, start, delta0, samples, states, path: ReferencePath, v_pref, min_clear,

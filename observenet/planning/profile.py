@@ -15,6 +15,12 @@ limit on x and y would bound neither the speed nor the acceleration of the car).
 TOPP-RA checks the velocity bound at its gridpoints only, so each gridpoint takes the smallest
 bound of the path vertices within one grid spacing of it: between two gridpoints ``v^2`` is
 linear in s (constant acceleration), hence below the bound at every vertex in between.
+``v_cap`` takes part only ahead of each gridpoint: it is the planner's intention, not a limit of
+the car, and a plan that speeds up from rest puts its low start speeds a few centimetres into
+the path, which the two-sided window spread over the whole first grid spacing (a third of a
+metre, 3 s at 0.1 m/s): the profile then held the start speed, the NMPC commanded it, and a car
+that had stopped never started again. Ahead-only, a cap rising as the plan accelerates (``v^2``
+linear in s) still bounds the interpolated speeds exactly.
 
 The start speed is the current speed; the end speed is free (a receding-horizon plan does not
 stop at its end), via the controllable set's final interval ``[0, v_bound(end)]``.
@@ -185,9 +191,10 @@ class SpeedProfiler:
             z = np.zeros(1)
             return Profile(z, z, np.full(1, v0), z, z, pts[:1], True, False,
                            "path shorter than 10 min_segment_m: nothing to profile")
-        bound = self.vertex_speed_bound(kappa, v_cap)
+        bound = self.vertex_speed_bound(kappa, None)
+        cap = None if v_cap is None else np.maximum(v_cap, _MIN_SPEED_BOUND_MPS)
         try:
-            grid, sd = self._toppra(s, bound, v0)
+            grid, sd = self._toppra(s, bound, v0, cap)
         except _Infeasible as exc:
             v = self._fallback_speeds(s, kappa, v_cap, v0)
             return self._finish(pts, s, kappa, v, False, True, str(exc))
@@ -197,15 +204,22 @@ class SpeedProfiler:
         return self._finish(pts, s, kappa, v, True, False, message)
 
     # -- internals --------------------------------------------------------------------------
-    def _toppra(self, s: np.ndarray, bound: np.ndarray, v0: float) -> tuple[np.ndarray, np.ndarray]:
-        """(gridpoints, speeds at them) or ``_Infeasible``."""
+    def _toppra(self, s: np.ndarray, bound: np.ndarray, v0: float,
+                cap: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(gridpoints, speeds at them) or ``_Infeasible``. bound: (M,) the car's speed bound
+        at the vertices; cap: (M,) the optional planner cap (module docstring)."""
         cfg, lim = self.config, self.limits
         length = float(s[-1])
         grid = np.linspace(0.0, length, cfg.n_gridpoints)
         h = grid[1] - grid[0]
         # Smallest vertex bound within one grid spacing of each gridpoint (module docstring).
-        near = np.abs(s[None, :] - grid[:, None]) <= h * (1 + 1e-9)
+        offset = s[None, :] - grid[:, None]
+        near = np.abs(offset) <= h * (1 + 1e-9)
         g_bound = np.minimum(np.where(near, bound[None, :], np.inf).min(axis=1), np.interp(grid, s, bound))
+        if cap is not None:  # the cap: ahead of each gridpoint only
+            ahead = (offset >= -1e-9) & (offset <= h * (1 + 1e-9))
+            g_bound = np.minimum(g_bound, np.minimum(np.where(ahead, cap[None, :], np.inf).min(axis=1),
+                                                     np.interp(grid, s, cap)))
         if v0 > g_bound[0] * (1 + 1e-6):
             raise _Infeasible(f"start speed {v0:.3f} m/s above the bound {g_bound[0]:.3f} m/s at the start")
         path = toppra.SplineInterpolator([0.0, length], [[0.0], [length]])  # q(s) = s

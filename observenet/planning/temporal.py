@@ -102,6 +102,16 @@ class TemporalConfig:
     # collided in 12/20; README, closed-loop section).
     offset_slow_fraction: float = 0.0
     offset_min_gain_m: float = 5.0
+    # Reachability gate on the predictions: an object cannot appear from nowhere, so a cell
+    # predicted occupied at t + tau counts only if something observed moving (occupied in the
+    # newest frame, free around it in the oldest) or the grid's border is within
+    # ``reach_speed_mps * tau + reach_margin_m`` of it. The network, trained on scenes that
+    # always have traffic, drew phantom cars on an empty road in front of a stopped ego
+    # (overtake, multi_vehicle), and the planner stood behind them until the episode timed out.
+    # Static cells are not sources (they stay static and are OR-ed in anyway), so a car that was
+    # standing still is gated until it has moved a cell. None: off (the predictions as they are).
+    reach_speed_mps: float | None = 17.0
+    reach_margin_m: float = 2.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.predicted_occupied_threshold < 1.0:
@@ -126,6 +136,10 @@ class TemporalConfig:
             raise ValueError(f"TemporalConfig.offset_slow_fraction must lie in [0, 1], got {self.offset_slow_fraction!r}")
         if not (math.isfinite(self.offset_min_gain_m) and self.offset_min_gain_m >= 0):
             raise ValueError(f"TemporalConfig.offset_min_gain_m must be >= 0 m, got {self.offset_min_gain_m!r}")
+        if self.reach_speed_mps is not None and not (math.isfinite(self.reach_speed_mps) and self.reach_speed_mps > 0):
+            raise ValueError(f"TemporalConfig.reach_speed_mps must be null or > 0 m/s, got {self.reach_speed_mps!r}")
+        if not (math.isfinite(self.reach_margin_m) and self.reach_margin_m >= 0):
+            raise ValueError(f"TemporalConfig.reach_margin_m must be >= 0 m, got {self.reach_margin_m!r}")
 
 
 @dataclass(frozen=True)
@@ -159,6 +173,32 @@ def steering_from_states(states: np.ndarray, wheelbase_m: float, max_steer_rad: 
         return 0.0
     dphi = float((z[-1, 3] - z[-2, 3] + np.pi) % (2 * np.pi) - np.pi)
     return float(np.clip(math.atan(wheelbase_m * dphi / ds), -max_steer_rad, max_steer_rad))
+
+
+def reachable(free_oldest: np.ndarray, free_newest: np.ndarray, times_s: np.ndarray, speed_mps: float,
+              margin_m: float, spec) -> np.ndarray:
+    """(K, H, W) cells that an object could occupy at each of ``times_s`` (K,): within
+    ``speed_mps * t + margin_m`` of a moving cell or of the grid's border.
+
+    free_oldest, free_newest: (H, W) free masks of the oldest and newest observed frames (the
+    same ego frame). Moving cells are occupied in the newest frame with no occupied cell within
+    one cell of them in the oldest: lidar flicker on a wall's edge is not motion, a car that
+    moved over the memory's span is."""
+    import cv2
+
+    res = spec.resolution_m
+    occ_old = np.ascontiguousarray(~free_oldest).view(np.uint8)
+    near_old = cv2.dilate(occ_old, np.ones((3, 3), np.uint8)).view(bool)
+    moving = ~free_newest & ~near_old
+    h, w = spec.shape
+    # distance (m) to the nearest moving cell, and to the border (objects entering the grid)
+    d = (cv2.distanceTransform(np.ascontiguousarray(~moving).view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * res
+         if moving.any() else np.full((h, w), np.inf, np.float32))
+    rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]
+    d_border = np.minimum(np.minimum(rows, h - 1 - rows), np.minimum(cols, w - 1 - cols)) * res
+    d = np.minimum(d, d_border.astype(np.float32))
+    reach = speed_mps * np.asarray(times_s, np.float64).reshape(-1) + margin_m
+    return d[None] <= reach[:, None, None].astype(np.float32)
 
 
 class TemporalPlanner:
@@ -234,6 +274,9 @@ class TemporalPlanner:
         times = []
         if past is not None:
             free_past = past.astype(np.float32, copy=False) <= thr_obs
+            if cfg.reach_speed_mps is not None and len(past) >= 2 and n_pred:
+                free_pred |= ~reachable(free_past[0], free_past[-1], (np.arange(n_pred) + 1) * dt_f,
+                                        cfg.reach_speed_mps, cfg.reach_margin_m, spec)
             if cfg.static_memory and len(past) >= cfg.static_min_frames:
                 free_pred &= free_past.any(axis=0)  # occupied in every observed frame: static
             # The newest observed frame anchors the field at its time; older ones only feed the
