@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from sim_pybullet.route import wrap_angle
+
 from ..dynamics import VehicleLimits, arc_rollout, ramp
 from ..perception.grid import GridSpec
 from .trajectory import Trajectory
@@ -643,11 +645,15 @@ class DWAPlanner:
         hw = 0.5 * lim.width_m
         lat0 = float(path.distance(start[None, :2], signed=True)[0])
         out_right, out_left = cfg.escape_tolerance_m, cfg.escape_tolerance_m
-        if len(path.s) > 1:
+        r_min = lim.wheelbase_m / math.tan(lim.max_steer_rad)
+        # The excursion is at most r_min: further inside the road it cannot move a kerb, and
+        # the heading is not needed (most calls).
+        near = ((cfg.road_right_m is not None and lat0 - hw - out_right - r_min < -cfg.road_right_m)
+                or (cfg.road_left_m is not None and lat0 + hw + out_left + r_min > cfg.road_left_m))
+        if near and len(path.s) > 1:
             s0 = path.project(start[:2])
             tangent = path.point_at(s0 + 1.0) - path.point_at(s0 - 1.0)
-            rel = (start[3] - math.atan2(tangent[1], tangent[0]) + math.pi) % (2 * math.pi) - math.pi
-            r_min = lim.wheelbase_m / math.tan(lim.max_steer_rad)
+            rel = float(wrap_angle(start[3] - math.atan2(tangent[1], tangent[0])))
             out_right += r_min * (1.0 - math.cos(min(max(-rel, 0.0), math.pi / 2)))
             out_left += r_min * (1.0 - math.cos(min(max(rel, 0.0), math.pi / 2)))
         off = np.zeros(lateral.shape, bool)

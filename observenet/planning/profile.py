@@ -157,14 +157,12 @@ class SpeedProfiler:
         c = self.config.max_speed_mps
         return self.limits.max_speed_mps if c is None else min(c, self.limits.max_speed_mps)
 
-    def vertex_speed_bound(self, kappa: np.ndarray, v_cap: np.ndarray | None) -> np.ndarray:
-        """(M,) speed bound at each vertex: v_max, v_cap and the lateral-acceleration bound."""
+    def vertex_speed_bound(self, kappa: np.ndarray) -> np.ndarray:
+        """(M,) the car's speed bound at each vertex: v_max and the lateral-acceleration bound
+        (a planner's cap is applied apart from it, see the module docstring)."""
         with np.errstate(divide="ignore"):
             lat = np.sqrt(self.config.max_lat_accel_mps2 / np.abs(kappa))
-        bound = np.minimum(self.v_max_mps, lat)
-        if v_cap is not None:
-            bound = np.minimum(bound, v_cap)
-        return np.maximum(bound, _MIN_SPEED_BOUND_MPS)
+        return np.maximum(np.minimum(self.v_max_mps, lat), _MIN_SPEED_BOUND_MPS)
 
     def profile(self, xy: np.ndarray, v0_mps: float, v_cap_mps: np.ndarray | None = None) -> Profile:
         """Time-parametrise the (N, 2) path from the speed ``v0_mps``.
@@ -191,7 +189,7 @@ class SpeedProfiler:
             z = np.zeros(1)
             return Profile(z, z, np.full(1, v0), z, z, pts[:1], True, False,
                            "path shorter than 10 min_segment_m: nothing to profile")
-        bound = self.vertex_speed_bound(kappa, None)
+        bound = self.vertex_speed_bound(kappa)
         cap = None if v_cap is None else np.maximum(v_cap, _MIN_SPEED_BOUND_MPS)
         try:
             grid, sd = self._toppra(s, bound, v0, cap)

@@ -46,6 +46,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from .dwa import DWAPlanner, DWAResult, ReferencePath, StatePrior, free_distance_field
@@ -184,16 +185,15 @@ def reachable(free_oldest: np.ndarray, free_newest: np.ndarray, times_s: np.ndar
     same ego frame). Moving cells are occupied in the newest frame with no occupied cell within
     one cell of them in the oldest: lidar flicker on a wall's edge is not motion, a car that
     moved over the memory's span is."""
-    import cv2
-
     res = spec.resolution_m
     occ_old = np.ascontiguousarray(~free_oldest).view(np.uint8)
     near_old = cv2.dilate(occ_old, np.ones((3, 3), np.uint8)).view(bool)
     moving = ~free_newest & ~near_old
     h, w = spec.shape
-    # distance (m) to the nearest moving cell, and to the border (objects entering the grid)
-    d = (cv2.distanceTransform(np.ascontiguousarray(~moving).view(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * res
-         if moving.any() else np.full((h, w), np.inf, np.float32))
+    # distance (m) between cell centres to the nearest moving cell (the field measures to its
+    # edge; its cap, the grid's diagonal, is beyond the border's distance below), and to the
+    # border (objects entering the grid)
+    d = free_distance_field(~moving, spec) + np.float32(res / 2)
     rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]
     d_border = np.minimum(np.minimum(rows, h - 1 - rows), np.minimum(cols, w - 1 - cols)) * res
     d = np.minimum(d, d_border.astype(np.float32))
