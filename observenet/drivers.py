@@ -334,6 +334,41 @@ class _GroundTruthFuture:
         return out, None
 
 
+class _ConstantVelocityFuture:
+    """``predict`` of the constant-velocity driver: every occupied cell of the newest observed
+    grid moved on by its optical flow between the two newest frames (the motion prior's and the
+    prediction metrics' ``const_vel`` baseline, ``perception.motion.constant_velocity``), no states."""
+
+    def __init__(self, tau_i: int, frame_dt_s: float, horizon_s: float, grid: GridSpec, flow: str):
+        from types import SimpleNamespace
+
+        from .perception.motion import FLOWS
+        if flow not in FLOWS:
+            raise ValueError(f"ConstantVelocityDriver flow={flow!r}; choose from {', '.join(FLOWS)}")
+        self.hparams = SimpleNamespace(tau_i=tau_i, frame_dt_s=frame_dt_s)
+        self.k = int(round(horizon_s / frame_dt_s))
+        self.grid = grid
+        self.flow = flow
+
+    def predict(self, memory, route, precision: str = "32"):  # numpy: precision does not apply
+        from .perception.motion import constant_velocity
+        return constant_velocity(memory.frames_in(spec=self.grid), self.k, self.flow).astype(np.float32), None
+
+
+class ConstantVelocityDriver(ObserveNetDriver):
+    """The temporal planner on constant-velocity predictions: ObserveNet Control with the network
+    replaced by the classic occupancy-forecasting baseline (no predicted states, so no EKF and
+    no state prior). Between DWA (no prediction) and the oracle (the true future), it shows how
+    much of ObserveNet Control's result comes from the learned prediction and how much from the
+    planner, and it needs no checkpoint."""
+
+    name = "const_vel"
+
+    def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
+                 grid: GridSpec = GridSpec(), flow: str = "farneback", **kwargs):
+        super().__init__(_ConstantVelocityFuture(tau_i, frame_dt_s, horizon_s, grid, flow), grid=grid, **kwargs)
+
+
 class OracleDriver(ObserveNetDriver):
     """The temporal planner on ground-truth future grids from the scripted traffic."""
 
@@ -348,4 +383,4 @@ class OracleDriver(ObserveNetDriver):
         self.module.scenario = scenario
 
 
-__all__ = ["DWADriver", "DriverStats", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "path_in_ego_frame"]
+__all__ = ["ConstantVelocityDriver", "DWADriver", "DriverStats", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "path_in_ego_frame"]

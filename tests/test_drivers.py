@@ -1,5 +1,6 @@
 """The closed-loop drivers in the PyBullet world: DWA + NMPC, ObserveNet Control (with an
-untrained network: the pipeline, not its skill), the next-state ablation and the oracle."""
+untrained network: the pipeline, not its skill), the next-state ablation, the constant-velocity
+baseline and the oracle."""
 
 import math
 
@@ -8,7 +9,8 @@ import pytest
 
 from observenet.control import NMPCConfig
 from observenet.data.generate import perception_ray_region
-from observenet.drivers import DWADriver, NextStateDriver, ObserveNetDriver, OracleDriver, path_in_ego_frame
+from observenet.drivers import (ConstantVelocityDriver, DWADriver, NextStateDriver, ObserveNetDriver, OracleDriver,
+                                path_in_ego_frame)
 from observenet.model import ObserveNetModule
 from observenet.perception import PerceptionConfig
 from sim_pybullet import scenarios
@@ -127,3 +129,37 @@ def test_oracle_drives_the_overtake_without_collision():
     assert log.collisions == 0 and log.static_collisions == 0
     assert math.isfinite(log.min_gap_m) and log.min_gap_m > 0.5
     assert log.completion > 0.85
+
+
+def test_constant_velocity_future_moves_a_seen_car_on_at_its_flow():
+    # a 3 x 5-cell car seen 2 columns further on in each 0.5 s frame, the
+    # ego standing still: its k-th predicted frame holds it 2k cells on, and nothing else
+    from observenet.memory import AugmentedMemory
+    from observenet.perception.grid import GridSpec
+
+    spec = GridSpec()
+    driver = ConstantVelocityDriver(horizon_s=2.0, grid=spec, **UNTIMED)
+    memory = AugmentedMemory(5, 0.5)
+    ticks = 5 * memory.stride
+    for i in range(ticks):
+        grid = np.zeros(spec.shape, np.uint8)
+        shift = 2 * (i // memory.stride)  # cells per frame, constant within a frame's ticks
+        grid[60:63, 40 + shift:45 + shift] = 1
+        memory.push(0.1 * i, grid, [0.0, 0.0, 0.0, 0.0])
+    grids, states = driver.module.predict(memory, np.zeros((2, 2)))
+    assert states is None and grids.shape == (4,) + spec.shape and grids.dtype == np.float32
+    last = 40 + 2 * ((ticks - 1) // memory.stride)
+    for k in range(1, 5):
+        expect = np.zeros(spec.shape, np.float32)
+        expect[60:63, last + 2 * k:last + 5 + 2 * k] = 1
+        assert np.array_equal(grids[k - 1], expect), k
+
+
+def test_constant_velocity_driver_plans_on_its_predictions_without_ekf():
+    driver = ConstantVelocityDriver(horizon_s=2.0, **UNTIMED)
+    log, a = drive(scenarios.build("overtake", 0), driver, 25)
+    assert driver.name == "const_vel" and log.collisions == 0
+    assert len(driver.stats.stage_ms["predict"]) == 5 and len(driver.stats.stage_ms["temporal"]) == 5
+    assert "ekf" not in driver.stats.stage_ms  # no predicted states to smooth
+    assert driver.last_prediction[0].shape[0] == 4 and driver.last_prediction[1] is None
+    assert_commands_within_limits(a, driver)

@@ -198,3 +198,11 @@ def test_evaluation_nmpc_is_bounded_by_iterations_unless_real_time():
     assert closed_loop.make_driver("dwa").nmpc.config.max_solve_time_s is None
     assert closed_loop.make_driver("oracle").nmpc.config.max_solve_time_s is None
     assert closed_loop.make_driver("dwa", real_time=True).nmpc.config.max_solve_time_s == 0.05
+
+
+def test_const_vel_driver_needs_no_checkpoint_and_takes_the_horizon_and_flow_asked_for():
+    EvalSpec(scenarios=("overtake",), drivers=("dwa", "const_vel")).check()  # no ckpt needed
+    default = closed_loop.make_driver("const_vel")
+    assert (default.name, default.module.k, default.module.flow) == ("const_vel", 10, "farneback")
+    asked = closed_loop.make_driver("const_vel", oracle_horizon_s=2.0, predict_prior_flow="dis")
+    assert (asked.module.k, asked.module.flow) == (4, "dis")

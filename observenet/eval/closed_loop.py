@@ -46,7 +46,9 @@ from sim_pybullet.rollout import EpisodeCsv, episode_stem
 
 # The drivers the evaluation can build, and whether each needs a trained ObserveNet.
 LEARNED_DRIVERS = ("observenet", "no_kalman", "next_state_only")
-DRIVERS = ("dwa", *LEARNED_DRIVERS, "oracle", "reference")
+DRIVERS = ("dwa", *LEARNED_DRIVERS, "const_vel", "oracle", "reference")
+# drivers without weights of their own that take a checkpoint's horizon, history and grid when given one
+REFERENCE_DRIVERS = ("const_vel", "oracle")
 CSV_COLUMNS_LEAD = ("scenario", "seed", "driver")
 CSV_COLUMNS_TAIL = ("end_reason", "duration_s", "wall_s", "rss_mb", "video", "error")
 
@@ -71,14 +73,14 @@ class EvalSpec:
     video: bool = False
     max_ticks: int | None = None
     lidar_noise_std_m: float = 0.02  # m, as in the dataset
-    oracle_horizon_s: float | None = None  # None: the checkpoint's horizon, else 5 s
+    oracle_horizon_s: float | None = None  # the oracle's and const_vel's; None: the checkpoint's horizon, else 5 s
     scenario_params: dict[str, Any] = field(default_factory=dict)  # builder keyword overrides
     # False: NMPC solves bounded by their iteration count only, so a loaded machine cannot
     # change the metrics (IPOPT's time limit turns a slow solve into a fallback); True: also by
     # NMPCConfig.max_solve_time_s of wall and CPU time, as a car's controller would be.
     real_time: bool = False
     predict_precision: str = "32"  # "bf16": ObserveNetModule.predict under a bfloat16 autocast
-    predict_prior_flow: str | None = None  # None: the checkpoint's motion-prior flow; else one of motion.FLOWS
+    predict_prior_flow: str | None = None  # None: the checkpoint's motion-prior flow (const_vel: its flow, else farneback); else one of motion.FLOWS
     predict_backend: str = "torch"  # "onnxruntime": ObserveNetModule.predict's ONNX Runtime forward (float32)
     module: Any = None
 
@@ -120,7 +122,7 @@ class EvalSpec:
                  f"drivers {learned} need a trained checkpoint: ckpt=<run dir>/checkpoints/last.ckpt "
                  f"(or evaluate drivers=[dwa,oracle] without one)")
             need(Path(self.ckpt).is_file(), "ckpt", self.ckpt, "no such file")
-        if self.ckpt is not None and self.module is None and need_model and (learned or "oracle" in self.drivers):
+        if self.ckpt is not None and self.module is None and need_model and (learned or set(REFERENCE_DRIVERS) & set(self.drivers)):
             # a corrupt or truncated file fails here, not as an error row in every episode
             from observenet.model.system import CheckpointMismatch, read_checkpoint_hparams
             try:
@@ -162,11 +164,14 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
         return d.DWADriver(**kw)
     if name == "reference":
         return ReferenceDriver()
-    if name == "oracle":
+    if name in REFERENCE_DRIVERS:
         hp = module.hparams if module is not None else None
         horizon = oracle_horizon_s or (float(hp.horizon_s) if hp is not None and not hp.next_state_only else 5.0)
         extra = {} if hp is None else {"tau_i": int(hp.tau_i), "frame_dt_s": float(hp.frame_dt_s)}
-        return d.OracleDriver(horizon_s=horizon, **extra, **kw)
+        if name == "oracle":
+            return d.OracleDriver(horizon_s=horizon, **extra, **kw)
+        flow = predict_prior_flow or (str(module.net_config.prior_flow) if hasattr(module, "net_config") else "farneback")
+        return d.ConstantVelocityDriver(horizon_s=horizon, flow=flow, **extra, **kw)
     if module is None:
         raise EvalConfigError(f"driver {name!r} needs a trained ObserveNet checkpoint (ckpt=)")
     kw["predict_precision"] = predict_precision
@@ -206,7 +211,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
     errors: list[str] = []
     try:
         module = spec.module
-        if module is None and driver_name in LEARNED_DRIVERS + ("oracle",) and spec.ckpt:
+        if module is None and driver_name in LEARNED_DRIVERS + REFERENCE_DRIVERS and spec.ckpt:
             module = _load_module(str(spec.ckpt))
         driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
                              predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow,
@@ -354,5 +359,5 @@ def scenario_list(name_or_names: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(SCENARIOS) if names == ["all"] else tuple(names)
 
 
-__all__ = ["DRIVERS", "EvalConfigError", "EvalSpec", "LEARNED_DRIVERS", "evaluate", "make_driver",
+__all__ = ["DRIVERS", "EvalConfigError", "EvalSpec", "LEARNED_DRIVERS", "REFERENCE_DRIVERS", "evaluate", "make_driver",
            "release_memory", "run_one", "scenario_list"]
