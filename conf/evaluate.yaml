@@ -24,6 +24,7 @@ real_time: false           # true: NMPC solves also cut at 50 ms of wall/CPU tim
 predict_precision: "32"      # "bf16": ObserveNet's forward under a bfloat16 autocast (1.3x faster on AMX CPUs)
 predict_prior_flow: null     # null: the checkpoint's motion-prior flow (const_vel: it, or farneback); dis: ~3 ms less per predict, same metrics (README)
 predict_backend: torch       # onnxruntime: the same forward by ONNX Runtime in about half the time (float32 only; README)
+temporal: {}                 # TemporalConfig overrides (the drivers that plan with it), e.g. +temporal.offset_slow_fraction=0.7
 
 hydra:
   run:

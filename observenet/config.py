@@ -158,6 +158,7 @@ class EvaluateConfig:
     predict_precision: str = "32"  # "bf16": ObserveNet's forward under a bfloat16 autocast (faster on AMX CPUs)
     predict_prior_flow: Optional[str] = None  # null: the checkpoint's motion-prior flow; dis: ~3 ms faster (README)
     predict_backend: str = "torch"  # onnxruntime: the forward by ONNX Runtime, about half its time (float32; README)
+    temporal: Dict[str, Any] = field(default_factory=dict)  # TemporalConfig overrides (checked by EvalSpec)
 
 
 @dataclass

@@ -133,6 +133,9 @@ VALUE_ROWS = [
     ("evaluate", ["max_ticks=0"], "max_ticks", 0, "null or >= 1"),
     ("evaluate", ["oracle_horizon_s=-1"], "oracle_horizon_s", -1.0, "null or > 0 s"),
     ("evaluate", ["lidar_noise_std_m=-1"], "lidar_noise_std_m", -1.0, "must be >= 0 m"),
+    ("evaluate", ["+temporal.offset_slow_fraction=2"], "temporal.offset_slow_fraction", 2, "must lie in [0, 1]"),
+    ("evaluate", ["+temporal.offset_slow=0.5"], "temporal.offset_slow", 0.5,
+     "not a TemporalConfig field; choose from alternatives, fallback,"),
     # python -m sim_pybullet.rollout
     ("rollout", ["scenario.name=nope"], "scenario", "nope", f"valid scenarios: all, {ALL_SCENARIOS}"),
     ("rollout", ["seeds=-4"], "seeds", -4, "an integer >= 1"),

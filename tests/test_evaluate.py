@@ -206,3 +206,12 @@ def test_const_vel_driver_needs_no_checkpoint_and_takes_the_horizon_and_flow_ask
     assert (default.name, default.module.k, default.module.flow) == ("const_vel", 10, "farneback")
     asked = closed_loop.make_driver("const_vel", oracle_horizon_s=2.0, predict_prior_flow="dis")
     assert (asked.module.k, asked.module.flow) == (4, "dis")
+
+
+def test_temporal_overrides_reach_every_planning_driver():
+    from observenet.planning import TemporalConfig
+
+    for name in ("oracle", "const_vel"):
+        driver = closed_loop.make_driver(name, temporal={"offset_slow_fraction": 0.7, "reach_speed_mps": None})
+        assert driver.temporal.config == TemporalConfig(offset_slow_fraction=0.7, reach_speed_mps=None)
+    assert closed_loop.make_driver("oracle").temporal.config == TemporalConfig()

@@ -82,6 +82,9 @@ class EvalSpec:
     predict_precision: str = "32"  # "bf16": ObserveNetModule.predict under a bfloat16 autocast
     predict_prior_flow: str | None = None  # None: the checkpoint's motion-prior flow (const_vel: its flow, else farneback); else one of motion.FLOWS
     predict_backend: str = "torch"  # "onnxruntime": ObserveNetModule.predict's ONNX Runtime forward (float32)
+    # TemporalConfig fields for every driver that plans with the temporal planner (all but dwa,
+    # next_state_only and reference), e.g. {"offset_slow_fraction": 0.7}; {}: its defaults
+    temporal: dict[str, Any] = field(default_factory=dict)
     module: Any = None
 
     def check(self, *, need_model: bool = True) -> None:
@@ -116,6 +119,7 @@ class EvalSpec:
 
         need(self.predict_prior_flow is None or self.predict_prior_flow in FLOWS, "predict_prior_flow",
              self.predict_prior_flow, f"null (the checkpoint's) or one of {', '.join(FLOWS)}")
+        temporal_config(self.temporal)
         learned = [d for d in self.drivers if d in LEARNED_DRIVERS]
         if learned and self.module is None and need_model:
             need(self.ckpt is not None, "ckpt", self.ckpt,
@@ -131,6 +135,26 @@ class EvalSpec:
                 raise EvalConfigError(f"ckpt={self.ckpt!r}: {exc}") from exc
         need(self.module is None or self.workers == 1, "workers", self.workers,
              "an in-memory module runs in this process: workers=1 (or pass ckpt=)")
+
+
+def temporal_config(overrides: dict[str, Any]):
+    """``TemporalConfig(**overrides)``, an unknown field or a bad value as an ``EvalConfigError``
+    naming ``temporal.<field>``."""
+    from dataclasses import fields
+
+    from observenet.planning import TemporalConfig
+
+    known = {f.name for f in fields(TemporalConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise EvalConfigError(f"temporal.{unknown[0]}={overrides[unknown[0]]!r}: not a TemporalConfig field; "
+                              f"choose from {', '.join(sorted(known))}")
+    for key, value in overrides.items():  # one at a time, so that the message names the key
+        try:
+            TemporalConfig(**{key: value})
+        except (TypeError, ValueError) as exc:
+            raise EvalConfigError(f"temporal.{key}={value!r}: {exc}") from exc
+    return TemporalConfig(**overrides)
 
 
 def _episodes(spec: EvalSpec) -> list[tuple[str, int, str]]:
@@ -149,10 +173,10 @@ def _load_module(ckpt: str):
 
 def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False,
                 predict_precision: str = "32", predict_prior_flow: str | None = None,
-                predict_backend: str = "torch"):
+                predict_backend: str = "torch", temporal: dict[str, Any] | None = None):
     """A fresh driver by registry name; ``module`` is the trained ObserveNetModule of the learned
     drivers (its grid, history and frame spacing set the drivers' own); ``real_time``,
-    ``predict_precision``, ``predict_prior_flow`` and ``predict_backend``: see ``EvalSpec``."""
+    ``predict_precision``, ``predict_prior_flow``, ``predict_backend`` and ``temporal``: see ``EvalSpec``."""
     from observenet import drivers as d
     from observenet.control import NMPCConfig
     from sim_pybullet.runner import ReferenceDriver
@@ -164,6 +188,8 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
         return d.DWADriver(**kw)
     if name == "reference":
         return ReferenceDriver()
+    if temporal:
+        kw["temporal"] = temporal_config(temporal)
     if name in REFERENCE_DRIVERS:
         hp = module.hparams if module is not None else None
         horizon = oracle_horizon_s or (float(hp.horizon_s) if hp is not None and not hp.next_state_only else 5.0)
@@ -215,7 +241,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
             module = _load_module(str(spec.ckpt))
         driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
                              predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow,
-                             predict_backend=spec.predict_backend)
+                             predict_backend=spec.predict_backend, temporal=spec.temporal)
         lidar = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
                             region=perception_ray_region(PerceptionConfig()))
         video = None
