@@ -10,7 +10,7 @@ defaults:
   - scenario: all          # conf/scenario/<name>.yaml: one scenario or all six
   - _self_
 
-drivers: [dwa, observenet] # dwa, observenet, no_kalman, next_state_only, const_vel, oracle, reference
+drivers: [dwa, observenet] # dwa, observenet, no_kalman, next_state_only, const_vel, oracle_cv, oracle, reference
 ckpt: null                 # a Lightning checkpoint of ObserveNetModule; only the learned drivers need it
 seeds: 20                  # per scenario
 first_seed: 0
@@ -19,7 +19,7 @@ workers: 1                 # parallel episode processes (each loads the checkpoi
 video: false               # an MP4 per episode: grid, predictions, candidates, plan, reference
 max_ticks: null            # cut every episode after this many 0.1 s ticks (smoke tests)
 lidar_noise_std_m: 0.02    # m, as in the dataset
-oracle_horizon_s: null     # s, the oracle's and const_vel's; null: the checkpoint's horizon, or 5 s without one
+oracle_horizon_s: null     # s, the oracles' and const_vel's; null: the checkpoint's horizon, or 5 s without one
 real_time: false           # true: NMPC solves also cut at 50 ms of wall/CPU time, as on a car (results then depend on load)
 predict_precision: "32"      # "bf16": ObserveNet's forward under a bfloat16 autocast (1.3x faster on AMX CPUs)
 predict_prior_flow: null     # null: the checkpoint's motion-prior flow (const_vel: it, or farneback); dis: ~3 ms less per predict, same metrics (README)

@@ -153,7 +153,7 @@ class EvaluateConfig:
     video: bool = False  # an MP4 per episode
     max_ticks: Optional[int] = None  # cut episodes short (smoke tests)
     lidar_noise_std_m: float = 0.02
-    oracle_horizon_s: Optional[float] = None  # the oracle's and const_vel's; null: the checkpoint's horizon, else 5 s
+    oracle_horizon_s: Optional[float] = None  # the oracles' and const_vel's; null: the checkpoint's horizon, else 5 s
     real_time: bool = False  # true: NMPC solves also bounded by wall/CPU time (results then depend on load)
     predict_precision: str = "32"  # "bf16": ObserveNet's forward under a bfloat16 autocast (faster on AMX CPUs)
     predict_prior_flow: Optional[str] = None  # null: the checkpoint's motion-prior flow; dis: ~3 ms faster (README)

@@ -309,26 +309,38 @@ class NextStateDriver(ObserveNetDriver):
 
 class _GroundTruthFuture:
     """``predict`` of the oracle: future grids rendered from the traffic's scripted future
-    (footprints at their planned positions), no states."""
+    (footprints at their planned positions), no states. ``causal=True`` (the ``oracle_cv``
+    driver): only the agents whose body is on the grid now, each carried on at its current speed
+    and heading: perfect perception, no knowledge of what the traffic will do or of what is out
+    of view."""
 
-    def __init__(self, tau_i: int, frame_dt_s: float, horizon_s: float, grid: GridSpec):
+    def __init__(self, tau_i: int, frame_dt_s: float, horizon_s: float, grid: GridSpec, causal: bool = False):
         from types import SimpleNamespace
         self.hparams = SimpleNamespace(tau_i=tau_i, frame_dt_s=frame_dt_s)
         self.k = int(round(horizon_s / frame_dt_s))
         self.grid = grid
+        self.causal = causal
         self.scenario = None
 
     def predict(self, memory, route, precision: str = "32"):  # exact: precision does not apply
         _, states, times = memory.frames()
         t_now, pose = float(times[-1]), np.asarray(states[-1], np.float64)[[0, 1, 3]]
-        taus = t_now + self.hparams.frame_dt_s * np.arange(1, self.k + 1)
+        ahead_s = self.hparams.frame_dt_s * np.arange(1, self.k + 1)
+        taus = t_now + ahead_s
         corners = np.zeros((self.k, 0, 4, 2))  # (K, agents, 4, 2) world-frame footprints
         for agent in self.scenario.traffic:  # a handful of agents
             st = agent.vehicle.state()
-            shift = agent.route.project(np.array([st.x_m, st.y_m])).s_m - float(agent.profile.distance(t_now))
-            pts = agent.planned_xy(taus, s0_m=shift)
-            heads = agent.route.heading_at(shift + agent.profile.distance(taus))
-            fp = np.stack([agent.vehicle.params.footprint(x, y, float(h)) for (x, y), h in zip(pts, heads)])
+            footprint = agent.vehicle.params.footprint
+            if self.causal:
+                if not rasterise_footprints(footprint(st.x_m, st.y_m, st.phi_rad)[None], pose, self.grid).any():
+                    continue  # out of view
+                pts = np.array([st.x_m, st.y_m]) + np.outer(st.v_mps * ahead_s, [np.cos(st.phi_rad), np.sin(st.phi_rad)])
+                heads = np.full(self.k, st.phi_rad)
+            else:
+                shift = agent.route.project(np.array([st.x_m, st.y_m])).s_m - float(agent.profile.distance(t_now))
+                pts = agent.planned_xy(taus, s0_m=shift)
+                heads = agent.route.heading_at(shift + agent.profile.distance(taus))
+            fp = np.stack([footprint(x, y, float(h)) for (x, y), h in zip(pts, heads)])
             corners = np.concatenate([corners, fp[:, None]], 1)
         out = np.stack([rasterise_footprints(c, pose, self.grid) for c in corners]).astype(np.float32)
         return out, None
@@ -383,4 +395,18 @@ class OracleDriver(ObserveNetDriver):
         self.module.scenario = scenario
 
 
-__all__ = ["ConstantVelocityDriver", "DWADriver", "DriverStats", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "path_in_ego_frame"]
+class CausalOracleDriver(OracleDriver):
+    """``oracle_cv``: the temporal planner on the traffic in view now (its true bodies, speeds
+    and headings) carried on at constant velocity. What a driver that perceives perfectly but
+    cannot know the traffic's intentions, or see beyond the grid, can do: where it collides
+    and the oracle does not, the scenario asks for foresight no causal predictor has."""
+
+    name = "oracle_cv"
+
+    def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
+                 grid: GridSpec = GridSpec(), **kwargs):
+        ObserveNetDriver.__init__(self, _GroundTruthFuture(tau_i, frame_dt_s, horizon_s, grid, causal=True),
+                                  grid=grid, **kwargs)
+
+
+__all__ = ["CausalOracleDriver", "ConstantVelocityDriver", "DWADriver", "DriverStats", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "path_in_ego_frame"]

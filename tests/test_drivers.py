@@ -163,3 +163,25 @@ def test_constant_velocity_driver_plans_on_its_predictions_without_ekf():
     assert "ekf" not in driver.stats.stage_ms  # no predicted states to smooth
     assert driver.last_prediction[0].shape[0] == 4 and driver.last_prediction[1] is None
     assert_commands_within_limits(a, driver)
+
+
+def test_causal_oracle_sees_only_the_traffic_in_view_and_carries_it_on_straight():
+    # opposite, seed 0, at 7.8 s: the oncoming car is ~75 m ahead, beyond the grid's 51 m (the
+    # grids are in the ego frame of now); the oracle draws where it will be in 5 s, 35 m ahead,
+    # the causal one nothing until it is in view
+    from observenet.drivers import CausalOracleDriver
+
+    oracle, causal = OracleDriver(horizon_s=5.0, **UNTIMED), CausalOracleDriver(horizon_s=5.0, **UNTIMED)
+    drive(scenarios.build("opposite", 0), oracle, 78)  # closing at ~18 m/s
+    drive(scenarios.build("opposite", 0), causal, 78)
+    assert causal.name == "oracle_cv"
+    seen_oracle, seen_causal = oracle.last_prediction[0], causal.last_prediction[0]
+    assert seen_oracle[-1].any() and not seen_causal.any()
+    # a car in view at constant velocity: its k-th frame is the first one moved on by k steps
+    drive(scenarios.build("opposite", 0), causal, 95)
+    grids = causal.last_prediction[0]
+    assert grids[0].any(), "the oncoming car is in view by 9.5 s"
+    rows0, cols0 = np.nonzero(grids[0])
+    rows4, cols4 = np.nonzero(grids[4])
+    shift = np.array([rows4.mean() - rows0.mean(), cols4.mean() - cols0.mean()])
+    assert 3.0 < np.hypot(*shift) * causal.grid.resolution_m < 4 * 12.0 * 0.5 + 1.0  # 4 frames at <= 12 m/s

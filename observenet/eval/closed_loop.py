@@ -46,9 +46,9 @@ from sim_pybullet.rollout import EpisodeCsv, episode_stem
 
 # The drivers the evaluation can build, and whether each needs a trained ObserveNet.
 LEARNED_DRIVERS = ("observenet", "no_kalman", "next_state_only")
-DRIVERS = ("dwa", *LEARNED_DRIVERS, "const_vel", "oracle", "reference")
+DRIVERS = ("dwa", *LEARNED_DRIVERS, "const_vel", "oracle_cv", "oracle", "reference")
 # drivers without weights of their own that take a checkpoint's horizon, history and grid when given one
-REFERENCE_DRIVERS = ("const_vel", "oracle")
+REFERENCE_DRIVERS = ("const_vel", "oracle_cv", "oracle")
 CSV_COLUMNS_LEAD = ("scenario", "seed", "driver")
 CSV_COLUMNS_TAIL = ("end_reason", "duration_s", "wall_s", "rss_mb", "video", "error")
 
@@ -73,7 +73,7 @@ class EvalSpec:
     video: bool = False
     max_ticks: int | None = None
     lidar_noise_std_m: float = 0.02  # m, as in the dataset
-    oracle_horizon_s: float | None = None  # the oracle's and const_vel's; None: the checkpoint's horizon, else 5 s
+    oracle_horizon_s: float | None = None  # the oracles' and const_vel's; None: the checkpoint's horizon, else 5 s
     scenario_params: dict[str, Any] = field(default_factory=dict)  # builder keyword overrides
     # False: NMPC solves bounded by their iteration count only, so a loaded machine cannot
     # change the metrics (IPOPT's time limit turns a slow solve into a fallback); True: also by
@@ -126,7 +126,8 @@ class EvalSpec:
                  f"drivers {learned} need a trained checkpoint: ckpt=<run dir>/checkpoints/last.ckpt "
                  f"(or evaluate drivers=[dwa,oracle] without one)")
             need(Path(self.ckpt).is_file(), "ckpt", self.ckpt, "no such file")
-        if self.ckpt is not None and self.module is None and need_model and (learned or set(REFERENCE_DRIVERS) & set(self.drivers)):
+        uses_ckpt = learned or set(REFERENCE_DRIVERS) & set(self.drivers)
+        if self.ckpt is not None and self.module is None and need_model and uses_ckpt:
             # a corrupt or truncated file fails here, not as an error row in every episode
             from observenet.model.system import CheckpointMismatch, read_checkpoint_hparams
             try:
@@ -196,6 +197,8 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
         extra = {} if hp is None else {"tau_i": int(hp.tau_i), "frame_dt_s": float(hp.frame_dt_s)}
         if name == "oracle":
             return d.OracleDriver(horizon_s=horizon, **extra, **kw)
+        if name == "oracle_cv":
+            return d.CausalOracleDriver(horizon_s=horizon, **extra, **kw)
         flow = predict_prior_flow or (str(module.net_config.prior_flow) if hasattr(module, "net_config") else "farneback")
         return d.ConstantVelocityDriver(horizon_s=horizon, flow=flow, **extra, **kw)
     if module is None:

@@ -43,10 +43,11 @@ FLOAT_COLUMNS = frozenset({"e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2", "
 META_COLUMNS = ("scenario", "seed", "driver", "end_reason", "video", "error")
 EXTRA_NUMERIC = ("duration_s", "wall_s")  # aggregated like metrics
 TICK_KEYS = ("tick_ms_median", "tick_ms_p95")  # aggregated as a median over episodes
-DRIVER_ORDER = ("dwa", "observenet", "no_kalman", "next_state_only", "const_vel", "oracle")
+DRIVER_ORDER = ("dwa", "observenet", "no_kalman", "next_state_only", "const_vel", "oracle_cv", "oracle")
 DRIVER_COLOURS = {"dwa": "#d62728", "observenet": "#1f5fbf", "no_kalman": "#ff7f0e",
-                  "next_state_only": "#9467bd", "const_vel": "#8c564b", "oracle": "#2ca02c", "reference": "#7f7f7f"}
-_OTHER_COLOURS = ("#e377c2", "#17becf", "#bcbd22", "#393b79", "#637939")
+                  "next_state_only": "#9467bd", "const_vel": "#8c564b", "oracle_cv": "#17becf", "oracle": "#2ca02c",
+                  "reference": "#7f7f7f"}
+_OTHER_COLOURS = ("#e377c2", "#bcbd22", "#393b79", "#637939")
 
 
 def _parse_generic(text: str) -> Any:
@@ -211,7 +212,7 @@ def _metric_columns(rows: Sequence[dict]) -> list[str]:
 
 def aggregate(rows: Sequence[dict]) -> list[dict[str, Any]]:
     """One row per (scenario, driver): scenarios in the order first seen, drivers in the order
-    dwa, observenet, no_kalman, next_state_only, const_vel, oracle, then others as first seen.
+    dwa, observenet, no_kalman, next_state_only, const_vel, oracle_cv, oracle, then others as first seen.
 
     Columns: scenario, driver, episodes (all rows), errors (rows with an error: excluded from
     every statistic), valid, seeds; collisions (N_C summed over the valid episodes),
