@@ -171,14 +171,19 @@ def test_causal_oracle_sees_only_the_traffic_in_view_and_carries_it_on_straight(
     # the causal one nothing until it is in view
     from observenet.drivers import CausalOracleDriver
 
-    oracle, causal = OracleDriver(horizon_s=5.0, **UNTIMED), CausalOracleDriver(horizon_s=5.0, **UNTIMED)
+    class Recording(CausalOracleDriver):
+        def _act(self, obs):
+            command = super()._act(obs)
+            self.drawn.append(self.last_prediction is not None and bool(self.last_prediction[0].any()))
+            return command
+
+    oracle, causal = OracleDriver(horizon_s=5.0, **UNTIMED), Recording(horizon_s=5.0, **UNTIMED)
+    causal.drawn = []
     drive(scenarios.build("opposite", 0), oracle, 78)  # closing at ~18 m/s
-    drive(scenarios.build("opposite", 0), causal, 78)
-    assert causal.name == "oracle_cv"
-    seen_oracle, seen_causal = oracle.last_prediction[0], causal.last_prediction[0]
-    assert seen_oracle[-1].any() and not seen_causal.any()
-    # a car in view at constant velocity: its k-th frame is the first one moved on by k steps
     drive(scenarios.build("opposite", 0), causal, 95)
+    assert causal.name == "oracle_cv"
+    assert oracle.last_prediction[0][-1].any() and not any(causal.drawn[:78])
+    # by 9.5 s the car is in view, carried on at constant velocity: frame k+4 is frame k moved 2 s on
     grids = causal.last_prediction[0]
     assert grids[0].any(), "the oncoming car is in view by 9.5 s"
     rows0, cols0 = np.nonzero(grids[0])
