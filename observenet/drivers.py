@@ -307,7 +307,18 @@ class NextStateDriver(ObserveNetDriver):
         return self.track(obs, plan)
 
 
-class _GroundTruthFuture:
+class _WeightlessPredictor:
+    """What the drivers without a network stand in for ``ObserveNetModule``: its ``hparams``
+    (``tau_i``, ``frame_dt_s``), ``K`` frames to predict and the grid."""
+
+    def __init__(self, tau_i: int, frame_dt_s: float, horizon_s: float, grid: GridSpec):
+        from types import SimpleNamespace
+        self.hparams = SimpleNamespace(tau_i=tau_i, frame_dt_s=frame_dt_s)
+        self.k = int(round(horizon_s / frame_dt_s))
+        self.grid = grid
+
+
+class _GroundTruthFuture(_WeightlessPredictor):
     """``predict`` of the oracle: future grids rendered from the traffic's scripted future
     (footprints at their planned positions), no states. ``causal=True`` (the ``oracle_cv``
     driver): only the agents whose body is on the grid now, each carried on at its current speed
@@ -315,10 +326,7 @@ class _GroundTruthFuture:
     of view."""
 
     def __init__(self, tau_i: int, frame_dt_s: float, horizon_s: float, grid: GridSpec, causal: bool = False):
-        from types import SimpleNamespace
-        self.hparams = SimpleNamespace(tau_i=tau_i, frame_dt_s=frame_dt_s)
-        self.k = int(round(horizon_s / frame_dt_s))
-        self.grid = grid
+        super().__init__(tau_i, frame_dt_s, horizon_s, grid)
         self.causal = causal
         self.scenario = None
 
@@ -346,20 +354,16 @@ class _GroundTruthFuture:
         return out, None
 
 
-class _ConstantVelocityFuture:
+class _ConstantVelocityFuture(_WeightlessPredictor):
     """``predict`` of the constant-velocity driver: every occupied cell of the newest observed
     grid moved on by its optical flow between the two newest frames (the motion prior's and the
     prediction metrics' ``const_vel`` baseline, ``perception.motion.constant_velocity``), no states."""
 
     def __init__(self, tau_i: int, frame_dt_s: float, horizon_s: float, grid: GridSpec, flow: str):
-        from types import SimpleNamespace
-
         from .perception.motion import FLOWS
         if flow not in FLOWS:
             raise ValueError(f"ConstantVelocityDriver flow={flow!r}; choose from {', '.join(FLOWS)}")
-        self.hparams = SimpleNamespace(tau_i=tau_i, frame_dt_s=frame_dt_s)
-        self.k = int(round(horizon_s / frame_dt_s))
-        self.grid = grid
+        super().__init__(tau_i, frame_dt_s, horizon_s, grid)
         self.flow = flow
 
     def predict(self, memory, route, precision: str = "32"):  # numpy: precision does not apply
@@ -385,10 +389,12 @@ class OracleDriver(ObserveNetDriver):
     """The temporal planner on ground-truth future grids from the scripted traffic."""
 
     name = "oracle"
+    causal = False  # True: only the traffic in view now, at constant velocity (CausalOracleDriver)
 
     def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
                  grid: GridSpec = GridSpec(), **kwargs):
-        super().__init__(_GroundTruthFuture(tau_i, frame_dt_s, horizon_s, grid), grid=grid, **kwargs)
+        super().__init__(_GroundTruthFuture(tau_i, frame_dt_s, horizon_s, grid, causal=self.causal),
+                         grid=grid, **kwargs)
 
     def reset(self, scenario) -> None:
         super().reset(scenario)
@@ -402,11 +408,8 @@ class CausalOracleDriver(OracleDriver):
     and the oracle does not, the scenario asks for foresight no causal predictor has."""
 
     name = "oracle_cv"
-
-    def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
-                 grid: GridSpec = GridSpec(), **kwargs):
-        ObserveNetDriver.__init__(self, _GroundTruthFuture(tau_i, frame_dt_s, horizon_s, grid, causal=True),
-                                  grid=grid, **kwargs)
+    causal = True
 
 
-__all__ = ["CausalOracleDriver", "ConstantVelocityDriver", "DWADriver", "DriverStats", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "path_in_ego_frame"]
+__all__ = ["CausalOracleDriver", "ConstantVelocityDriver", "DWADriver", "DriverStats", "NextStateDriver",
+           "ObserveNetDriver", "OracleDriver", "path_in_ego_frame"]
