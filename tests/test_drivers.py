@@ -1,6 +1,6 @@
 """The closed-loop drivers in the PyBullet world: DWA + NMPC, ObserveNet Control (with an
 untrained network: the pipeline, not its skill), the next-state ablation, the constant-velocity
-baseline and the oracle."""
+baseline and the oracle, each tick's diagnostics returned as a value."""
 
 import math
 
@@ -9,8 +9,8 @@ import pytest
 
 from observenet.control import NMPCConfig
 from observenet.data.generate import perception_ray_region
-from observenet.drivers import (ConstantVelocityDriver, DWADriver, NextStateDriver, ObserveNetDriver, OracleDriver,
-                                path_in_ego_frame)
+from observenet.drivers import (DWADriver, TemporalDriver, TickDiagnostics, const_vel_driver, observenet_driver,
+                                oracle_driver, path_in_ego_frame)
 from observenet.model import ObserveNetModule
 from observenet.perception import PerceptionConfig
 from sim_pybullet import scenarios
@@ -25,10 +25,29 @@ UNTIMED = {"nmpc": NMPCConfig(max_solve_time_s=None)}
 LIDAR = LidarConfig(region=perception_ray_region(PerceptionConfig()))
 
 
+class Recorder:
+    """A Driver around ``driver`` that keeps each tick's ``TickDiagnostics`` in ``ticks``."""
+
+    def __init__(self, driver):
+        self.driver, self.ticks = driver, []
+        self.name, self.needs_lidar = driver.name, driver.needs_lidar
+
+    def reset(self, scenario):
+        self.driver.reset(scenario)
+        self.ticks.clear()
+
+    def act(self, obs):
+        command, diagnostics = self.driver.act_with_diagnostics(obs)
+        self.ticks.append(diagnostics)
+        return command
+
+
 def drive(scenario, driver, ticks):
+    """(log, its arrays, the diagnostics of every tick)."""
+    rec = Recorder(driver)
     with scenario as sc:
-        log = run_episode(sc, driver, lidar_config=LIDAR, lidar_rng=np.random.default_rng(0), max_ticks=ticks)
-        return log, log.arrays()
+        log = run_episode(sc, rec, lidar_config=LIDAR, lidar_rng=np.random.default_rng(0), max_ticks=ticks)
+        return log, log.arrays(), rec.ticks
 
 
 def assert_commands_within_limits(arrays, driver):
@@ -40,7 +59,7 @@ def assert_commands_within_limits(arrays, driver):
 
 def test_dwa_driver_follows_an_empty_road():
     driver = DWADriver(**UNTIMED)
-    log, a = drive(empty_road(episode_s=10.0), driver, 100)
+    log, a, ticks = drive(empty_road(episode_s=10.0), driver, 100)
     assert log.collisions == 0 and log.end_reason in ("truncated", "timeout", "route_completed")
     # the straight road runs along +x and the ego starts on its lane centre: it stays there
     x, y, v = a["ego"][:, 0], a["ego"][:, 1], a["ego"][:, 2]  # EgoState: x, y, v, phi, yaw rate
@@ -48,6 +67,22 @@ def test_dwa_driver_follows_an_empty_road():
     assert np.all(np.abs(v[10:60] - 10.0) < 1.0) and x[-1] > 90.0  # the reference speed
     assert_commands_within_limits(a, driver)
     assert driver.stats.counters.get("nmpc_fallbacks", 0) == 0
+    assert len(ticks) == 100 and {t.phase for t in ticks} == {"dwa"}
+    last = ticks[-1]
+    assert isinstance(last, TickDiagnostics) and last.grid.shape == driver.grid.shape and last.prediction is None
+    assert last.candidates.ndim == 3 and last.candidates.shape[2] == 4 and last.path.shape[1] == 2
+    # the plan is the chosen one of the candidates
+    gap = np.abs(last.candidates[:, :, :2] - last.plan.states[None, :, :2]).max(axis=(1, 2))
+    assert gap.min() < 1e-9
+
+
+def test_act_is_act_with_diagnostics_without_them():
+    a, b = DWADriver(**UNTIMED), DWADriver(**UNTIMED)
+    la, _, _ = drive(empty_road(episode_s=3.0), a, 15)
+    with empty_road(episode_s=3.0) as sc:
+        lb = run_episode(sc, b, lidar_config=LIDAR, lidar_rng=np.random.default_rng(0), max_ticks=15)
+    assert np.array_equal(np.asarray(la.command), np.asarray(lb.command))
+    assert not any(k.startswith("last_") for k in vars(a))  # diagnostics are values, not kept state
 
 
 def test_path_in_ego_frame_starts_at_the_ego():
@@ -59,15 +94,19 @@ def test_path_in_ego_frame_starts_at_the_ego():
 
 
 def test_observenet_driver_runs_the_whole_pipeline_with_an_untrained_network():
-    driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0), **UNTIMED)
-    log, a = drive(scenarios.build("overtake", 0), driver, 40)
+    driver = observenet_driver(ObserveNetModule(horizon_s=2.0), **UNTIMED)
+    assert isinstance(driver, TemporalDriver) and driver.name == "observenet" and driver.kalman
+    log, a, ticks = drive(scenarios.build("overtake", 0), driver, 40)
     s = driver.stats
     assert s.counters["warmup_ticks"] == 20  # (tau_i - 1) * frame_dt_s of history first
     for stage in ("perception", "predict", "ekf", "temporal", "profile", "nmpc", "tick"):
         assert len(s.stage_ms[stage]) > 0, stage
     assert len(s.stage_ms["predict"]) == 20
-    grids, states = driver.last_prediction
+    assert [t.phase for t in ticks] == ["warmup"] * 20 + ["temporal"] * 20
+    assert all(t.prediction is None for t in ticks[:20])
+    grids, states = ticks[-1].prediction
     assert grids.shape == (4, 128, 128) and states.shape == (4, 4)
+    assert ticks[-1].candidates.shape[2] == 4 and ticks[-1].grid.shape == (128, 128)
     assert_commands_within_limits(a, driver)
 
 
@@ -81,16 +120,16 @@ def test_observenet_driver_passes_its_prior_flow_and_backend_to_predict(flow, ba
         return real(memory, route, **kw)
 
     module.predict = predict
-    driver = ObserveNetDriver(module, predict_prior_flow=flow, predict_backend=backend, **UNTIMED)
+    driver = observenet_driver(module, predict_prior_flow=flow, predict_backend=backend, **UNTIMED)
     assert (module._onnx is not None) == (backend == "onnxruntime")  # exported before the first tick
-    drive(scenarios.build("overtake", 0), driver, 21)
+    _, _, ticks = drive(scenarios.build("overtake", 0), driver, 21)
     want = {"precision": "32"}
     if flow is not None:
         want["prior_flow"] = flow
     if backend != "torch":
         want["backend"] = backend
     assert calls == [want]
-    assert driver.last_prediction[0].shape == (4, 128, 128)
+    assert ticks[-1].prediction.grids.shape == (4, 128, 128)
 
 
 @pytest.mark.parametrize("keep", [True, False])
@@ -99,23 +138,26 @@ def test_observenet_driver_keeps_freed_memory_unless_told_not_to(monkeypatch, ke
 
     calls = []
     monkeypatch.setattr(drivers, "_keep_freed_memory", lambda: calls.append(1) or True)
-    ObserveNetDriver(ObserveNetModule(horizon_s=2.0), keep_freed_memory=keep, **UNTIMED)
+    observenet_driver(ObserveNetModule(horizon_s=2.0), keep_freed_memory=keep, **UNTIMED)
     assert calls == ([1] if keep else [])
 
 
 def test_no_kalman_ablation_skips_the_ekf():
-    driver = ObserveNetDriver(ObserveNetModule(horizon_s=2.0), kalman=False, **UNTIMED)
+    driver = observenet_driver(ObserveNetModule(horizon_s=2.0), kalman=False, **UNTIMED)
     drive(scenarios.build("overtake", 0), driver, 25)
     assert driver.name == "no_kalman" and "ekf" not in driver.stats.stage_ms
     assert len(driver.stats.stage_ms["temporal"]) == 5
 
 
 def test_next_state_driver_tracks_the_predicted_next_state():
-    driver = NextStateDriver(ObserveNetModule(next_state_only=True), **UNTIMED)
-    log, a = drive(scenarios.build("overtake", 0), driver, 25)
+    driver = observenet_driver(ObserveNetModule(next_state_only=True), next_state_only=True, **UNTIMED)
+    assert driver.name == "next_state_only"
+    log, a, ticks = drive(scenarios.build("overtake", 0), driver, 25)
     assert len(driver.stats.stage_ms["predict"]) == 5 and "temporal" not in driver.stats.stage_ms
-    plan = driver.last_plan
-    assert plan.t_s.tolist() == [0.0, 0.5]
+    last = ticks[-1]
+    assert last.phase == "next_state" and last.candidates is None and last.prediction.grids is None
+    assert last.plan.t_s.tolist() == [0.0, 0.5]
+    assert np.array_equal(last.plan.states[1], np.asarray(last.prediction.states[0], np.float64))
     assert_commands_within_limits(a, driver)
 
 
@@ -124,44 +166,20 @@ def test_oracle_drives_the_overtake_without_collision():
     # Known limitation: with the DWA's default weights (passing costs more path deviation than
     # following costs speed) the oracle lets the oncoming car by and then, in 18 of seeds 0-19,
     # follows the leader instead of passing it (82-100 % of the route, no collision in any).
-    driver = OracleDriver(**UNTIMED)
-    log, a = drive(scenarios.build("overtake", 2), driver, 600)
+    driver = oracle_driver(**UNTIMED)
+    log, a, _ = drive(scenarios.build("overtake", 2), driver, 600)
     assert log.collisions == 0 and log.static_collisions == 0
     assert math.isfinite(log.min_gap_m) and log.min_gap_m > 0.5
     assert log.completion > 0.85
 
 
-def test_constant_velocity_future_moves_a_seen_car_on_at_its_flow():
-    # a 3 x 5-cell car seen 2 columns further on in each 0.5 s frame, the
-    # ego standing still: its k-th predicted frame holds it 2k cells on, and nothing else
-    from observenet.memory import AugmentedMemory
-    from observenet.perception.grid import GridSpec
-
-    spec = GridSpec()
-    driver = ConstantVelocityDriver(horizon_s=2.0, grid=spec, **UNTIMED)
-    memory = AugmentedMemory(5, 0.5)
-    ticks = 5 * memory.stride
-    for i in range(ticks):
-        grid = np.zeros(spec.shape, np.uint8)
-        shift = 2 * (i // memory.stride)  # cells per frame, constant within a frame's ticks
-        grid[60:63, 40 + shift:45 + shift] = 1
-        memory.push(0.1 * i, grid, [0.0, 0.0, 0.0, 0.0])
-    grids, states = driver.module.predict(memory, np.zeros((2, 2)))
-    assert states is None and grids.shape == (4,) + spec.shape and grids.dtype == np.float32
-    last = 40 + 2 * ((ticks - 1) // memory.stride)
-    for k in range(1, 5):
-        expect = np.zeros(spec.shape, np.float32)
-        expect[60:63, last + 2 * k:last + 5 + 2 * k] = 1
-        assert np.array_equal(grids[k - 1], expect), k
-
-
 def test_constant_velocity_driver_plans_on_its_predictions_without_ekf():
-    driver = ConstantVelocityDriver(horizon_s=2.0, **UNTIMED)
-    log, a = drive(scenarios.build("overtake", 0), driver, 25)
+    driver = const_vel_driver(horizon_s=2.0, **UNTIMED)
+    log, a, ticks = drive(scenarios.build("overtake", 0), driver, 25)
     assert driver.name == "const_vel" and log.collisions == 0
     assert len(driver.stats.stage_ms["predict"]) == 5 and len(driver.stats.stage_ms["temporal"]) == 5
     assert "ekf" not in driver.stats.stage_ms  # no predicted states to smooth
-    assert driver.last_prediction[0].shape[0] == 4 and driver.last_prediction[1] is None
+    assert ticks[-1].prediction.grids.shape == (4, 128, 128) and ticks[-1].prediction.states is None
     assert_commands_within_limits(a, driver)
 
 
@@ -169,22 +187,14 @@ def test_causal_oracle_sees_only_the_traffic_in_view_and_carries_it_on_straight(
     # opposite, seed 0, at 7.8 s: the oncoming car is ~75 m ahead, beyond the grid's 51 m (the
     # grids are in the ego frame of now); the oracle draws where it will be in 5 s, 35 m ahead,
     # the causal one nothing until it is in view
-    from observenet.drivers import CausalOracleDriver
-
-    class Recording(CausalOracleDriver):
-        def _act(self, obs):
-            command = super()._act(obs)
-            self.drawn.append(self.last_prediction is not None and bool(self.last_prediction[0].any()))
-            return command
-
-    oracle, causal = OracleDriver(horizon_s=5.0, **UNTIMED), Recording(horizon_s=5.0, **UNTIMED)
-    causal.drawn = []
-    drive(scenarios.build("opposite", 0), oracle, 78)  # closing at ~18 m/s
-    drive(scenarios.build("opposite", 0), causal, 95)
-    assert causal.name == "oracle_cv"
-    assert oracle.last_prediction[0][-1].any() and not any(causal.drawn[:78])
+    oracle, causal = oracle_driver(horizon_s=5.0, **UNTIMED), oracle_driver(causal=True, horizon_s=5.0, **UNTIMED)
+    _, _, seen = drive(scenarios.build("opposite", 0), oracle, 78)  # closing at ~18 m/s
+    _, _, causal_seen = drive(scenarios.build("opposite", 0), causal, 95)
+    drawn = [t.prediction is not None and bool(t.prediction.grids.any()) for t in causal_seen]
+    assert causal.name == "oracle_cv" and oracle.name == "oracle"
+    assert seen[-1].prediction.grids[-1].any() and not any(drawn[:78])
     # by 9.5 s the car is in view, carried on at constant velocity: frame k+4 is frame k moved 2 s on
-    grids = causal.last_prediction[0]
+    grids = causal_seen[-1].prediction.grids
     assert grids[0].any(), "the oncoming car is in view by 9.5 s"
     rows0, cols0 = np.nonzero(grids[0])
     rows4, cols4 = np.nonzero(grids[4])

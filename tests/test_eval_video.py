@@ -11,7 +11,7 @@ from observenet.eval.video import PLAN_BGR, EpisodeVideo, VideoWriterError, fram
 from observenet.perception import GridSpec, PerceptionConfig
 from observenet.planning import Trajectory
 from sim_pybullet.lidar import LidarConfig
-from sim_pybullet.runner import Driver, run_episode
+from sim_pybullet.runner import Driver, ReferenceDriver, run_episode
 from sim_pybullet.scenarios.base import empty_road
 
 SPEC = GridSpec()
@@ -119,23 +119,33 @@ def test_render_frame_rejects_bad_shapes():
 LIDAR = LidarConfig(region=perception_ray_region(PerceptionConfig()))
 
 
+class FilmedVideo(EpisodeVideo):
+    """An EpisodeVideo that keeps the diagnostics of every frame it renders."""
+
+    def render(self, diagnostics, observation=None):
+        self.seen = getattr(self, "seen", []) + [diagnostics]
+        return super().render(diagnostics, observation)
+
+
 def test_episode_video_around_the_dwa_driver(tmp_path):
     driver = DWADriver()
     out = tmp_path / "videos" / "empty_road_dwa_seed000.mp4"
-    with EpisodeVideo(driver, out, driver.grid, fps=10) as video:
+    with FilmedVideo(driver, out, driver.grid, fps=10) as video:
         assert isinstance(video, Driver)
         assert video.name == "dwa" and video.needs_lidar and video.stats is driver.stats
         with empty_road(episode_s=3.0) as sc:
             log = run_episode(sc, video, lidar_config=LIDAR, lidar_rng=np.random.default_rng(0), max_ticks=20)
         assert log.error is None and len(log.t_s) == 20 and log.driver == "dwa"
     assert video.n_frames == 20 and len(video.overhead_s) == 20
-    # what a video needs is kept by the driver
-    assert driver.last_grid.shape == driver.grid.shape
-    assert driver.last_candidates.ndim == 3 and driver.last_candidates.shape[2] == 4
-    assert driver.last_path.ndim == 2 and driver.last_path.shape[1] == 2
-    assert driver.last_plan is not None
+    # what a frame needs is the tick's diagnostics, returned by the driver with its command
+    assert len(video.seen) == 20
+    last = video.seen[-1]
+    assert last.grid.shape == driver.grid.shape and last.phase == "dwa"
+    assert last.candidates.ndim == 3 and last.candidates.shape[2] == 4
+    assert last.path.ndim == 2 and last.path.shape[1] == 2
+    assert last.plan is not None and last.prediction is None
     # the plan is one of the candidates (the chosen one)
-    gap = np.abs(driver.last_candidates[:, :, :2] - driver.last_plan.states[None, :, :2]).max(axis=(1, 2))
+    gap = np.abs(last.candidates[:, :, :2] - last.plan.states[None, :, :2]).max(axis=(1, 2))
     assert gap.min() < 1e-9
 
     cap = cv2.VideoCapture(str(out))
@@ -156,10 +166,16 @@ def test_episode_video_around_the_dwa_driver(tmp_path):
     ahead = last[100:256, 230:282].astype(int)
     assert np.any((ahead[..., 1] > 180) & (ahead[..., 0] < 100) & (ahead[..., 2] < 100))
 
-    with empty_road(episode_s=3.0) as sc:
-        driver.reset(sc)
-    assert driver.last_grid is None and driver.last_candidates is None and driver.last_path is None
-    assert driver.last_plan is None
+
+def test_episode_video_films_a_driver_without_diagnostics(tmp_path):
+    # the reference driver sees no grid and plans nothing: its frames are the unknown grid and the ego
+    with FilmedVideo(ReferenceDriver(), tmp_path / "ref.mp4", SPEC, fps=10) as video:
+        with empty_road(episode_s=3.0) as sc:
+            log = run_episode(sc, video, max_ticks=5)
+    assert log.error is None and video.n_frames == 5
+    assert all(d.grid is None and d.plan is None and d.prediction is None for d in video.seen)
+    frame = video.render(video.seen[-1])
+    assert frame.shape == (SPEC.cells * 4, SPEC.cells * 4, 3) and np.all(frame[0, 0] == 48)  # UNKNOWN_GREY
 
 
 def test_episode_video_names_the_path_it_cannot_open(tmp_path):

@@ -15,8 +15,9 @@ to the left):
   text                  one line at the top left (tick time, speed, driver)
 
 ``EpisodeVideo`` wraps a driver (``sim_pybullet.runner.Driver``): each ``act`` calls the
-driver, renders a frame from its ``last_*`` attributes (``observenet.drivers``) and writes it
-with ``cv2.VideoWriter`` (``mp4v``). Rendering happens inside ``act``, so ``run_episode``'s
+driver's ``act_with_diagnostics``, renders a frame from the tick's ``TickDiagnostics``
+(``observenet.drivers``; a driver without diagnostics, e.g. ``reference``, gives an empty frame)
+and writes it with ``cv2.VideoWriter`` (``mp4v``). Rendering happens inside ``act``, so ``run_episode``'s
 ``EpisodeLog.tick_s`` includes it; ``EpisodeVideo.overhead_s`` holds its per-tick cost
 (render + encode) for those who want to subtract it, and the driver's own
 ``stats.stage_ms['tick']`` does not include it.
@@ -30,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..drivers import TickDiagnostics
 from ..dynamics import VehicleLimits
 from ..perception import GridSpec
 
@@ -178,8 +180,8 @@ class EpisodeVideo:
     path: the .mp4 to write (its folder is created); spec: the drivers' grid (default
     ``driver.grid``); fps: frames per second (10 = real time at the 0.1 s control tick).
     One video per episode: make a new EpisodeVideo for the next one. ``close()`` (or leaving
-    the ``with`` block) finishes the file. Other attributes (``stats``, ``limits``,
-    ``last_plan``...) are the wrapped driver's.
+    the ``with`` block) finishes the file. Other attributes (``stats``, ``limits``, ``grid``...)
+    are the wrapped driver's.
     """
 
     def __init__(self, driver, path, spec: GridSpec | None = None, fps: float = 10, *, scale: int = 4):
@@ -217,27 +219,34 @@ class EpisodeVideo:
         self.driver.reset(scenario)
 
     def act(self, observation):
-        command = self.driver.act(observation)
+        return self.act_with_diagnostics(observation)[0]
+
+    def act_with_diagnostics(self, observation):
+        """The wrapped driver's tick, filmed: (its command, its diagnostics)."""
+        act = getattr(self.driver, "act_with_diagnostics", None)
+        if act is not None:
+            command, diagnostics = act(observation)
+        else:
+            command, diagnostics = self.driver.act(observation), TickDiagnostics()
         t0 = time.perf_counter()
-        self.write(self.render(observation))
+        self.write(self.render(diagnostics, observation))
         self.overhead_s.append(time.perf_counter() - t0)
-        return command
+        return command, diagnostics
 
     # -- frames ----------------------------------------------------------------------------------
-    def render(self, observation=None) -> np.ndarray:
-        """The frame of the wrapped driver's last tick."""
+    def render(self, diagnostics: TickDiagnostics, observation=None) -> np.ndarray:
+        """The frame of one tick of the wrapped driver."""
         d = self.driver
-        grid = getattr(d, "last_grid", None)
+        grid = diagnostics.grid
         if grid is None:
             grid = np.full(self.spec.shape, np.nan, np.float32)
-        pred = getattr(d, "last_prediction", None)
+        pred = diagnostics.prediction
         text = None
         if observation is not None:
             text = f"t={observation.t_s:5.1f}s  v={observation.ego.v_mps:4.1f}m/s  {d.name}"
-        return render_frame(grid, self.spec, predicted=None if pred is None else pred[0],
-                            candidates=getattr(d, "last_candidates", None), plan=getattr(d, "last_plan", None),
-                            path=getattr(d, "last_path", None), scale=self.scale, text=text,
-                            limits=getattr(d, "limits", None))
+        return render_frame(grid, self.spec, predicted=None if pred is None else pred.grids,
+                            candidates=diagnostics.candidates, plan=diagnostics.plan, path=diagnostics.path,
+                            scale=self.scale, text=text, limits=getattr(d, "limits", None))
 
     def write(self, frame: np.ndarray) -> None:
         if self._writer is None:
@@ -269,7 +278,7 @@ class EpisodeVideo:
     def stats(self):
         return self.driver.stats
 
-    def __getattr__(self, name):  # limits, grid, last_* ... of the wrapped driver
+    def __getattr__(self, name):  # limits, grid ... of the wrapped driver
         d = self.__dict__.get("driver")
         if d is None or name.startswith("__"):
             raise AttributeError(name)

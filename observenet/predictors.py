@@ -1,0 +1,181 @@
+"""What the temporal planner plans on: a ``Predictor`` turns the driver's memory and route into
+future grids, and future ego states when it has them.
+
+  Predictor protocol    ``reset(scenario)``, ``predict(memory, route_xy_world) -> Prediction``,
+                        and the facts the driver sizes its history and planner by: ``tau_i``
+                        frames of history every ``frame_dt_s``, ``k`` frames predicted (from
+                        ``t + frame_dt_s`` to ``t + k frame_dt_s = t + horizon_s``), the ``grid``
+  NetworkPredictor      the trained ObserveNet (``ObserveNetModule.predict``)
+  ConstantVelocity      every occupied cell of the newest grid moved on by its optical flow
+  GroundTruthFuture     the oracle: the scripted traffic's true future (``causal=False``), or
+                        the traffic in view now carried on at constant velocity (``causal=True``,
+                        the ``oracle_cv`` driver)
+
+Grids are (K, H, W) float32 occupancy probabilities and states (K, 4) ``[x, y, v, phi]``, both
+in the ego frame of the newest frame in memory.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
+
+from .perception import GridSpec, rasterise_footprints
+
+if TYPE_CHECKING:
+    from .memory import AugmentedMemory
+
+
+class Prediction(NamedTuple):
+    """One prediction: grids (K, H, W) float32, or None (a next-state-only network); states
+    (K, 4) float32, or None (a predictor that predicts no ego states)."""
+
+    grids: np.ndarray | None
+    states: np.ndarray | None
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """Memory and route in, a ``Prediction`` out."""
+
+    name: str
+    tau_i: int  # frames of history the prediction reads
+    frame_dt_s: float  # seconds between frames, past and predicted
+    k: int  # frames predicted
+    grid: GridSpec  # of the frames read and predicted
+
+    @property
+    def horizon_s(self) -> float: ...
+
+    def reset(self, scenario: Any) -> None:
+        """Called once before each episode; privileged predictors (the oracles) read the scenario."""
+
+    def predict(self, memory: AugmentedMemory, route_xy_world: np.ndarray) -> Prediction: ...
+
+
+class _Frames:
+    """The frame facts every predictor holds."""
+
+    name = "predictor"
+
+    def __init__(self, tau_i: int, frame_dt_s: float, k: int, grid: GridSpec):
+        self.tau_i, self.frame_dt_s, self.k, self.grid = int(tau_i), float(frame_dt_s), int(k), grid
+
+    @property
+    def horizon_s(self) -> float:
+        return self.k * self.frame_dt_s
+
+    def reset(self, scenario: Any) -> None:
+        pass
+
+
+def frames_for(horizon_s: float, frame_dt_s: float) -> int:
+    """The frames a weightless predictor predicts for ``horizon_s``."""
+    return int(round(horizon_s / frame_dt_s))
+
+
+class NetworkPredictor(_Frames):
+    """The trained ObserveNet: ``module.predict(memory, route, precision=, prior_flow=, backend=)``.
+
+    module: an ``ObserveNetModule`` (``ObserveNetModule.load(path)``), or any object with its
+    ``predict``, ``hparams`` (``tau_i``, ``frame_dt_s``), ``k`` and ``grid``.
+    precision: "32", or "bf16" (a bfloat16 autocast of the forward).
+    prior_flow: None (the flow the model was trained with), or a flow of ``motion.FLOWS`` for
+    its motion prior.
+    backend: "torch", or "onnxruntime" (the same outputs to float32 rounding in about half the
+    time; float32 only). Its export (seconds) happens here, not in the first tick's time.
+    torch_threads: intra-op threads of the prediction, set before the export because the ONNX
+    Runtime session takes torch's count (torch's setting is process-wide); one thread is the
+    fastest for a single window, and parallel episodes run in separate processes. None: unchanged.
+    """
+
+    name = "observenet"
+
+    def __init__(self, module, *, precision: str = "32", prior_flow: str | None = None,
+                 backend: str = "torch", torch_threads: int | None = 1):
+        hp = module.hparams
+        super().__init__(int(hp.tau_i), float(hp.frame_dt_s), int(module.k), module.grid)
+        if torch_threads:
+            import torch
+            torch.set_num_threads(int(torch_threads))
+        self.module = module
+        # passed only when set, so that stand-in modules with predict(memory, route, precision=) still work
+        self.predict_kwargs: dict[str, str] = {"precision": precision}
+        if prior_flow is not None:
+            self.predict_kwargs["prior_flow"] = prior_flow
+        if backend != "torch":
+            self.predict_kwargs["backend"] = backend
+            if hasattr(module, "onnx_forward"):
+                module.onnx_forward()
+
+    def predict(self, memory, route_xy_world) -> Prediction:
+        grids, states = self.module.predict(memory, route_xy_world, **self.predict_kwargs)
+        return Prediction(grids, states)
+
+
+class ConstantVelocity(_Frames):
+    """The classic occupancy-forecasting baseline (the motion prior's and the prediction
+    metrics' ``const_vel``, ``perception.motion.constant_velocity``): every occupied cell of the
+    newest observed grid moved on by its optical flow between the two newest frames. No states."""
+
+    name = "const_vel"
+
+    def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
+                 grid: GridSpec = GridSpec(), flow: str = "farneback"):
+        from .perception.motion import FLOWS
+        if flow not in FLOWS:
+            raise ValueError(f"ConstantVelocity flow={flow!r}; choose from {', '.join(FLOWS)}")
+        super().__init__(tau_i, frame_dt_s, frames_for(horizon_s, frame_dt_s), grid)
+        self.flow = flow
+
+    def predict(self, memory, route_xy_world) -> Prediction:
+        from .perception.motion import constant_velocity
+        return Prediction(constant_velocity(memory.frames_in(spec=self.grid), self.k, self.flow).astype(np.float32),
+                          None)
+
+
+class GroundTruthFuture(_Frames):
+    """The oracle: future grids rendered from the traffic's scripted future (footprints at their
+    planned positions), no states. ``causal=True`` (``oracle_cv``): only the agents whose body is
+    on the grid now, each carried on at its current speed and heading: perfect perception, no
+    knowledge of what the traffic will do or of what is out of view. Reads the scenario's
+    traffic, given by ``reset(scenario)``."""
+
+    def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
+                 grid: GridSpec = GridSpec(), causal: bool = False):
+        super().__init__(tau_i, frame_dt_s, frames_for(horizon_s, frame_dt_s), grid)
+        self.causal = causal
+        self.name = "oracle_cv" if causal else "oracle"
+        self.scenario = None
+
+    def reset(self, scenario: Any) -> None:
+        self.scenario = scenario
+
+    def predict(self, memory, route_xy_world) -> Prediction:
+        if self.scenario is None:
+            raise RuntimeError(f"{self.name}: reset(scenario) first (the oracle reads the scenario's traffic)")
+        _, states, times = memory.frames()
+        t_now, pose = float(times[-1]), np.asarray(states[-1], np.float64)[[0, 1, 3]]
+        ahead_s = self.frame_dt_s * np.arange(1, self.k + 1)
+        taus = t_now + ahead_s
+        corners = np.zeros((self.k, 0, 4, 2))  # (K, agents, 4, 2) world-frame footprints
+        for agent in self.scenario.traffic:  # a handful of agents
+            st = agent.vehicle.state()
+            footprint = agent.vehicle.params.footprint
+            if self.causal:
+                if not rasterise_footprints(footprint(st.x_m, st.y_m, st.phi_rad)[None], pose, self.grid).any():
+                    continue  # out of view
+                pts = np.array([st.x_m, st.y_m]) + np.outer(st.v_mps * ahead_s, [np.cos(st.phi_rad), np.sin(st.phi_rad)])
+                heads = np.full(self.k, st.phi_rad)
+            else:
+                shift = agent.route.project(np.array([st.x_m, st.y_m])).s_m - float(agent.profile.distance(t_now))
+                pts = agent.planned_xy(taus, s0_m=shift)
+                heads = agent.route.heading_at(shift + agent.profile.distance(taus))
+            fp = np.stack([footprint(x, y, float(h)) for (x, y), h in zip(pts, heads)])
+            corners = np.concatenate([corners, fp[:, None]], 1)
+        out = np.stack([rasterise_footprints(c, pose, self.grid) for c in corners]).astype(np.float32)
+        return Prediction(out, None)
+
+
+__all__ = ["ConstantVelocity", "GroundTruthFuture", "NetworkPredictor", "Prediction", "Predictor", "frames_for"]

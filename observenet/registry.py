@@ -1,0 +1,232 @@
+"""The closed-loop drivers by name: one registration each.
+
+An entry is a factory ``(module, options) -> Driver`` and the facts the evaluation needs before
+it builds one: ``needs_model`` (a trained ObserveNet checkpoint, ``ckpt=``), ``takes_model_spec``
+(no weights of its own, but a given checkpoint's horizon, history and grid), and ``ablation``
+(the training ablation, ``conf/ablation``, whose closed-loop driver it is). ``module`` is the
+trained ``ObserveNetModule``, or None; ``options`` are the evaluation's ``DriverOptions``.
+
+The evaluation's driver names (``observenet.eval.closed_loop.DRIVERS``, its CLI's and
+``EvalSpec.check``'s choices), training's ablation -> driver mapping and ``markdown_table()``
+(``python -m observenet.registry``) all read ``DRIVERS`` here. Adding a driver::
+
+    @register("lbc", summary="Learning by Cheating ...")
+    def _lbc(module, options: DriverOptions):
+        from .lbc import LBCDriver
+        return LBCDriver(...)
+
+Factories import their driver on call, so this module stays importable by config checks
+without torch, PyBullet or toppra.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sim_pybullet.runner import Driver
+
+    from .planning import TemporalConfig
+
+DEFAULT_HORIZON_S = 5.0  # the weightless predictors' horizon without a checkpoint to take it from
+
+
+class DriverError(ValueError):
+    """A driver that cannot be built: an unknown name, or a missing trained model."""
+
+
+@dataclass(frozen=True)
+class DriverOptions:
+    """The evaluation's settings a factory reads (``EvalSpec`` documents each).
+
+    real_time: False bounds NMPC solves by their iteration count only; True also by
+    ``NMPCConfig.max_solve_time_s``. horizon_s: the weightless predictors' horizon (None: the
+    module's, else ``DEFAULT_HORIZON_S``). predict_precision, predict_prior_flow,
+    predict_backend: ``NetworkPredictor``'s (``predict_prior_flow`` also sets ``const_vel``'s
+    flow). temporal: the temporal planner's settings (None: ``TemporalConfig()``).
+    """
+
+    real_time: bool = False
+    horizon_s: float | None = None
+    predict_precision: str = "32"
+    predict_prior_flow: str | None = None
+    predict_backend: str = "torch"
+    temporal: TemporalConfig | None = None
+
+
+Factory = Callable[[Any, DriverOptions], "Driver"]
+
+
+@dataclass(frozen=True)
+class DriverEntry:
+    name: str
+    build: Factory
+    summary: str  # one line for the docs
+    needs_model: bool = False  # a trained ObserveNet checkpoint
+    takes_model_spec: bool = False  # a given checkpoint's horizon, history and grid, without its weights
+    ablation: str | None = None  # the training ablation whose closed-loop driver this is
+
+
+DRIVERS: dict[str, DriverEntry] = {}  # in registration order: the order of the CLI's choices and reports
+
+
+def register(name: str, *, summary: str, needs_model: bool = False, takes_model_spec: bool = False,
+             ablation: str | None = None) -> Callable[[Factory], Factory]:
+    """Decorator: ``factory`` builds the driver ``name``."""
+    def add(factory: Factory) -> Factory:
+        if name in DRIVERS:
+            raise ValueError(f"driver {name!r} is registered already")
+        if needs_model and takes_model_spec:
+            raise ValueError(f"driver {name!r}: needs_model and takes_model_spec exclude each other")
+        if ablation is not None and ablation in {e.ablation for e in DRIVERS.values()}:
+            raise ValueError(f"driver {name!r}: ablation {ablation!r} has a driver already")
+        DRIVERS[name] = DriverEntry(name, factory, summary, needs_model, takes_model_spec, ablation)
+        return factory
+    return add
+
+
+def names() -> tuple[str, ...]:
+    return tuple(DRIVERS)
+
+
+def needing_model() -> tuple[str, ...]:
+    """The drivers that need a trained ObserveNet."""
+    return tuple(n for n, e in DRIVERS.items() if e.needs_model)
+
+
+def taking_model_spec() -> tuple[str, ...]:
+    """The drivers without weights of their own that take a checkpoint's horizon, history and grid."""
+    return tuple(n for n, e in DRIVERS.items() if e.takes_model_spec)
+
+
+def ablation_drivers() -> dict[str, str]:
+    """Training ablation -> the closed-loop driver that stands for ``observenet`` under it."""
+    return {e.ablation: n for n, e in DRIVERS.items() if e.ablation is not None}
+
+
+def get(name: str) -> DriverEntry:
+    try:
+        return DRIVERS[name]
+    except KeyError:
+        raise DriverError(f"driver={name!r} is unknown; valid drivers: {', '.join(DRIVERS)}") from None
+
+
+def build(name: str, module=None, options: DriverOptions = DriverOptions()) -> Driver:
+    """A fresh driver ``name``; ``module`` the trained ObserveNetModule (or None)."""
+    entry = get(name)
+    if entry.needs_model and module is None:
+        raise DriverError(f"driver {name!r} needs a trained ObserveNet checkpoint (ckpt=)")
+    return entry.build(module, options)
+
+
+def markdown_table() -> str:
+    """The drivers as a Markdown table, for the docs."""
+    rows = ["| driver | needs a checkpoint | takes a checkpoint's horizon and grid | ablation | what it is |",
+            "|---|---|---|---|---|"]
+    for n, e in DRIVERS.items():
+        rows.append(f"| `{n}` | {'yes' if e.needs_model else 'no'} | {'yes' if e.takes_model_spec else 'no'} | "
+                    f"{e.ablation or ''} | {e.summary} |")
+    return "\n".join(rows)
+
+
+# -- what the factories share ----------------------------------------------------------------------
+
+def _back_end(options: DriverOptions) -> dict[str, Any]:
+    """The NMPC: bounded by iterations only unless ``real_time``."""
+    if options.real_time:
+        return {}
+    from .control import NMPCConfig
+    return {"nmpc": NMPCConfig(max_solve_time_s=None)}
+
+
+def _temporal(options: DriverOptions) -> dict[str, Any]:
+    return {} if options.temporal is None else {"temporal": options.temporal}
+
+
+def _network(options: DriverOptions) -> dict[str, Any]:
+    return {"predict_precision": options.predict_precision, "predict_prior_flow": options.predict_prior_flow,
+            "predict_backend": options.predict_backend}
+
+
+def _weightless_frames(module, options: DriverOptions) -> dict[str, Any]:
+    """A weightless predictor's history, frame spacing, horizon and grid: the module's when one
+    is given (the horizon: ``options.horizon_s`` first; a next-state-only module's is not a
+    grid horizon), else the defaults."""
+    hp = module.hparams if module is not None else None
+    horizon = options.horizon_s or (float(hp.horizon_s) if hp is not None and not hp.next_state_only
+                                    else DEFAULT_HORIZON_S)
+    out: dict[str, Any] = {"horizon_s": horizon}
+    if module is not None:
+        out.update(tau_i=int(hp.tau_i), frame_dt_s=float(hp.frame_dt_s), grid=module.grid)
+    return out
+
+
+# -- the drivers -----------------------------------------------------------------------------------
+
+@register("dwa", summary="DWA on the current grid, then the NMPC (the paper's baseline)")
+def _dwa(module, options: DriverOptions):
+    from .drivers import DWADriver
+    return DWADriver(**({} if module is None else {"grid": module.grid}), **_back_end(options))
+
+
+@register("observenet", needs_model=True, ablation="none",
+          summary="ObserveNet Control: the temporal planner on the network's predictions, EKF on its states")
+def _observenet(module, options: DriverOptions):
+    from .drivers import observenet_driver
+    return observenet_driver(module, kalman=True, **_network(options), **_temporal(options), **_back_end(options))
+
+
+@register("no_kalman", needs_model=True, ablation="no_kalman",
+          summary="ObserveNet Control without the EKF over the predicted states")
+def _no_kalman(module, options: DriverOptions):
+    from .drivers import observenet_driver
+    return observenet_driver(module, kalman=False, **_network(options), **_temporal(options), **_back_end(options))
+
+
+@register("next_state_only", needs_model=True, ablation="next_state_only",
+          summary="the network's predicted next state as the NMPC's reference (a next-state-only network)")
+def _next_state_only(module, options: DriverOptions):
+    from .drivers import observenet_driver
+    return observenet_driver(module, next_state_only=True, **_network(options), **_back_end(options))
+
+
+@register("const_vel", takes_model_spec=True,
+          summary="the temporal planner on constant-velocity (optical flow) predictions of the grid")
+def _const_vel(module, options: DriverOptions):
+    from .drivers import const_vel_driver
+    flow = options.predict_prior_flow or (str(module.net_config.prior_flow) if hasattr(module, "net_config")
+                                          else "farneback")
+    return const_vel_driver(flow=flow, **_weightless_frames(module, options), name="const_vel",
+                            **_temporal(options), **_back_end(options))
+
+
+@register("oracle_cv", takes_model_spec=True,
+          summary="the temporal planner on the traffic in view now (true bodies) carried on at constant velocity")
+def _oracle_cv(module, options: DriverOptions):
+    from .drivers import oracle_driver
+    return oracle_driver(causal=True, **_weightless_frames(module, options), name="oracle_cv",
+                         **_temporal(options), **_back_end(options))
+
+
+@register("oracle", takes_model_spec=True,
+          summary="the temporal planner on the scripted traffic's true future grids (an upper bound)")
+def _oracle(module, options: DriverOptions):
+    from .drivers import oracle_driver
+    return oracle_driver(causal=False, **_weightless_frames(module, options), name="oracle",
+                         **_temporal(options), **_back_end(options))
+
+
+@register("reference", summary="tracks the reference route at the reference speed, blind to the traffic")
+def _reference(module, options: DriverOptions):
+    from sim_pybullet.runner import ReferenceDriver
+    return ReferenceDriver()
+
+
+__all__ = ["DRIVERS", "DriverEntry", "DriverError", "DriverOptions", "ablation_drivers", "build", "get",
+           "markdown_table", "names", "needing_model", "register", "taking_model_spec"]
+
+
+if __name__ == "__main__":
+    print(markdown_table())
