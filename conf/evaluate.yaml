@@ -1,5 +1,6 @@
 # Closed-loop evaluation: python -m observenet.evaluate [overrides]
 #   python -m observenet.evaluate ckpt=outputs/train/RUN/checkpoints/last.ckpt scenario=overtake seeds=20
+#   python -m observenet.evaluate suite=screen drivers=[dwa,const_vel,observenet]   (the shipped h5s, 30 episodes each)
 #   python -m observenet.evaluate scenario=all drivers=[dwa,const_vel,oracle] seeds=20 workers=2   (no checkpoint needed)
 # Writes out_dir/episodes.csv (one row per scenario, seed and driver, appended as each finishes;
 # a re-run with the same out_dir skips those already there), results.csv and results.md (the
@@ -9,9 +10,10 @@ defaults:
   - evaluate_schema
   - scenario: all          # conf/scenario/<name>.yaml: one scenario or all six
   - _self_
+  - suite: null            # screen: seeds 0-4 of all six scenarios; full: seeds 0-19 (conf/suite/)
 
 drivers: [dwa, observenet] # dwa, observenet, no_kalman, next_state_only, const_vel, oracle_cv, oracle, reference
-ckpt: null                 # a Lightning checkpoint of ObserveNetModule; only the learned drivers need it
+ckpt: null                 # a Lightning checkpoint or a shipped name (observenet/weights); null: the default shipped model
 seeds: 20                  # per scenario
 first_seed: 0
 out_dir: null              # null: Hydra's run dir below

@@ -26,7 +26,7 @@ scenarios: [overtake, opposite, side_cutoff_left, side_cutoff_right, rear_passby
 n_samples: 90000         # lidar + state pairs at the 10 Hz tick
 samples_per_shard: 3000  # one shard: one resumable unit of work
 seed: 0
-out_dir: null            # null: outputs/datasets/<hash of the generation spec>
+out_dir: null            # null: $OBSERVENET_CACHE/datasets/<hash of the spec> (~/.cache/observenet)
 workers: 2
 shard_index: 0
 num_shards: 1

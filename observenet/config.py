@@ -85,6 +85,7 @@ class ModelConfig:
     lr: float = 3.0e-4  # Adam, as in the paper
     weight_decay: float = 0.0
     lr_decay_epochs: int = 0  # cosine decay of lr to 0 over the last N of trainer.max_epochs (0: constant)
+    init_from: Optional[str] = None  # a shipped name or checkpoint: its tensors of matching name and shape
 
 
 @dataclass
@@ -96,7 +97,7 @@ class TrainerConfig:
     devices: Any = 1
     strategy: str = "auto"
     num_nodes: int = 1
-    precision: str = "32-true"
+    precision: str = "auto"  # auto: bf16-mixed on CPUs with native bfloat16, else 32-true; or a Lightning value
     limit_train_batches: Any = 0.4  # fraction or count of batches per epoch (random subset: shuffled)
     limit_val_batches: Any = 0.25
     limit_test_batches: Any = 1.0
@@ -368,6 +369,8 @@ def check_trainer(t: Mapping) -> None:
     itself (values of the common ones are checked too)."""
     choices = _lightning_choices()
     for name in ("accelerator", "strategy", "precision"):
+        if name == "precision" and str(t.get(name)) == "auto":  # resolved by train(): precision.training_precision
+            continue
         if name in t and str(t[name]) not in choices[name]:
             value = t[name]
             _fail(f"trainer.{name}", value,

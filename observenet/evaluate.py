@@ -14,7 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 import sim_pybullet.config  # noqa: F401 - registers the first_not_none resolver of the run dir
 
 from . import config  # noqa: F401 - registers evaluate_schema
-from .eval.closed_loop import EvalConfigError, EvalSpec, evaluate, scenario_list
+from .eval.closed_loop import EvalConfigError, EvalSpec, evaluate, scenario_list, with_default_model
 
 
 def spec_from_config(cfg) -> EvalSpec:
@@ -36,7 +36,7 @@ def main(cfg: DictConfig) -> None:
 
         cfg.out_dir = HydraConfig.get().runtime.output_dir
     try:
-        spec = spec_from_config(cfg)
+        spec = with_default_model(spec_from_config(cfg), log=lambda msg: print(msg, file=sys.stderr))
         spec.check()
     except EvalConfigError as exc:  # a bad value: the message, no traceback
         print(f"Error in the evaluation config: {exc}", file=sys.stderr)

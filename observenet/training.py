@@ -26,8 +26,11 @@ from .config import ConfigError, check_grid, check_train_config  # ConfigError r
 from .model.system import GRID_LOSSES, ObserveNetModule
 from .perception import GridSpec, PerceptionConfig
 from .perception.motion import FLOWS
+from .registry import ablation_drivers
 
-ABLATIONS = ("none", "no_kalman", "next_state_only")
+# The closed-loop driver that stands for "observenet" under each ablation (``observenet.registry``).
+LEARNED_DRIVER = ablation_drivers()
+ABLATIONS = tuple(LEARNED_DRIVER)
 LOGGERS = ("csv", "tensorboard")
 CORES = ("convgru", "gru")
 
@@ -121,10 +124,6 @@ def check_config(c: dict) -> None:
             raise ConfigError(f"closed_loop.{msg}") from e
         need(cl.get("every_n_epochs") is None or cl["every_n_epochs"] >= 1, "closed_loop.every_n_epochs",
              cl.get("every_n_epochs"), "null or >= 1")
-
-
-# The closed-loop driver that stands for "observenet" under each ablation.
-LEARNED_DRIVER = {"none": "observenet", "no_kalman": "no_kalman", "next_state_only": "next_state_only"}
 
 
 def _closed_loop_spec(c: dict, out_dir: str = "closed_loop"):
@@ -303,6 +302,74 @@ def _resolve_ckpt(ckpt_path: str | None, ckpt_dir: Path) -> str | None:
     return ckpt_path
 
 
+def _git_commit() -> str | None:
+    """HEAD of the checkout this package runs from, ``-dirty`` when tracked files differ."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--"], cwd=root, timeout=10).returncode != 0
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("-dirty" if dirty else "")
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), with the core count torch sees."""
+    import platform
+
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} cores"
+
+
+def _data_digest(datamodule) -> str:
+    """The generation spec digest of the dataset the run reads (its ``spec.json`` when present)."""
+    try:
+        return json.loads((Path(datamodule.data_dir) / "spec.json").read_text())["spec_digest"]
+    except (OSError, ValueError, KeyError):
+        return datamodule.spec.digest()
+
+
+class RunInfo:
+    """``<run_dir>/run_info.json``: the command, commit, CPU, dataset digest and the fit's wall
+    time, summed over the run's (re)starts; ``python -m observenet.weights export`` reads it."""
+
+    def __init__(self, run_dir: Path):
+        self.path = run_dir / "run_info.json"
+        try:
+            self.data = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        except (OSError, ValueError):
+            self.data = {}
+
+    def start(self, **fields) -> None:
+        import shlex
+
+        starts = self.data.setdefault("starts", [])
+        starts.append({"command": "python " + " ".join(shlex.quote(a) for a in sys.argv), "commit": _git_commit(),
+                       "cpu": cpu_model(), "threads": torch.get_num_threads(),
+                       "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **fields})
+        self.data.update({k: starts[0][k] for k in ("command", "commit")})  # the run's first start
+        self.data.update({k: starts[-1][k] for k in ("cpu", "threads")} | fields)
+        self.write()
+
+    def add_fit_wall(self, seconds: float) -> None:
+        self.data["train_wall_s"] = float(self.data.get("train_wall_s", 0.0)) + seconds
+        self.write()
+
+    def write(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text(json.dumps(self.data, indent=1))
+
+
 def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
     """Train and test ObserveNet as ``cfg`` says; returns a dict of metrics.
 
@@ -337,6 +404,13 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         test_scenarios=tuple(c["eval_scenarios"]), eval_window_stride=d["eval_window_stride"],
         motion_prior=m["motion_prior"] and not next_state_only, prior_flow=m["prior_flow"], with_moving=module.uses_moving_layer)
     module.run_dir = run_dir
+    init = None
+    if m.get("init_from") and c["ckpt_path"] is None:  # a resume restores its own weights
+        from .weights import init_from
+        init = init_from(module, m["init_from"])
+        print(f"train: model.init_from={m['init_from']}: {len(init['loaded'])} tensors loaded from "
+              f"{init['source']}, {len(init['fresh'])} fresh\n  loaded: {', '.join(init['loaded']) or '-'}"
+              f"\n  fresh: {', '.join(init['fresh']) or '-'}", file=sys.stderr)
     ckpt_dir = run_dir / "checkpoints"
     cb = c["callbacks"]["checkpoint"]
     # the best by the monitored metric and last.ckpt after each validation, and rolling.ckpt every N
@@ -370,15 +444,34 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
     else:
         from lightning.pytorch.loggers import CSVLogger
         logger = CSVLogger(save_dir=str(run_dir), name="logs")  # a new version_N per (re)start
+    from .precision import training_precision
+    precision = training_precision(str(t["precision"]), str(t["accelerator"]))
+    if str(t["precision"]) == "auto":
+        print(f"train: trainer.precision=auto -> {precision} "
+              f"({'native bfloat16 on this CPU' if precision == 'bf16-mixed' else 'no native bfloat16 here'})",
+              file=sys.stderr)
     trainer = L.Trainer(
         default_root_dir=str(run_dir), max_epochs=t["max_epochs"], accelerator=t["accelerator"],
-        devices=t["devices"], strategy=t["strategy"], num_nodes=t["num_nodes"], precision=t["precision"],
+        devices=t["devices"], strategy=t["strategy"], num_nodes=t["num_nodes"], precision=precision,
         limit_train_batches=t["limit_train_batches"], limit_val_batches=t["limit_val_batches"],
         limit_test_batches=t["limit_test_batches"], val_check_interval=t["val_check_interval"],
         log_every_n_steps=t["log_every_n_steps"], gradient_clip_val=t["gradient_clip_val"],
         fast_dev_run=t["fast_dev_run"], deterministic=t["deterministic"], callbacks=callbacks, logger=logger,
         enable_progress_bar=c["callbacks"]["progress_bar"], **t.get("extra", {}))
-    trainer.fit(module, datamodule=datamodule, ckpt_path=_resolve_ckpt(c["ckpt_path"], ckpt_dir))
+    info = RunInfo(run_dir)
+    start_fields = {"data_dir": str(datamodule.data_dir), "precision": precision}
+    if init is not None:
+        start_fields["init_from"] = {"source": init["source"], "loaded": len(init["loaded"]),
+                                     "fresh": init["fresh"]}
+    resume = _resolve_ckpt(c["ckpt_path"], ckpt_dir)
+    if int(os.environ.get("LOCAL_RANK", "0")) == 0:  # Lightning's rule: one generator per machine
+        datamodule.prepare_data()  # generation is not training time: done before the clock starts
+    info.start(data_digest=_data_digest(datamodule), **start_fields)
+    t_fit = time.perf_counter()
+    try:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    finally:
+        info.add_fit_wall(time.perf_counter() - t_fit)
     fit_metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     best = checkpoint.best_model_path or None
     test_metrics: dict[str, float] = {}

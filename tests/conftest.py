@@ -1,5 +1,7 @@
 """Shared fixtures: Hydra composition of conf/train.yaml and a tiny generated dataset."""
 
+import os
+
 import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
@@ -24,6 +26,19 @@ def message_chain(exc: BaseException) -> str:
 
 def as_dict(cfg):
     return OmegaConf.to_container(cfg, resolve=True)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def dataset_cache(tmp_path_factory):
+    """A dataset cache of the test session's own: a test that lets the DataModule choose its
+    directory generates there, never into the user's ~/.cache/observenet."""
+    old = os.environ.get("OBSERVENET_CACHE")
+    os.environ["OBSERVENET_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield os.environ["OBSERVENET_CACHE"]
+    if old is None:
+        os.environ.pop("OBSERVENET_CACHE", None)
+    else:
+        os.environ["OBSERVENET_CACHE"] = old
 
 
 @pytest.fixture(scope="session")

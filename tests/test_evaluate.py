@@ -108,7 +108,7 @@ def test_episodes_run_in_worker_processes(tmp_path):
 
 @pytest.mark.parametrize("kw,key", [
     ({"drivers": ("dwa", "nope")}, "drivers"),
-    ({"drivers": ("observenet",)}, "ckpt"),
+    ({"drivers": ("observenet",), "ckpt": "no_such_model"}, "ckpt"),
     ({"drivers": ("observenet",), "ckpt": "/no/such.ckpt"}, "ckpt"),
     ({"scenarios": ("nowhere",)}, "scenario"),
     ({"seeds": 0}, "seeds"),
@@ -203,9 +203,9 @@ def test_evaluation_nmpc_is_bounded_by_iterations_unless_real_time():
 def test_const_vel_driver_needs_no_checkpoint_and_takes_the_horizon_and_flow_asked_for():
     EvalSpec(scenarios=("overtake",), drivers=("dwa", "const_vel")).check()  # no ckpt needed
     default = closed_loop.make_driver("const_vel")
-    assert (default.name, default.module.k, default.module.flow) == ("const_vel", 10, "farneback")
+    assert (default.name, default.predictor.k, default.predictor.flow) == ("const_vel", 10, "farneback")
     asked = closed_loop.make_driver("const_vel", oracle_horizon_s=2.0, predict_prior_flow="dis")
-    assert (asked.module.k, asked.module.flow) == (4, "dis")
+    assert (asked.predictor.k, asked.predictor.flow) == (4, "dis")
 
 
 def test_temporal_overrides_reach_every_planning_driver():

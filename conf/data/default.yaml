@@ -1,5 +1,5 @@
 # The full dataset: 90K lidar+state pairs of all six scenarios (generated once, then cached).
-data_dir: null          # null: outputs/datasets/<hash of the generation spec>
+data_dir: null          # null: $OBSERVENET_CACHE/datasets/<hash of the generation spec> (~/.cache/observenet)
 scenarios: [overtake, opposite, side_cutoff_left, side_cutoff_right, rear_passby, multi_vehicle]
 n_samples: 90000
 samples_per_shard: 3000

@@ -13,7 +13,8 @@ from .generate import GenerationSpec, default_out_dir, generate
 
 
 class ObserveNetDataModule(L.LightningDataModule):
-    """``data_dir=None`` caches the dataset under ``outputs/datasets/<hash of the spec>``."""
+    """``data_dir=None`` caches the dataset under ``$OBSERVENET_CACHE/datasets/<hash of the spec>``
+    (``generate.cache_root()``: ``~/.cache/observenet`` by default)."""
 
     def __init__(self, *, spec: GenerationSpec, data_dir: str | None = None, tau_i: int = 5,
                  horizon_s: float = 2.0, frame_dt_s: float = 0.5, batch_size: int = 16,

@@ -421,9 +421,16 @@ def spec_from_config(cfg) -> GenerationSpec:
                           grid, perception, c["lidar_noise_std_m"], bool(c.get("lidar_culling", True)))
 
 
+def cache_root() -> Path:
+    """``$OBSERVENET_CACHE``, else ``~/.cache/observenet``: outside the work tree, so that a kept
+    machine keeps its datasets when the checkout is laid anew."""
+    env = os.environ.get("OBSERVENET_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "observenet"
+
+
 def default_out_dir(spec: GenerationSpec) -> Path:
-    """The dataset cache: ``outputs/datasets/<digest of the spec>``."""
-    return Path("outputs") / "datasets" / spec.digest()
+    """The dataset cache: ``<cache_root()>/datasets/<digest of the spec>``."""
+    return cache_root() / "datasets" / spec.digest()
 
 
 def _main(cfg) -> dict[str, Any]:

@@ -33,22 +33,24 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from observenet import registry
 from observenet.malloc import malloc_trim as _malloc_trim
 from observenet.precision import PREDICT_BACKENDS, PREDICT_PRECISIONS
 from sim_pybullet.rollout import EpisodeCsv, episode_stem
 
-# The drivers the evaluation can build, and whether each needs a trained ObserveNet.
-LEARNED_DRIVERS = ("observenet", "no_kalman", "next_state_only")
-DRIVERS = ("dwa", *LEARNED_DRIVERS, "const_vel", "oracle_cv", "oracle", "reference")
-# drivers without weights of their own that take a checkpoint's horizon, history and grid when given one
-REFERENCE_DRIVERS = ("const_vel", "oracle_cv", "oracle")
+# The drivers the evaluation can build (``observenet.registry``), those that need a trained
+# ObserveNet, and those without weights of their own that take a checkpoint's horizon, history
+# and grid when given one.
+DRIVERS = registry.names()
+LEARNED_DRIVERS = registry.needing_model()
+REFERENCE_DRIVERS = registry.taking_model_spec()
 CSV_COLUMNS_LEAD = ("scenario", "seed", "driver")
 CSV_COLUMNS_TAIL = ("end_reason", "duration_s", "wall_s", "rss_mb", "video", "error")
 
@@ -122,10 +124,12 @@ class EvalSpec:
         temporal_config(self.temporal)
         learned = [d for d in self.drivers if d in LEARNED_DRIVERS]
         if learned and self.module is None and need_model:
+            from .. import weights
+
             need(self.ckpt is not None, "ckpt", self.ckpt,
                  f"drivers {learned} need a trained checkpoint: ckpt=<run dir>/checkpoints/last.ckpt "
-                 f"(or evaluate drivers=[dwa,oracle] without one)")
-            need(Path(self.ckpt).is_file(), "ckpt", self.ckpt, "no such file")
+                 f"or a shipped name (or evaluate drivers=[dwa,oracle] without one)")
+            need(Path(self.ckpt).is_file() or weights.looks_like_name(self.ckpt), "ckpt", self.ckpt, "no such file")
         uses_ckpt = learned or set(REFERENCE_DRIVERS) & set(self.drivers)
         if self.ckpt is not None and self.module is None and need_model and uses_ckpt:
             # a corrupt or truncated file fails here, not as an error row in every episode
@@ -136,6 +140,21 @@ class EvalSpec:
                 raise EvalConfigError(f"ckpt={self.ckpt!r}: {exc}") from exc
         need(self.module is None or self.workers == 1, "workers", self.workers,
              "an in-memory module runs in this process: workers=1 (or pass ckpt=)")
+
+
+def with_default_model(spec: EvalSpec, log=print) -> EvalSpec:
+    """``spec`` with ``ckpt`` set to the default shipped model when a learned driver is asked
+    for without ``ckpt`` or ``module``; says so through ``log``."""
+    learned = [d for d in spec.drivers if d in LEARNED_DRIVERS]
+    if not learned or spec.ckpt is not None or spec.module is not None:
+        return spec
+    from .. import weights
+
+    if weights.DEFAULT_MODEL not in weights.shipped():
+        return spec  # check() then names the missing ckpt
+    pt, _ = weights.paths(weights.DEFAULT_MODEL)
+    log(f"evaluate: no ckpt= given; drivers {learned} use the shipped model {weights.DEFAULT_MODEL} ({pt})")
+    return replace(spec, ckpt=weights.DEFAULT_MODEL)
 
 
 def temporal_config(overrides: dict[str, Any]):
@@ -175,44 +194,18 @@ def _load_module(ckpt: str):
 def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False,
                 predict_precision: str = "32", predict_prior_flow: str | None = None,
                 predict_backend: str = "torch", temporal: dict[str, Any] | None = None):
-    """A fresh driver by registry name; ``module`` is the trained ObserveNetModule of the learned
-    drivers (its grid, history and frame spacing set the drivers' own); ``real_time``,
-    ``predict_precision``, ``predict_prior_flow``, ``predict_backend`` and ``temporal``: see ``EvalSpec``."""
-    from observenet import drivers as d
-    from observenet.control import NMPCConfig
-    from sim_pybullet.runner import ReferenceDriver
-
-    kw: dict[str, Any] = {} if real_time else {"nmpc": NMPCConfig(max_solve_time_s=None)}
-    if module is not None:
-        kw["grid"] = module.grid
-    if name == "dwa":
-        return d.DWADriver(**kw)
-    if name == "reference":
-        return ReferenceDriver()
-    if temporal:
-        kw["temporal"] = temporal_config(temporal)
-    if name in REFERENCE_DRIVERS:
-        hp = module.hparams if module is not None else None
-        horizon = oracle_horizon_s or (float(hp.horizon_s) if hp is not None and not hp.next_state_only else 5.0)
-        extra = {} if hp is None else {"tau_i": int(hp.tau_i), "frame_dt_s": float(hp.frame_dt_s)}
-        if name == "oracle":
-            return d.OracleDriver(horizon_s=horizon, **extra, **kw)
-        if name == "oracle_cv":
-            return d.CausalOracleDriver(horizon_s=horizon, **extra, **kw)
-        flow = predict_prior_flow or (str(module.net_config.prior_flow) if hasattr(module, "net_config") else "farneback")
-        return d.ConstantVelocityDriver(horizon_s=horizon, flow=flow, **extra, **kw)
-    if module is None:
-        raise EvalConfigError(f"driver {name!r} needs a trained ObserveNet checkpoint (ckpt=)")
-    kw["predict_precision"] = predict_precision
-    kw["predict_prior_flow"] = predict_prior_flow
-    kw["predict_backend"] = predict_backend
-    if name == "observenet":
-        return d.ObserveNetDriver(module, kalman=True, **kw)
-    if name == "no_kalman":
-        return d.ObserveNetDriver(module, kalman=False, **kw)
-    if name == "next_state_only":
-        return d.NextStateDriver(module, **kw)
-    raise EvalConfigError(f"driver={name!r} is unknown; valid drivers: {', '.join(DRIVERS)}")
+    """A fresh driver by registry name (``observenet.registry``); ``module`` is the trained
+    ObserveNetModule (its grid, history and frame spacing set the drivers' own); ``real_time``,
+    ``predict_precision``, ``predict_prior_flow``, ``predict_backend`` and ``temporal``: see
+    ``EvalSpec`` (``oracle_horizon_s`` is its name for ``DriverOptions.horizon_s``)."""
+    options = registry.DriverOptions(real_time=real_time, horizon_s=oracle_horizon_s,
+                                     predict_precision=predict_precision, predict_prior_flow=predict_prior_flow,
+                                     predict_backend=predict_backend,
+                                     temporal=temporal_config(temporal) if temporal else None)
+    try:
+        return registry.build(name, module, options)
+    except registry.DriverError as exc:
+        raise EvalConfigError(str(exc)) from exc
 
 
 def _episode_seed_rng(scenario: str, seed: int) -> np.random.Generator:
@@ -328,6 +321,7 @@ def evaluate(spec: EvalSpec, *, progress: bool = True,
     from . import report
     from .metrics import METRIC_KEYS
 
+    spec = with_default_model(spec, log=lambda msg: print(msg, file=sys.stderr))
     spec.check()
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -378,8 +378,12 @@ class ObserveNetModule(L.LightningModule):
              tau_i: int | None = None, frame_dt_s: float | None = None,
              map_location: str = "cpu") -> "ObserveNetModule":
         """``load_from_checkpoint`` after checking the checkpoint's horizon, grid, history and
-        frame spacing against the caller's (None: not checked); errors name the file and the fix."""
-        hp = read_checkpoint_hparams(path)
+        frame spacing against the caller's (None: not checked); errors name the file and the fix.
+        ``path`` may also be a shipped model's name (``observenet.weights``), e.g. ``"h5s"``."""
+        from .. import weights
+
+        shipped = weights.looks_like_name(path)
+        hp = weights.read_card(str(path)).hparams if shipped else read_checkpoint_hparams(path)
         expected = {"horizon_s": horizon_s, "tau_i": tau_i, "frame_dt_s": frame_dt_s}
         if grid is not None:
             expected.update(grid_size_m=grid.size_m, grid_resolution_m=grid.resolution_m,
@@ -389,6 +393,8 @@ class ObserveNetModule(L.LightningModule):
         if wrong:
             raise CheckpointMismatch(f"checkpoint {path} was trained with {', '.join(wrong)}; train one "
                                      f"for this setting or pass a matching checkpoint")
+        if shipped:
+            return weights.load(str(path), map_location=map_location)
         return cls.load_from_checkpoint(str(path), map_location=map_location)
 
 
@@ -399,7 +405,18 @@ def _same(a, b) -> bool:
 
 
 def read_checkpoint_hparams(path: str | Path) -> dict:
-    """The hyper-parameters stored in a Lightning checkpoint; a clear error if it is no checkpoint."""
+    """The hyper-parameters stored in a Lightning checkpoint, or in a shipped model's card when
+    ``path`` is a shipped name; a clear error if it is neither."""
+    from .. import weights
+
+    if weights.looks_like_name(path):
+        return dict(weights.read_card(str(path)).hparams)
+    return dict(read_checkpoint(path).get("hyper_parameters", {}))
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """A Lightning checkpoint of ``ObserveNetModule`` as torch loads it; ``FileNotFoundError`` or
+    ``CheckpointMismatch`` naming the file when it is missing, corrupt or no such checkpoint."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist (train one with `python train.py`, "
@@ -412,7 +429,7 @@ def read_checkpoint_hparams(path: str | Path) -> dict:
                                  f"in the same directory) or train again") from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise CheckpointMismatch(f"{path} is not a Lightning checkpoint of ObserveNetModule (no state_dict)")
-    return dict(ckpt.get("hyper_parameters", {}))
+    return ckpt
 
 
 __all__ = ["CheckpointMismatch", "GRID_LOSSES", "ObserveNetModule", "read_checkpoint_hparams"]

@@ -1,0 +1,195 @@
+"""``python -m observenet.weights``: list, export and annotate the shipped models.
+
+  python -m observenet.weights list
+  python -m observenet.weights export <run>/checkpoints/best-....ckpt --name h5s [--force]
+  python -m observenet.weights screen h5s <evaluate out_dir> [--driver observenet]
+
+``export`` writes ``<name>.pt`` (the ``state_dict``, float32) and ``<name>.json`` (the card). It
+reads the run's ``prediction_metrics.json``, ``run_info.json`` and ``timing.json`` from the run
+directory (the checkpoint's grandparent); with no ``prediction_metrics.json`` there it computes
+the metrics on the test split of ``--data-dir`` (default: the run's dataset). ``screen`` records a
+closed-loop screen's per-scenario outcome (from its ``episodes.csv``) in a card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from . import CARD_FORMAT, MAX_WEIGHTS_BYTES, WEIGHTS_DIR, WeightsError, paths, read_card, shipped
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return "-" if x != x else f"{x:.{digits}f}"
+
+
+def list_table() -> str:
+    """The shipped models as a Markdown table: name, horizon, parameters, data digest, and MSE
+    over copy-last's and dynamic IoU (model / constant velocity) at 1 s and 5 s."""
+    rows = ["| name | horizon | parameters | data | MSE/copy-last 1 s | 5 s | dyn IoU 1 s (const vel) "
+            "| 5 s (const vel) |", "|---|---|---|---|---|---|---|---|"]
+    for name in shipped():
+        c = read_card(name)
+        cells = [name, f"{c.horizon_s:g} s", f"{c.n_parameters:,}", c.data_digest or "-"]
+        for t in (1.0, 5.0):
+            cells.append(_fmt(c.metric_at("model", "mse", t) / c.metric_at("copy_last", "mse", t)))
+        for t in (1.0, 5.0):
+            cells.append(f"{_fmt(c.metric_at('model', 'dyn_iou', t), 4)} "
+                         f"({_fmt(c.metric_at('const_vel', 'dyn_iou', t), 4)})")
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text()) if path.is_file() else None
+    except ValueError as e:
+        raise WeightsError(f"{path} is not valid JSON ({e})") from e
+
+
+def _test_metrics(module, data_dir: Path, batch_size: int = 32) -> dict:
+    """The per-step prediction metrics of ``module`` on the test split of ``data_dir``."""
+    import lightning as L
+    from torch.utils.data import DataLoader
+
+    from ..data.dataset import open_splits
+
+    hp = module.hparams
+    splits = open_splits(data_dir, grid=module.grid, tau_i=hp.tau_i, horizon_s=hp.horizon_s,
+                         frame_dt_s=hp.frame_dt_s, split_seed=0, with_moving=True,
+                         motion_prior=hp.motion_prior and not hp.next_state_only, prior_flow=hp.prior_flow)
+    loader = DataLoader(splits["test"], batch_size=batch_size, num_workers=2)
+    L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False).test(module, loader, verbose=False)
+    return module.prediction_metrics
+
+
+def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None = None,
+           out_dir: Path = WEIGHTS_DIR) -> tuple[Path, Path]:
+    """Writes ``<out_dir>/<name>.pt`` and ``<name>.json`` from a Lightning checkpoint of
+    ``ObserveNetModule``; refuses to overwrite without ``force``."""
+    from ..model.system import ObserveNetModule, read_checkpoint
+
+    if not name or not name.replace("_", "").replace("-", "").isalnum():
+        raise WeightsError(f"--name {name!r}: use letters, digits, '_' and '-' only (e.g. h5s)")
+    pt, card_path = out_dir / f"{name}.pt", out_dir / f"{name}.json"
+    if not force and (pt.exists() or card_path.exists()):
+        raise WeightsError(f"{pt} or {card_path.name} exists already; pass --force to overwrite it")
+    ck = read_checkpoint(ckpt)  # a clear error for a missing or corrupt file
+    module = ObserveNetModule.load_from_checkpoint(str(ckpt), map_location="cpu")
+    run_dir = Path(ckpt).resolve().parent.parent
+    info = _read_json(run_dir / "run_info.json") or {}
+    metrics = _read_json(run_dir / "prediction_metrics.json")
+    if metrics is None:
+        root = data_dir or (Path(info["data_dir"]) if info.get("data_dir") else None)
+        if root is None:
+            raise WeightsError(f"{run_dir} has no prediction_metrics.json and no run_info.json naming its dataset; "
+                               f"pass --data-dir <dataset> to compute the metrics")
+        metrics = _test_metrics(module, root)
+    timing = _read_json(run_dir / "timing.json") or []
+    val_loss = None
+    for cb_key, cb_state in (ck.get("callbacks") or {}).items():
+        if cb_key.startswith("ModelCheckpoint") and isinstance(cb_state, dict) and cb_state.get("current_score") is not None:
+            val_loss = float(cb_state["current_score"])
+            break
+    sd = {k: v.detach().to(torch.float32).contiguous() for k, v in module.state_dict().items()}
+    hp = dict(module.hparams)
+    card = {
+        "name": name, "format": CARD_FORMAT,
+        "hparams": hp,
+        "n_parameters": module.n_parameters,
+        "model": {"horizon_s": hp["horizon_s"], "K": module.k, "tau_i": hp["tau_i"], "frame_dt_s": hp["frame_dt_s"],
+                  "grid": {"size_m": module.grid.size_m, "resolution_m": module.grid.resolution_m,
+                           "forward_offset_m": module.grid.forward_offset_m, "cells": module.grid.cells},
+                  "core": hp["core"], "prior_flow": hp["prior_flow"], "motion_prior": hp["motion_prior"]},
+        "data_digest": info.get("data_digest"),
+        "commit": info.get("commit"),
+        "train_wall_s": info.get("train_wall_s", sum(r.get("epoch_s", 0.0) for r in timing) or None),
+        "training": {"command": info.get("command"), "epochs": int(ck.get("epoch", -1)) + 1,
+                     "steps": int(ck.get("global_step", -1)), "val_loss": val_loss, "cpu": info.get("cpu"),
+                     "threads": info.get("threads"), "samples_per_s": [r.get("samples_per_s") for r in timing],
+                     "init_from": info.get("init_from"), "checkpoint": str(ckpt)},
+        "prediction_metrics": metrics,
+        "screen": None,
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.save(sd, pt)
+    if pt.stat().st_size > MAX_WEIGHTS_BYTES:
+        pt.unlink()
+        raise WeightsError(f"{name}: the state_dict takes more than {MAX_WEIGHTS_BYTES // 2**20} MB; ship a smaller model")
+    card_path.write_text(json.dumps(card, indent=1) + "\n")
+    return pt, card_path
+
+
+def screen_summary(out_dir: Path, driver: str) -> dict:
+    """Per scenario: episodes, collided, timed out, route completion and ``tick_ms`` p95 of
+    ``driver`` in ``<out_dir>/episodes.csv``."""
+    path = Path(out_dir) / "episodes.csv"
+    if not path.is_file():
+        raise WeightsError(f"{path} does not exist: run `python -m observenet.evaluate suite=screen ...` first")
+    with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if r["driver"] == driver]
+    if not rows:
+        raise WeightsError(f"{path} holds no episode of driver {driver!r}")
+    def num(r, key):
+        try:
+            return float(r.get(key) or "nan")
+        except ValueError:
+            return float("nan")
+
+    out: dict[str, dict] = {}
+    for scenario in dict.fromkeys(r["scenario"] for r in rows):
+        mine = [r for r in rows if r["scenario"] == scenario]
+        ticks = [num(r, "tick_ms_p95") for r in mine]
+        ticks = [t for t in ticks if t == t]
+        out[scenario] = {"episodes": len(mine), "seeds": sorted(int(r["seed"]) for r in mine),
+                         "collided": sum(r.get("end_reason") == "collision" for r in mine),
+                         "timeout": sum(r.get("end_reason") == "timeout" for r in mine),
+                         "completion_pct_mean": sum(num(r, "completion_pct") for r in mine) / len(mine),
+                         "tick_ms_p95_max": max(ticks) if ticks else None}
+    return {"driver": driver, "source": str(path), "scenarios": out}
+
+
+def record_screen(name: str, out_dir: Path, driver: str = "observenet") -> dict:
+    _, card_path = paths(name)
+    card = json.loads(card_path.read_text())
+    card["screen"] = screen_summary(out_dir, driver)
+    card_path.write_text(json.dumps(card, indent=1) + "\n")
+    return card["screen"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m observenet.weights", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("list", help="a table of the shipped models")
+    e = sub.add_parser("export", help="a Lightning checkpoint -> <name>.pt + <name>.json")
+    e.add_argument("ckpt", type=Path)
+    e.add_argument("--name", required=True)
+    e.add_argument("--force", action="store_true", help="overwrite an existing model of that name")
+    e.add_argument("--data-dir", type=Path, default=None, help="compute test metrics here when the run has none")
+    e.add_argument("--out-dir", type=Path, default=WEIGHTS_DIR)
+    s = sub.add_parser("screen", help="record a closed-loop screen in a card")
+    s.add_argument("name")
+    s.add_argument("eval_dir", type=Path)
+    s.add_argument("--driver", default="observenet")
+    args = p.parse_args(argv)
+    try:
+        if args.cmd == "list":
+            print(list_table())
+        elif args.cmd == "export":
+            pt, card = export(args.ckpt, args.name, force=args.force, data_dir=args.data_dir, out_dir=args.out_dir)
+            print(f"wrote {pt} ({pt.stat().st_size / 1024:.0f} KiB) and {card}")
+        else:
+            print(json.dumps(record_screen(args.name, args.eval_dir, args.driver), indent=1))
+    except (WeightsError, FileNotFoundError) as exc:
+        print(f"observenet.weights: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""Shipped weights (observenet/weights): every shipped model loads and agrees with its card,
+export -> load round-trips, names resolve wherever a checkpoint path is taken, and bad files
+fail naming the file."""
+
+import json
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from conftest import turning_memory
+from observenet import weights
+from observenet.model import ObserveNetModule
+from observenet.model.system import read_checkpoint_hparams
+from observenet.weights.__main__ import export, list_table, main as weights_main
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = dict(grid_size_m=25.6, grid_resolution_m=0.8, horizon_s=2.0)  # 32 x 32 cells, K = 4
+
+
+def test_the_default_model_ships():
+    assert weights.DEFAULT_MODEL in weights.shipped()
+
+
+@pytest.mark.parametrize("name", weights.shipped())
+def test_every_shipped_model_loads_and_agrees_with_its_card(name):
+    card = weights.read_card(name)
+    pt, _ = weights.paths(name)
+    assert pt.stat().st_size <= weights.MAX_WEIGHTS_BYTES
+    module = ObserveNetModule.load(name)
+    hp = card.raw["model"]
+    assert module.hparams.horizon_s == hp["horizon_s"] == card.horizon_s
+    assert module.k == hp["K"] == round(card.horizon_s / hp["frame_dt_s"])
+    assert module.grid.cells == hp["grid"]["cells"]
+    assert module.n_parameters == card.n_parameters
+    assert all(v.dtype == torch.float32 for v in weights.read_state_dict(pt).values())
+    for key in ("prediction_metrics", "train_wall_s", "data_digest", "commit"):
+        assert card.raw.get(key) is not None, f"{name}.json lacks {key}"
+    pm = card.prediction_metrics
+    assert len(pm["steps_s"]) == module.k
+    for predictor in ("model", "copy_last", "const_vel"):
+        assert len(pm[predictor]["mse"]) == len(pm[predictor]["dyn_iou"]) == module.k
+
+
+@pytest.mark.parametrize("name", weights.shipped())
+def test_a_shipped_model_predicts_the_documented_shapes(name):
+    module = ObserveNetModule.load(name)
+    cells = module.grid.cells
+    memory, route = turning_memory(cells)
+    grids, states = module.predict(memory, route)
+    assert grids.shape == (module.k, cells, cells) and grids.dtype == np.float32
+    assert states.shape == (module.k, 4)
+    assert np.all((grids >= 0) & (grids <= 1)) and np.isfinite(states).all()
+
+
+class _Windows(torch.utils.data.Dataset):
+    def __init__(self, n=8, k=4, cells=32):
+        g = torch.Generator().manual_seed(0)
+        self.items = []
+        for _ in range(n):
+            past = (torch.rand(5, cells, cells, generator=g) < 0.05).float()
+            self.items.append({"past_grids": past, "route": torch.zeros(cells, cells),
+                               "past_states": torch.randn(5, 4, generator=g),
+                               "future_grids": past[-1:].expand(k, cells, cells).clone(),
+                               "future_states": torch.randn(k, 4, generator=g),
+                               "future_moving": torch.zeros(k, cells, cells)})
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+@pytest.fixture
+def tmp_weights(tmp_path, monkeypatch):
+    """An empty weights directory standing in for the package's."""
+    d = tmp_path / "weights"
+    d.mkdir()
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A two-step Lightning run of a small module: <run>/checkpoints/model.ckpt, run_info.json and
+    prediction_metrics.json as train() leaves them."""
+    run_dir = tmp_path_factory.mktemp("run")
+    torch.manual_seed(0)
+    module = ObserveNetModule(**SMALL, motion_prior=False)
+    trainer = L.Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, default_root_dir=str(run_dir))
+    trainer.fit(module, DataLoader(_Windows(), batch_size=4))
+    (run_dir / "checkpoints").mkdir()
+    ckpt = run_dir / "checkpoints" / "model.ckpt"
+    trainer.save_checkpoint(ckpt)
+    steps = [0.5, 1.0, 1.5, 2.0]
+    metrics = {"steps_s": steps, **{p: {"mse": [0.01] * 4, "dyn_iou": [0.02] * 4} for p in
+                                     ("model", "copy_last", "const_vel")}}
+    (run_dir / "prediction_metrics.json").write_text(json.dumps(metrics))
+    (run_dir / "run_info.json").write_text(json.dumps({"command": "python train.py data=tiny", "commit": "abc123",
+                                                       "data_digest": "0123456789ab", "train_wall_s": 12.5,
+                                                       "cpu": "test CPU, 2 cores"}))
+    return ckpt, module
+
+
+def test_export_then_load_round_trips_to_identical_logits(run, tmp_weights):
+    ckpt, trained = run
+    pt, card_path = export(ckpt, "tiny2s", out_dir=tmp_weights)
+    card = json.loads(card_path.read_text())
+    assert card["data_digest"] == "0123456789ab" and card["commit"] == "abc123" and card["train_wall_s"] == 12.5
+    assert card["training"]["steps"] == 2 and card["model"]["K"] == 4 and card["model"]["grid"]["cells"] == 32
+    assert weights.shipped() == ["tiny2s"]
+    loaded = ObserveNetModule.load("tiny2s")
+    assert loaded.hparams.horizon_s == 2.0 and read_checkpoint_hparams("tiny2s")["horizon_s"] == 2.0
+    b = _Windows(n=2).items
+    x = {k: torch.stack([it[k] for it in b]) for k in b[0]}
+    trained.eval()
+    with torch.no_grad():
+        a, sa = trained(x["past_grids"], x["route"], x["past_states"])
+        c, sc = loaded(x["past_grids"], x["route"], x["past_states"])
+    assert torch.equal(a, c) and torch.equal(sa, sc)
+    assert "tiny2s" in list_table() and "2 s" in list_table()
+
+
+def test_export_refuses_to_overwrite_without_force(run, tmp_weights, capsys):
+    ckpt, _ = run
+    export(ckpt, "m", out_dir=tmp_weights)
+    before = (tmp_weights / "m.pt").read_bytes()
+    assert weights_main(["export", str(ckpt), "--name", "m", "--out-dir", str(tmp_weights)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert weights_main(["export", str(ckpt), "--name", "m", "--out-dir", str(tmp_weights), "--force"]) == 0
+    assert (tmp_weights / "m.pt").read_bytes() == before
+
+
+def test_bad_names_and_files_fail_naming_the_file(run, tmp_weights):
+    ckpt, _ = run
+    export(ckpt, "good", out_dir=tmp_weights)
+    with pytest.raises(weights.WeightsError, match=r"no shipped model named 'nope'.*shipped: good"):
+        ObserveNetModule.load("nope")
+    # a card whose tensors do not match: another horizon than the weights were trained for
+    shutil.copy(tmp_weights / "good.pt", tmp_weights / "wrongk.pt")
+    card = json.loads((tmp_weights / "good.json").read_text())
+    card["hparams"]["horizon_s"] = 5.0
+    (tmp_weights / "wrongk.json").write_text(json.dumps(card))
+    with pytest.raises(weights.WeightsError, match=r"wrongk.pt do not match their card wrongk.json"):
+        ObserveNetModule.load("wrongk")
+    # a corrupt .pt
+    (tmp_weights / "broken.pt").write_bytes((tmp_weights / "good.pt").read_bytes()[:500])
+    shutil.copy(tmp_weights / "good.json", tmp_weights / "broken.json")
+    with pytest.raises(weights.WeightsError, match=r"broken.pt cannot be read"):
+        ObserveNetModule.load("broken")
+    # a card that lies about the parameter count
+    card = json.loads((tmp_weights / "good.json").read_text())
+    card["n_parameters"] += 1
+    shutil.copy(tmp_weights / "good.pt", tmp_weights / "count.pt")
+    (tmp_weights / "count.json").write_text(json.dumps(card))
+    with pytest.raises(weights.WeightsError, match=r"count.json says \d+ parameters"):
+        ObserveNetModule.load("count")
+    assert weights_main(["list"]) == 0
+
+
+def test_init_from_loads_matching_tensors_and_leaves_the_rest_fresh(run, tmp_weights):
+    ckpt, trained = run
+    export(ckpt, "src", out_dir=tmp_weights)
+    longer = ObserveNetModule(**{**SMALL, "horizon_s": 3.0}, motion_prior=False)  # K = 6: branches differ
+    before = {k: v.clone() for k, v in longer.state_dict().items()}
+    report = weights.init_from(longer, "src")
+    assert report["loaded"] and report["fresh"]
+    src = trained.state_dict()
+    for k in report["loaded"]:
+        assert torch.equal(longer.state_dict()[k], src[k])
+    for k in report["fresh"]:
+        assert torch.equal(longer.state_dict()[k], before[k])
+        assert k not in src or src[k].shape != before[k].shape
+    # a Lightning checkpoint path works too, and gives the same split
+    assert weights.init_from(ObserveNetModule(**{**SMALL, "horizon_s": 3.0}, motion_prior=False),
+                             ckpt)["loaded"] == report["loaded"]
+
+
+def test_package_data_installs_with_a_non_editable_build(tmp_path):
+    """`pip install .` ships the weights: the wheel a non-editable install builds holds them."""
+    names = weights.shipped()
+    if not names:
+        pytest.fail("no shipped model to look for in the wheel")
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".venv", "outputs", "multirun", ".git", "*.egg-info",
+                                                             "__pycache__", ".pytest_cache", "build"))
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+                    str(tmp_path / "dist"), str(src)], check=True, timeout=300)
+    wheel = next((tmp_path / "dist").glob("*.whl"))
+    inside = set(zipfile.ZipFile(wheel).namelist())
+    for name in names:
+        assert f"observenet/weights/{name}.pt" in inside and f"observenet/weights/{name}.json" in inside
+
+
+def test_the_dataset_cache_lives_under_observenet_cache(monkeypatch, tmp_path):
+    from observenet.data.generate import cache_root, default_out_dir
+    from observenet.training import _generation_spec
+    from conftest import as_dict, compose_train
+
+    spec = _generation_spec(as_dict(compose_train([]))["data"])
+    monkeypatch.setenv("OBSERVENET_CACHE", str(tmp_path / "c"))
+    assert default_out_dir(spec) == tmp_path / "c" / "datasets" / spec.digest()
+    monkeypatch.delenv("OBSERVENET_CACHE")
+    assert cache_root() == Path.home() / ".cache" / "observenet"
+    # data.data_dir still wins
+    from observenet.data.datamodule import ObserveNetDataModule
+    assert ObserveNetDataModule(spec=spec, data_dir=str(tmp_path / "mine")).data_dir == tmp_path / "mine"
+
+
+def test_precision_auto_takes_bf16_only_where_the_cpu_has_it(monkeypatch):
+    from observenet import precision
+
+    monkeypatch.setattr(precision, "native_bf16_cpu", lambda: True)
+    assert precision.training_precision("auto", "cpu") == "bf16-mixed"
+    assert precision.training_precision("auto", "gpu") == "32-true"  # accelerator configs name their own
+    monkeypatch.setattr(precision, "native_bf16_cpu", lambda: False)
+    assert precision.training_precision("auto", "cpu") == "32-true"
+    assert precision.training_precision("16-mixed", "gpu") == "16-mixed"
