@@ -91,8 +91,8 @@ def check_config(c: dict) -> None:
     need(m["weight_decay"] >= 0, "model.weight_decay", m["weight_decay"], "must be >= 0")
     max_epochs = c["trainer"]["max_epochs"]
     need(m["lr_decay_epochs"] >= 0, "model.lr_decay_epochs", m["lr_decay_epochs"], "must be >= 0 (0: constant lr)")
-    need(m["lr_decay_epochs"] == 0 or m["lr_decay_epochs"] <= max_epochs, "model.lr_decay_epochs",
-         m["lr_decay_epochs"], f"must be at most trainer.max_epochs={max_epochs} (and 0 with max_epochs=-1)")
+    need(m["lr_decay_epochs"] == 0 or max_epochs >= 1, "model.lr_decay_epochs",
+         m["lr_decay_epochs"], f"needs a finite trainer.max_epochs (got {max_epochs}); 0: constant lr")
     need(len(m["enc_channels"]) == 2 and all(x >= 1 for x in m["enc_channels"]), "model.enc_channels",
          m["enc_channels"], "two channel counts >= 1")
     for key in ("hidden_channels", "branch_channels"):

@@ -59,7 +59,7 @@ def test_horizon_and_ablation_options_set_what_they_say():
     ("model.core=lstm", "model.core"),
     ("model.prior_flow=lucas_kanade", "model.prior_flow"),
     ("model.lr=-0.1", "model.lr"),
-    ("model.lr_decay_epochs=11", "model.lr_decay_epochs"),  # more than trainer.max_epochs=10
+    ("trainer.max_epochs=-1", "model.lr_decay_epochs"),  # the default decay has no end to decay towards
     ("model.lr_decay_epochs=-1", "model.lr_decay_epochs"),
     ("data.batch_size=0", "data.batch_size"),
     ("tau_i=1", "tau_i"),
@@ -148,10 +148,10 @@ def test_lr_decay_is_constant_then_a_cosine_to_zero_over_the_last_epochs():
 def test_lr_decay_added_on_resume_follows_the_global_step(tiny_dataset, tmp_path):
     import torch
     common = ("trainer.limit_train_batches=3", "trainer.limit_val_batches=1", "run_test=false")
-    train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=1", *common))
+    train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=1", "model.lr_decay_epochs=0", *common))
     last = tmp_path / "checkpoints" / "last.ckpt"
     saved = torch.load(last, map_location="cpu", weights_only=False)
-    assert saved["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(3e-4)
+    assert saved["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(5e-4)
     assert saved["lr_schedulers"] == []
     # a checkpoint without the scheduler resumed with it: the lr reaches 0 at the last step of
     # epoch 2, as if the run had started with lr_decay_epochs=2 (the scheduler's own counter would not)

@@ -59,8 +59,8 @@ class ObserveNetModule(L.LightningModule):
                  motion_prior: bool = True, prior_flow: str = "farneback",
                  grid_loss: str = "bce", pos_weight: float = 1.0, focal_gamma: float = 2.0,
                  moving_weight: float = 20.0, moving_weight_exponent: float = 0.5,
-                 state_loss_weight: float = 1.0, lr: float = 3e-4, weight_decay: float = 0.0,
-                 lr_decay_epochs: int = 0, net: torch.nn.Module | None = None):
+                 state_loss_weight: float = 1.0, lr: float = 5e-4, weight_decay: float = 0.0,
+                 lr_decay_epochs: int = 10, net: torch.nn.Module | None = None):
         super().__init__()
         self.save_hyperparameters(ignore=["net"])
         if grid_loss not in GRID_LOSSES:
@@ -276,10 +276,13 @@ class ObserveNetModule(L.LightningModule):
         if not decay_epochs:
             return optimizer
         max_epochs = self.trainer.max_epochs
-        if max_epochs is None or max_epochs < 1:
-            raise ValueError(f"lr_decay_epochs={decay_epochs} needs a finite trainer.max_epochs (got {max_epochs})")
+        by_steps = (max_epochs is None or max_epochs < 1) and (self.trainer.max_steps or -1) > 0
+        if not by_steps and (max_epochs is None or max_epochs < 1):
+            raise ValueError(f"lr_decay_epochs={decay_epochs} needs a finite trainer.max_epochs or max_steps "
+                             f"(got max_epochs={max_epochs})")
         total_steps = max(float(self.trainer.estimated_stepping_batches), 1.0)
-        start = max(0.0, 1.0 - decay_epochs / max_epochs)  # fraction of training at which the decay starts
+        # fraction of training at which the decay starts: a run bounded by max_steps decays over all of it
+        start = 0.0 if by_steps else max(0.0, 1.0 - decay_epochs / max_epochs)
         trainer = self.trainer
 
         def factor(_) -> float:
