@@ -32,6 +32,10 @@ from .registry import ablation_drivers
 LEARNED_DRIVER = ablation_drivers()
 ABLATIONS = tuple(LEARNED_DRIVER)
 LOGGERS = ("csv", "tensorboard")
+# glibc malloc settings of a training process and its DataLoader workers: blocks up to 32 MiB
+# (glibc's largest mmap threshold) come from the heap, and up to 1 GiB of free heap stays mapped
+TRAIN_MMAP_THRESHOLD_BYTES = 32 << 20
+TRAIN_TRIM_THRESHOLD_BYTES = 1 << 30
 CORES = ("convgru", "gru")
 
 
@@ -384,6 +388,10 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
     L.seed_everything(c["seed"], workers=True, verbose=False)
     if t.get("num_threads"):
         torch.set_num_threads(int(t["num_threads"]))
+    from .malloc import keep_freed_memory
+    # a training step allocates and frees tens of tensors of 1-30 MB; glibc would mmap and munmap
+    # each, faulting in fresh pages every step: kept on the heap instead (docs/model.md)
+    keep_freed_memory(TRAIN_MMAP_THRESHOLD_BYTES, TRAIN_TRIM_THRESHOLD_BYTES)
     next_state_only = bool(a["next_state_only"])
     horizon_s = c["frame_dt_s"] if next_state_only else c["horizon_s"]
     grid = GridSpec(**d["grid"])

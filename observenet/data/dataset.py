@@ -16,11 +16,14 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..malloc import keep_freed_memory
 from ..perception import GridSpec, rasterise_route, warp_grids
 from ..perception.motion import constant_velocity
 from .format import REPAIR_HINT, DatasetError, read_shard, shard_name, unpack_grids
 
 TICK_DT_S = 0.1  # the simulator's control tick: one recorded sample per tick
+WORKER_MMAP_THRESHOLD_BYTES = 8 << 20  # glibc malloc in the processes that read windows
+WORKER_TRIM_THRESHOLD_BYTES = 256 << 20
 
 
 def frame_stride(frame_dt_s: float, tick_dt_s: float = TICK_DT_S) -> int:
@@ -134,6 +137,8 @@ class WindowDataset(Dataset):
     def _shard(self, i: int):
         if self._pid != os.getpid():  # memory maps are per process: reopen in each worker
             self._shards, self._pid = {}, os.getpid()
+            # a window's arrays (0.1-1 MB each) from the heap, not a fresh mmap per array
+            keep_freed_memory(WORKER_MMAP_THRESHOLD_BYTES, WORKER_TRIM_THRESHOLD_BYTES)
         if i not in self._shards:
             self._shards[i] = read_shard(self.shard_paths[i], grid_shape=(self.grid.cells, self.grid.cells))
         return self._shards[i]
