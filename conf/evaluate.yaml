@@ -23,9 +23,9 @@ max_ticks: null            # cut every episode after this many 0.1 s ticks (smok
 lidar_noise_std_m: 0.02    # m, as in the dataset
 oracle_horizon_s: null     # s, the oracles' and const_vel's; null: the checkpoint's horizon, or 5 s without one
 real_time: false           # true: NMPC solves also cut at 50 ms of wall/CPU time, as on a car (results then depend on load)
-predict_precision: "32"      # "bf16": ObserveNet's forward under a bfloat16 autocast (1.3x faster on AMX CPUs)
-predict_prior_flow: null     # null: the checkpoint's motion-prior flow (const_vel: it, or farneback); dis: ~3 ms less per predict, same metrics (README)
-predict_backend: torch       # onnxruntime: the same forward by ONNX Runtime in about half the time (float32 only; README)
+predict_precision: "32"      # "bf16": ObserveNet's forward under a bfloat16 autocast, faster on CPUs with native bfloat16 (AMX); docs/model.md
+predict_prior_flow: null     # null: the checkpoint's motion-prior flow (const_vel: it, or farneback); dis: about 3 ms less per predict (docs/model.md)
+predict_backend: torch       # onnxruntime: the same forward by ONNX Runtime in about half the time, float32 only (docs/model.md)
 temporal: {}                 # TemporalConfig overrides (the drivers that plan with it), e.g. +temporal.offset_slow_fraction=0.7
 
 hydra:

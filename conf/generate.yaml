@@ -4,9 +4,11 @@
 # Fan-out: a job generates the shards k with k % num_shards == shard_index; a Hydra multirun
 # over shard_index runs the jobs through a launcher plugin (pip install -e '.[cluster]'):
 #   one machine, parallel processes (conf/hydra/launcher/local.yaml, hydra-joblib-launcher):
-#     python -m observenet.data.generate -m hydra/launcher=local shard_index=0,1 num_shards=2 #         workers=1 out_dir=outputs/datasets/fanout
+#     python -m observenet.data.generate -m hydra/launcher=local shard_index=0,1 num_shards=2 \
+#         workers=1 out_dir=outputs/datasets/fanout
 #   SLURM array (conf/hydra/launcher/slurm.yaml, hydra-submitit-launcher):
-#     python -m observenet.data.generate -m hydra/launcher=slurm shard_index='range(0,30)' #         num_shards=30 out_dir=/shared/datasets/ds90k hydra.launcher.partition=<partition>
+#     python -m observenet.data.generate -m hydra/launcher=slurm shard_index='range(0,30)' \
+#         num_shards=30 out_dir=/shared/datasets/ds90k hydra.launcher.partition=<partition>
 #   (without a launcher, -m runs the jobs one after the other in this process). Give every job
 #   the same out_dir (shared file system) and the same generation settings.
 # The dataset's meta.json (shard list and counts; the datasets are read through it) is written

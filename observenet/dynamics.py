@@ -15,67 +15,15 @@ RK4 (inputs held over the step), which the NMPC uses as its reference model in t
 uses as its process model. ``arc_rollout`` integrates it exactly for piecewise-constant curvature
 given the distance travelled per step (the rear axle moves on circular arcs whatever the speed
 profile), with no Python loop over time: the DWA rolls out hundreds of candidates with it.
+
+``VehicleLimits`` (L and the command limits) is ``sim_pybullet.state.VehicleLimits``, re-exported.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-# Defaults copied from sim_pybullet.vehicle.VehicleParams() (scale 8 racecar): this module must
-# not import pybullet, so ``VehicleLimits.from_params`` is the way to stay in sync with a
-# non-default vehicle and tests/test_planning.py checks the defaults agree.
-_WHEELBASE_M = 2.6
-_LENGTH_M = 4.5
-_WIDTH_M = 2.32
-_CENTRE_OFFSET_M = 1.3
-
-
-@dataclass(frozen=True)
-class VehicleLimits:
-    """Model parameters and command limits of the ego vehicle.
-
-    wheelbase_m: L of eq. 2. Speeds: ``min_speed_mps <= v <= max_speed_mps`` (no reverse by
-    default). ``|delta| <= max_steer_rad``, ``|delta'| <= max_steer_rate_radps``,
-    ``-max_decel_mps2 <= a <= max_accel_mps2``. length_m, width_m, centre_offset_m: the body box
-    and how far its centre lies ahead of the rear axle (for collision footprints).
-    """
-
-    wheelbase_m: float = _WHEELBASE_M
-    max_speed_mps: float = 20.0
-    max_steer_rad: float = 0.5
-    max_accel_mps2: float = 3.0
-    max_decel_mps2: float = 6.0
-    max_steer_rate_radps: float = 0.7
-    min_speed_mps: float = 0.0
-    length_m: float = _LENGTH_M
-    width_m: float = _WIDTH_M
-    centre_offset_m: float = _CENTRE_OFFSET_M
-
-    def __post_init__(self) -> None:
-        for name in ("wheelbase_m", "max_speed_mps", "max_steer_rad", "max_accel_mps2",
-                     "max_decel_mps2", "max_steer_rate_radps", "length_m", "width_m"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"VehicleLimits.{name} must be a finite number > 0, got {value!r}")
-        if not (np.isfinite(self.min_speed_mps) and 0 <= self.min_speed_mps < self.max_speed_mps):
-            raise ValueError(f"VehicleLimits.min_speed_mps must lie in [0, max_speed_mps), "
-                             f"got {self.min_speed_mps!r}")
-        if not np.isfinite(self.centre_offset_m):
-            raise ValueError(f"VehicleLimits.centre_offset_m must be finite, got {self.centre_offset_m!r}")
-
-    @classmethod
-    def from_params(cls, params) -> VehicleLimits:
-        """From a ``sim_pybullet.vehicle.VehicleParams`` (read by attribute, so this module does
-        not import pybullet)."""
-        return cls(wheelbase_m=float(params.wheelbase_m), max_speed_mps=float(params.max_speed_mps),
-                   max_steer_rad=float(params.max_steer_rad), max_accel_mps2=float(params.max_accel_mps2),
-                   max_decel_mps2=float(params.max_decel_mps2),
-                   max_steer_rate_radps=float(params.max_steer_rate_radps),
-                   min_speed_mps=float(getattr(params, "min_speed_mps", 0.0)),
-                   length_m=float(params.length_m), width_m=float(params.width_m),
-                   centre_offset_m=float(params.centre_offset_m))
+from sim_pybullet.state import VehicleLimits  # noqa: F401  (re-exported)
 
 
 def ackermann_derivative(states: np.ndarray, accel, delta, wheelbase_m: float) -> np.ndarray:

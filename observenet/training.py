@@ -95,8 +95,10 @@ def check_config(c: dict) -> None:
     need(m["weight_decay"] >= 0, "model.weight_decay", m["weight_decay"], "must be >= 0")
     max_epochs = c["trainer"]["max_epochs"]
     need(m["lr_decay_epochs"] >= 0, "model.lr_decay_epochs", m["lr_decay_epochs"], "must be >= 0 (0: constant lr)")
-    need(m["lr_decay_epochs"] == 0 or max_epochs >= 1, "model.lr_decay_epochs",
-         m["lr_decay_epochs"], f"needs a finite trainer.max_epochs (got {max_epochs}); 0: constant lr")
+    max_steps = (c["trainer"].get("extra") or {}).get("max_steps", -1)
+    need(m["lr_decay_epochs"] == 0 or max_epochs >= 1 or max_steps > 0, "model.lr_decay_epochs",
+         m["lr_decay_epochs"], f"needs a finite trainer.max_epochs or trainer.extra.max_steps "
+         f"(got max_epochs={max_epochs}, max_steps={max_steps}); 0: constant lr")
     need(len(m["enc_channels"]) == 2 and all(x >= 1 for x in m["enc_channels"]), "model.enc_channels",
          m["enc_channels"], "two channel counts >= 1")
     for key in ("hidden_channels", "branch_channels"):

@@ -3,7 +3,9 @@ footprints and lidar hits at a few instants, and the contacts; below it, a close
 critical moment (the first contact, else the closest approach).
 
 Drawn on a bare ``matplotlib.figure.Figure`` with the Agg canvas: no pyplot, no screen, and
-the process-wide backend is left alone.
+the process-wide backend is left alone. ``draw_scene`` (a layout on given axes) and
+``view_bounds`` (axis limits around a route and traces) serve other top views too, e.g. the
+evaluation's trajectory plot (observenet.eval.report_trajectories).
 """
 
 from __future__ import annotations
@@ -55,8 +57,10 @@ def _contact_points(log: EpisodeLog, t: np.ndarray) -> list[tuple[np.ndarray, st
     return out
 
 
-def _draw_scene(ax, layout: Layout, route_xy: np.ndarray) -> set[str]:
-    """Ground, roads, lane centres and boxes; returns the box kinds drawn."""
+def draw_scene(ax, layout: Layout, route_xy: np.ndarray) -> set[str]:
+    """Draw ``layout`` on the matplotlib axes ``ax``: the ground, the roads with their dashed lane
+    centres and centre divider, the boxes (buildings, barriers, parked cars) and, when it has
+    points, the route ``route_xy`` (N, 2). Returns the box kinds drawn (for a legend)."""
     ax.set_facecolor(GROUND)
     for road in layout.roads:
         ax.add_patch(Polygon(road.polygon(), closed=True, fc=ROAD, ec=ROAD_EDGE, lw=0.8, zorder=1))
@@ -118,7 +122,10 @@ def _pick_snapshots(log: EpisodeLog, duration_s: float) -> list[int]:
     return sorted({int(np.argmin(np.abs(ts - x))) for x in targets})
 
 
-def _bounds(route_xy: np.ndarray, ego: np.ndarray, agents: np.ndarray) -> tuple[float, float, float, float]:
+def view_bounds(route_xy: np.ndarray, ego: np.ndarray, agents: np.ndarray) -> tuple[float, float, float, float]:
+    """Axis limits ``(x0, x1, y0, y1)`` around the route (N, 2), the ego trace (T, >= 2) and the
+    agents' traces (T, M, >= 2), ``MARGIN_M`` beyond them, widened to an aspect between 5:1 and
+    1:2 so that a straight road still shows some roadside."""
     pts = [np.asarray(route_xy).reshape(-1, 2), ego[:, :2], agents[..., :2].reshape(-1, 2)]
     pts = np.concatenate([p for p in pts if len(p)]) if any(len(p) for p in pts) else np.zeros((1, 2))
     pts = pts[np.isfinite(pts).all(1)]
@@ -166,7 +173,7 @@ def plot_episode(log: EpisodeLog, layout: Layout, path: str | Path,
     arr = log.arrays()
     t, ego, agents = arr["t_s"], arr["ego"], arr["agents"]
     route_xy = np.asarray(log.route_xy, float).reshape(-1, 2)
-    x0, x1, y0, y1 = _bounds(route_xy, ego, agents)
+    x0, x1, y0, y1 = view_bounds(route_xy, ego, agents)
     width_in = 16.0
     over_h = float(np.clip(width_in * (y1 - y0) / (x1 - x0), 2.6, 9.0))
     crit = _critical(log, t)
@@ -175,7 +182,7 @@ def plot_episode(log: EpisodeLog, layout: Layout, path: str | Path,
     FigureCanvasAgg(fig)
     gs = fig.add_gridspec(2, 2, height_ratios=[over_h, zoom_h], width_ratios=[1.55, 1.0])
     ax = fig.add_subplot(gs[0, :])
-    kinds = _draw_scene(ax, layout, route_xy)
+    kinds = draw_scene(ax, layout, route_xy)
     _draw_traces(ax, ego, agents)
 
     snaps = _pick_snapshots(log, log.duration_s)
@@ -214,7 +221,7 @@ def plot_episode(log: EpisodeLog, layout: Layout, path: str | Path,
     zx = fig.add_subplot(gs[1, 0])
     if crit is not None:
         k, caption = crit
-        _draw_scene(zx, layout, route_xy)
+        draw_scene(zx, layout, route_xy)
         _draw_traces(zx, ego, agents, lw=1.2)
         if log.lidar_snapshots:
             ts = np.array([s[0] for s in log.lidar_snapshots])
@@ -274,4 +281,4 @@ def plot_episode(log: EpisodeLog, layout: Layout, path: str | Path,
     return path
 
 
-__all__ = ["plot_episode"]
+__all__ = ["draw_scene", "plot_episode", "view_bounds"]

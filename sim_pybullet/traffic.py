@@ -76,7 +76,7 @@ class LqrPathFollower:
             B = np.array([[0.0], [v / wheelbase_m]])
             # Steering cost grows as v^4 above r_speed_ref_mps: it bounds the lateral
             # acceleration asked per metre of error, so the steering-rate limit does not
-            # saturate the loop (with a constant cost it diverged from 1 m offsets at 8 m/s).
+            # saturate the loop (with a constant cost it diverges from a 1 m offset at 8 m/s).
             r = r_steer * max(1.0, v / r_speed_ref_mps) ** 4
             K, _, _ = control.lqr(A, B, np.diag([q_lateral, q_heading]), np.array([[r]]))
             gains.append(np.asarray(K).ravel())

@@ -17,14 +17,14 @@ import hashlib
 import os
 import tempfile
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
 import pybullet as p
 import pybullet_data
 
-from .state import Command, EgoState
+from .state import Command, EgoState, VehicleLimits
 
 URDF_WHEELBASE_M = 0.325  # racecar.urdf: rear axle at x=0, steering hinges at x=0.325
 URDF_TRACK_M = 0.2  # hinges and rear wheels at y=+-0.1
@@ -39,36 +39,35 @@ WHEEL_JOINTS = ("left_rear_wheel_joint", "right_rear_wheel_joint",
 STEER_JOINTS = ("left_steering_hinge_joint", "right_steering_hinge_joint")
 
 
-@dataclass(frozen=True)
-class VehicleParams:
-    """Vehicle geometry, mass and command limits.
+@dataclass(frozen=True, kw_only=True)
+class VehicleParams(VehicleLimits):
+    """The simulated racecar: its ``VehicleLimits`` (command limits, and the geometry, which
+    follows from ``scale``) plus the masses and actuator strengths PyBullet needs.
 
     scale: ``globalScaling`` of racecar.urdf; 8 gives a 2.6 m wheelbase, a 1.6 m track and a
     4.5 x 2.32 m body box (the scaled wheels stick out of a 1.84 m body; the box covers them).
     """
 
+    wheelbase_m: float = field(init=False)
+    length_m: float = field(init=False)
+    width_m: float = field(init=False)
+    centre_offset_m: float = field(init=False)  # rear axle (the state's reference) to body centre
     scale: float = 8.0
     chassis_mass_kg: float = 1300.0
     wheel_mass_kg: float = 20.0
-    max_speed_mps: float = 20.0
-    min_speed_mps: float = 0.0  # no reverse driving in these scenarios
-    max_steer_rad: float = 0.5
-    max_accel_mps2: float = 3.0
-    max_decel_mps2: float = 6.0
-    max_steer_rate_radps: float = 0.7
     wheel_torque_nm: float = 1200.0  # per wheel; traction limit ~ 0.9 * m * g / 4 * r
     steer_force_nm: float = 5000.0
     tyre_friction: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("scale", "chassis_mass_kg", "wheel_mass_kg", "max_speed_mps", "max_steer_rad",
-                     "max_accel_mps2", "max_decel_mps2", "max_steer_rate_radps"):
+        for name in ("scale", "chassis_mass_kg", "wheel_mass_kg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"VehicleParams.{name} must be > 0, got {getattr(self, name)}")
-
-    @property
-    def wheelbase_m(self) -> float:
-        return URDF_WHEELBASE_M * self.scale
+        object.__setattr__(self, "wheelbase_m", URDF_WHEELBASE_M * self.scale)
+        object.__setattr__(self, "length_m", URDF_BODY_SIZE[0] * self.scale)
+        object.__setattr__(self, "width_m", URDF_BODY_SIZE[1] * self.scale)
+        object.__setattr__(self, "centre_offset_m", URDF_BODY_CENTRE[0] * self.scale)
+        super().__post_init__()
 
     @property
     def track_m(self) -> float:
@@ -79,22 +78,9 @@ class VehicleParams:
         return URDF_WHEEL_RADIUS_M * self.scale
 
     @property
-    def length_m(self) -> float:
-        return URDF_BODY_SIZE[0] * self.scale
-
-    @property
-    def width_m(self) -> float:
-        return URDF_BODY_SIZE[1] * self.scale
-
-    @property
     def height_m(self) -> float:
         """Roof height above the ground."""
         return (URDF_AXLE_HEIGHT_M + URDF_BODY_CENTRE[2] + URDF_BODY_SIZE[2] / 2) * self.scale
-
-    @property
-    def centre_offset_m(self) -> float:
-        """Distance from the rear axle (the state's reference point) to the body centre."""
-        return URDF_BODY_CENTRE[0] * self.scale
 
     def footprint(self, x_m: float, y_m: float, phi_rad: float) -> np.ndarray:
         """Corners of the body rectangle in the world, (4, 2), counter-clockwise."""
@@ -169,9 +155,9 @@ class Vehicle:
                   for j in range(p.getNumJoints(self.body_id, physicsClientId=client))}
         self._wheels = [joints[n] for n in WHEEL_JOINTS]
         self._steer = [joints[n] for n in STEER_JOINTS]
-        # PyBullet's default damping (0.04) brakes wheels spinning at tens of rad/s, and its
-        # default contact makes the wheels hop: both measured to cost 10-18% of the speed and
-        # yaw rate at 10 m/s. Massless-looking links get an inertia so the solver stays stable.
+        # PyBullet's default damping (0.04) brakes wheels spinning at tens of rad/s and its
+        # default contact makes the wheels hop, both costing speed and yaw rate (see
+        # docs/experiments/). Massless-looking links get an inertia so the solver stays stable.
         for j in range(-1, len(joints)):
             p.changeDynamics(self.body_id, j, linearDamping=0.0, angularDamping=0.0,
                              physicsClientId=client)

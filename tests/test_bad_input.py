@@ -240,7 +240,7 @@ def test_the_train_checks_accept_the_defaults_the_rows_change(tmp_path, monkeypa
     """The other side of the rows: valid values of the keys the table breaks pass check_config
     (so the rows fail for their own value, not for a check that rejects everything)."""
     check_config(as_dict(compose_train([
-        "trainer.max_epochs=-1", "callbacks.checkpoint.save_top_k=-1", "callbacks.checkpoint.every_n_train_steps=0",
+        "trainer.max_epochs=-1", "+trainer.extra.max_steps=100", "callbacks.checkpoint.save_top_k=-1", "callbacks.checkpoint.every_n_train_steps=0",
         "horizon=2s", "frame_dt_s=1.0", CL, "closed_loop.scenarios=[overtake]", "closed_loop.every_n_epochs=1",
         "closed_loop.max_ticks=1"])))
     spec_from_config(compose_conf("evaluate", ["drivers=[dwa,oracle]", "oracle_horizon_s=2", "max_ticks=1",

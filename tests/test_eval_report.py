@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from observenet.eval import report
+from observenet.eval import report, report_fig8, report_trajectories
 
 COLUMNS = ["scenario", "seed", "driver", "collisions", "static_collisions", "e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2",
            "e_delta_rad", "completion_pct", "route_completed", "min_gap_m", "min_ttc_s", "nmpc_fallbacks",
@@ -213,7 +213,7 @@ def test_fig8_different_lengths(tmp_path):
 
 
 def test_stack_aligns_on_tick_index():
-    mean, std, cnt = report._stack([np.array([1.0, 2.0, 3.0]), np.array([3.0])])
+    mean, std, cnt = report_fig8._stack([np.array([1.0, 2.0, 3.0]), np.array([3.0])])
     assert np.allclose(mean, [2.0, 2.0, 3.0]) and np.allclose(std, [1.0, 0.0, 0.0]) and list(cnt) == [2, 1, 1]
 
 
@@ -228,10 +228,33 @@ def test_trajectories_fake_layout(tmp_path, monkeypatch):
         lay.roads.append(Road("main", (0.0, 0.0), 0.0, 160.0))
         return lay, np.array([[0.0, 0.0], [150.0, 0.0]])
 
-    monkeypatch.setattr(report, "_load_layout", fake_layout)
+    monkeypatch.setattr(report_trajectories, "_load_layout", fake_layout)
     p = report.plot_trajectories(tmp_path, "overtake")
     assert calls == [("overtake", 0)]
     _png_ok(p)
+
+
+def test_trajectories_draw_the_layout_with_sim_pybullet_draw_scene(tmp_path, monkeypatch):
+    import sim_pybullet.plot as sim_plot
+
+    _write_eval_dir(tmp_path)
+    drawn = []
+    real = sim_plot.draw_scene
+
+    def spy(ax, layout, route_xy):
+        drawn.append(len(route_xy))
+        return real(ax, layout, route_xy)
+
+    def fake_layout(name, seed):
+        from sim_pybullet.layout import Layout, Road
+        lay = Layout()
+        lay.roads.append(Road("main", (0.0, 0.0), 0.0, 160.0))
+        return lay, np.array([[0.0, 0.0], [150.0, 0.0]])
+
+    monkeypatch.setattr(report_trajectories, "_load_layout", fake_layout)
+    monkeypatch.setattr(sim_plot, "draw_scene", spy)
+    _png_ok(report.plot_trajectories(tmp_path, "overtake"))
+    assert drawn == [301]  # the route of the series files, drawn once with the layout
 
 
 def test_trajectories_without_layout(tmp_path, monkeypatch):
@@ -240,7 +263,7 @@ def test_trajectories_without_layout(tmp_path, monkeypatch):
     def broken(name, seed):
         raise RuntimeError("no physics here")
 
-    monkeypatch.setattr(report, "_load_layout", broken)
+    monkeypatch.setattr(report_trajectories, "_load_layout", broken)
     _png_ok(report.plot_trajectories(tmp_path, "opposite"))
 
 
@@ -253,7 +276,7 @@ def test_write_report_catches_plot_failures(tmp_path, monkeypatch):
     _write_eval_dir(tmp_path)
     (tmp_path / "series" / "opposite_dwa_seed000.npz").unlink()
     (tmp_path / "series" / "opposite_observenet_seed000.npz").unlink()
-    monkeypatch.setattr(report, "_load_layout", lambda n, s: (_ for _ in ()).throw(RuntimeError("x")))
+    monkeypatch.setattr(report_trajectories, "_load_layout", lambda n, s: (_ for _ in ()).throw(RuntimeError("x")))
     out = report.write_report(tmp_path)
     assert (tmp_path / "results.csv").exists() and (tmp_path / "results.md").exists()
     assert len(out["results"]) == 4
@@ -261,6 +284,16 @@ def test_write_report_catches_plot_failures(tmp_path, monkeypatch):
     _png_ok(out["figures"]["overtake"]["trajectories"])
     assert "fig8_opposite" in out["errors"]  # no series: reported, not raised
     _png_ok(out["figures"]["opposite"]["trajectories"])  # route-less, trace-less, still drawn
+
+
+def test_report_keeps_its_public_names():
+    from observenet.eval import report_aggregate, report_csv, report_sweep, report_table
+
+    for name in report.__all__:
+        assert hasattr(report, name), name
+    assert report.read_episodes is report_csv.read_episodes and report.aggregate is report_aggregate.aggregate
+    assert report.write_results is report_table.write_results and report.summarise_sweep is report_sweep.summarise_sweep
+    assert report.plot_trajectories is report_trajectories.plot_trajectories and report.plot_fig8 is report_fig8.plot_fig8
 
 
 # --------------------------------------------------------------------------- sweeps

@@ -349,6 +349,7 @@ def test_defaults_match_vehicle_params():
 def test_accepts_dynamics_vehicle_limits():
     dynamics = pytest.importorskip("observenet.dynamics")
     assert NMPC(limits=dynamics.VehicleLimits()).limits == NMPC(UNTIMED).limits
+    assert NMPC(UNTIMED).limits == dynamics.VehicleLimits()  # the one limits type, its defaults
 
 
 def test_same_problem_as_python_control_and_faster():

@@ -66,12 +66,28 @@ def check_dynamics(traj: Trajectory, tol: float = 1e-6) -> None:
 
 
 # -- dynamics -----------------------------------------------------------------------------------
-def test_vehicle_limits_defaults_match_sim_vehicle():
+def test_vehicle_limits_are_the_simulators():
+    import sim_pybullet.state
     from sim_pybullet.vehicle import VehicleParams
 
-    a, b = VehicleLimits(), VehicleLimits.from_params(VehicleParams())
-    for name in a.__dataclass_fields__:
-        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-12), name
+    assert VehicleLimits is sim_pybullet.state.VehicleLimits  # one definition, re-exported
+    assert VehicleLimits.from_params(VehicleParams()) == VehicleLimits()
+    assert DWAPlanner(limits=VehicleParams()).disc_radius_m == DWAPlanner().disc_radius_m
+
+
+def test_reference_path_is_a_polyline():
+    from sim_pybullet.route import Polyline, Route
+
+    xy = np.stack([np.linspace(0.0, 40.0, 9), 0.1 * np.linspace(0.0, 40.0, 9) ** 1.5], -1)
+    path, route = ReferencePath(xy, 2.0), Route.from_waypoints(xy, 2.0)
+    assert isinstance(path, Polyline)
+    np.testing.assert_array_equal(path.points, route.points)  # the same resampling
+    np.testing.assert_array_equal(path.s, route.s)
+    q = np.array([17.0, 6.0])
+    assert path.project(q) == route.project(q)
+    one = ReferencePath(np.array([[3.0, 4.0], [np.nan, 0.0]]))
+    assert one.length_m == 0.0 and one.project(np.zeros(2)).s_m == 0.0
+    assert one.distance(np.zeros((1, 2)))[0] == pytest.approx(5.0)
 
 
 def test_rk4_step_drives_the_analytic_circle():
@@ -365,7 +381,7 @@ def test_path_distance_and_projection_match_a_per_segment_loop():
     n = len(path.points)
     want = np.array([brute(p, 0, n) for p in pts])
     assert np.abs(path.distance(pts) - want[:, 0]).max() < 2e-5  # float32 distances (the path cost)
-    assert np.allclose([path.project(p) for p in pts[:20]], want[:20, 1], atol=1e-9)
+    assert np.allclose([path.project(p).s_m for p in pts[:20]], want[:20, 1], atol=1e-9)
     # A window of the path: the segments covering [10 m, 30 m] of arc length.
     lo, hi = int(np.searchsorted(path.s, 10.0, side="right")) - 1, int(np.searchsorted(path.s, 30.0)) + 1
     win = np.array([brute(p, lo, hi)[0] for p in pts])

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sim_pybullet.layout import Layout, Road
-from sim_pybullet.route import Route, wrap_angle
+from sim_pybullet.route import Polyline, Route, resample, wrap_angle
 from sim_pybullet.state import EgoState
 from sim_pybullet.traffic import LqrPathFollower, SpeedProfile, TrafficAgent
 from sim_pybullet.vehicle import VehicleParams
@@ -86,6 +86,28 @@ def test_route_rejects_bad_points():
         Route(np.array([[0.0, 0.0]]))
     with pytest.raises(ValueError):
         Route(np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]))
+
+
+def test_pose_extends_the_route_straight_beyond_its_ends():
+    r = arc_route(20.0, np.pi / 2)
+    s = np.array([-3.0, 0.0, 7.5, r.length_m, r.length_m + 4.0])
+    x, y, h = r.pose(s)
+    np.testing.assert_array_equal(np.stack([x, y], -1)[1:4], r.point_at(s[1:4]))
+    np.testing.assert_array_equal(h, r.heading_at(s))
+    np.testing.assert_allclose([x[0], y[0]], r.points[0] - 3.0 * np.array([np.cos(h[0]), np.sin(h[0])]))
+    np.testing.assert_allclose([x[-1], y[-1]], r.points[-1] + 4.0 * np.array([np.cos(h[-1]), np.sin(h[-1])]))
+
+
+def test_polyline_of_one_point_and_resampling():
+    one = Polyline(np.array([[1.0, 2.0]]))
+    assert one.length_m == 0.0 and one.heading.tolist() == [0.0] and one.curvature.tolist() == [0.0]
+    np.testing.assert_array_equal(one.point_at(5.0), [1.0, 2.0])
+    assert one.project(np.array([4.0, 6.0])).lateral_m == pytest.approx(5.0)
+    assert isinstance(Route.from_waypoints(np.array([[0.0, 0.0], [1.0, 0.0]])), Polyline)
+    pts = resample(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0]]), 2.0)
+    assert len(pts) == 9 and np.array_equal(pts[[0, -1]], [[0.0, 0.0], [10.0, 5.0]])
+    with pytest.raises(ValueError):
+        Polyline(np.zeros((0, 2)))
 
 
 # -- SpeedProfile -------------------------------------------------------------------------------

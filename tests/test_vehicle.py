@@ -10,21 +10,18 @@ import pybullet as p
 import pytest
 
 from sim_pybullet.layout import Layout
-from sim_pybullet.state import Command, EgoState
+from sim_pybullet.state import Command, EgoState, VehicleLimits
 from sim_pybullet.vehicle import URDF_AXLE_HEIGHT_M, URDF_BODY_CENTRE, VehicleParams, racecar_urdf
 from sim_pybullet.world import World
 
 PARAMS = VehicleParams()
 L = PARAMS.wheelbase_m
-# Tyre slip makes the simulated car turn 2-3% wider than the kinematic model (measured 1.7%
-# at 5 m/s / 0.15 rad and 2.2% at 10 m/s / 0.1 rad); 5% leaves room for solver changes while
-# still catching a wrong wheelbase, Ackermann geometry or reference point.
+# Tyre slip makes the simulated car turn 2-3% wider than the kinematic model (see
+# docs/experiments/); 5% still catches a wrong wheelbase, Ackermann geometry or reference point.
 RADIUS_TOL_FRAC = 0.05
-# The centre shifts with the same slip (and with the hinge's lag behind the steering target):
-# measured 0.4 m at R = 17 m and 0.7 m at R = 26 m from the kinematic prediction.
+# The turning centre shifts with the same slip and with the hinge's lag behind the steering target.
 CENTRE_TOL_FRAC = 0.05
-# The body speed read per tick wobbles with chassis pitch and wheel slip (measured peak
-# 6.8 m/s^2 per 0.1 s tick under a 6 m/s^2 target decel); a 1.5 m/s^2 margin tolerates that.
+# The body speed read per tick wobbles with chassis pitch and wheel slip under full braking.
 DECEL_MARGIN_MPS2 = 1.5
 
 
@@ -243,3 +240,26 @@ def test_separate_cars_have_no_contact(world):
     world.step()
     assert world.contacts(a.body_id) == {}
     assert world.gap_m(a.body_id, b.body_id) == pytest.approx(4.0 - PARAMS.width_m, abs=0.05)
+
+
+# -- parameters ------------------------------------------------------------------------------
+def test_vehicle_params_are_the_shared_limits():
+    """VehicleParams is a VehicleLimits whose geometry follows from the URDF scale; the
+    defaults of VehicleLimits are those of the default car."""
+    import dataclasses
+
+    assert isinstance(PARAMS, VehicleLimits)
+    assert VehicleLimits.from_params(PARAMS) == VehicleLimits()
+    assert (PARAMS.wheelbase_m, PARAMS.length_m, PARAMS.width_m, PARAMS.centre_offset_m) == (2.6, 4.5, 2.32, 1.3)
+    half = dataclasses.replace(PARAMS, scale=4.0)
+    assert half.wheelbase_m == PARAMS.wheelbase_m / 2 and half.centre_offset_m == PARAMS.centre_offset_m / 2
+    assert half.max_speed_mps == PARAMS.max_speed_mps
+    assert VehicleParams(max_speed_mps=12.0).max_speed_mps == 12.0
+    with pytest.raises(TypeError):
+        VehicleParams(wheelbase_m=3.0)  # the geometry follows from scale
+    with pytest.raises(TypeError):
+        VehicleParams(8.0)  # keyword-only: positions would mean different fields
+    for bad in ({"scale": 0.0}, {"chassis_mass_kg": -1.0}, {"max_speed_mps": 0.0},
+                {"max_steer_rad": float("nan")}, {"min_speed_mps": 25.0}):
+        with pytest.raises(ValueError):
+            VehicleParams(**bad)

@@ -225,3 +225,18 @@ def test_precision_auto_takes_bf16_only_where_the_cpu_has_it(monkeypatch):
     monkeypatch.setattr(precision, "native_bf16_cpu", lambda: False)
     assert precision.training_precision("auto", "cpu") == "32-true"
     assert precision.training_precision("16-mixed", "gpu") == "16-mixed"
+
+
+def test_evaluate_without_ckpt_drives_the_default_shipped_model(tmp_path):
+    """`python -m observenet.evaluate drivers=[observenet]` needs no checkpoint: it says which shipped
+    model it uses and drives a short episode with it."""
+    out = tmp_path / "ev"
+    proc = subprocess.run([sys.executable, "-m", "observenet.evaluate", "drivers=[observenet]", "scenario=overtake",
+                           "seeds=1", "max_ticks=30", f"out_dir={out}"], cwd=REPO, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"use the shipped model {weights.DEFAULT_MODEL}" in proc.stderr
+    import csv
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    assert len(rows) == 1 and rows[0]["driver"] == "observenet" and rows[0]["error"] == ""
+    assert rows[0]["end_reason"] in ("truncated", "collision")

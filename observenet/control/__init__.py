@@ -1,5 +1,5 @@
 """Control: the constrained NMPC on the Ackermann model (paper, eq. 2)."""
 
-from .nmpc import NMPC, NMPCConfig, NMPCLimits, NMPCResult
+from .nmpc import NMPC, NMPCConfig, NMPCResult
 
-__all__ = ["NMPC", "NMPCConfig", "NMPCLimits", "NMPCResult"]
+__all__ = ["NMPC", "NMPCConfig", "NMPCResult"]

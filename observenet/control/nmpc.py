@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import casadi as ca
@@ -57,9 +57,6 @@ import numpy as np
 from sim_pybullet.state import Command, EgoState
 
 from ..dynamics import VehicleLimits, ackermann_step
-
-# Defaults: observenet.dynamics.VehicleLimits(), itself equal to sim_pybullet's VehicleParams()
-_DEFAULTS = VehicleLimits()
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 N_STATES = 4
@@ -71,18 +68,16 @@ class NMPCConfig:
     """NMPC horizon, cost weights and solver settings.
 
     Weights are per horizon step, chosen by Bryson's rule (weight = 1 / acceptable error^2,
-    the acceptable error in brackets) and checked in closed loop on the nominal model (1 m
-    offset from a straight line at 8 m/s, a 10 m lateral step, R = 30 m circle at 8 m/s, the
-    circle with 20% less yaw rate than the model):
+    the acceptable error in brackets) and checked in closed loop on the nominal model (a 1 m
+    offset, a 10 m lateral step, a R = 30 m circle; see docs/experiments/):
 
     - ``w_lateral_per_m2`` 4.0 (0.5 m): cross-track error is the main tracking objective;
-      16 converges 0.1 s faster with more overshoot, 1 takes 1.2 s to reach 0.1 m;
+      more overshoots, less converges slowly;
     - ``w_longitudinal_per_m2`` 0.25 (2 m): lag along the path matters less, the speed term
       keeps the timing; a strong pull towards a time-indexed point can make the car swerve
       when it is far ahead of or behind the reference;
-    - ``w_heading_per_rad2`` 10.0 (0.3 rad): damps the lateral approach: against 1.0 it halves
-      the overshoot of the 1 m offset (0.074 -> 0.037 m) and of the 10 m step (0.86 -> 0.50 m)
-      at the same 1.0 s convergence; 30 slows convergence to 1.2 s;
+    - ``w_heading_per_rad2`` 10.0 (0.3 rad): damps the lateral approach (less overshoot at
+      the same convergence time; more slows convergence);
     - ``w_speed_per_mps2`` 1.0 (1 m/s);
     - ``w_accel_per_mps2_2`` 0.05 and ``w_steer_per_rad2`` 0.0: small input-magnitude terms; no
       steering magnitude penalty, because it would bias steady-state cornering (delta != 0);
@@ -146,31 +141,6 @@ class NMPCConfig:
                              f"got {self.brake_decel_mps2}")
 
 
-@dataclass(frozen=True)
-class NMPCLimits:
-    """The vehicle limits the NMPC enforces (resolved from keywords / a limits object)."""
-
-    wheelbase_m: float = _DEFAULTS.wheelbase_m
-    max_speed_mps: float = _DEFAULTS.max_speed_mps
-    min_speed_mps: float = _DEFAULTS.min_speed_mps
-    max_steer_rad: float = _DEFAULTS.max_steer_rad
-    max_accel_mps2: float = _DEFAULTS.max_accel_mps2
-    max_decel_mps2: float = _DEFAULTS.max_decel_mps2
-    max_steer_rate_radps: float = _DEFAULTS.max_steer_rate_radps
-
-    def __post_init__(self) -> None:
-        for name in ("wheelbase_m", "max_speed_mps", "max_steer_rad", "max_accel_mps2",
-                     "max_decel_mps2", "max_steer_rate_radps"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"NMPC limit {name} must be finite and > 0, got {value}")
-        if not (math.isfinite(self.min_speed_mps) and self.min_speed_mps < self.max_speed_mps):
-            raise ValueError(f"NMPC limit min_speed_mps must be < max_speed_mps, "
-                             f"got {self.min_speed_mps} >= {self.max_speed_mps}")
-        if not self.max_steer_rad < math.pi / 2:
-            raise ValueError(f"NMPC limit max_steer_rad must be < pi/2, got {self.max_steer_rad}")
-
-
 @dataclass(frozen=True, eq=False)  # arrays inside: compare fields, not results
 class NMPCResult:
     """One control tick.
@@ -198,17 +168,26 @@ class NMPCResult:
         return self.fallback is None
 
 
-def _resolve_limits(limits: Any, overrides: dict[str, float | None]) -> NMPCLimits:
+# The limits a limits object must have; min_speed_mps and the body geometry (which the NMPC
+# does not use) default to ``VehicleLimits()``'s.
+_REQUIRED_LIMITS = ("wheelbase_m", "max_speed_mps", "max_steer_rad", "max_accel_mps2",
+                    "max_decel_mps2", "max_steer_rate_radps")
+
+
+def _resolve_limits(limits: Any, overrides: dict[str, float | None]) -> VehicleLimits:
     values: dict[str, float] = {}
-    for name in NMPCLimits.__dataclass_fields__:
+    for name in (f.name for f in fields(VehicleLimits)):
         value = overrides.get(name)
         if value is None and limits is not None:
             value = getattr(limits, name, None)
-            if value is None and name != "min_speed_mps":
+            if value is None and name in _REQUIRED_LIMITS:
                 raise AttributeError(f"limits object {type(limits).__name__} has no {name}")
         if value is not None:
             values[name] = float(value)
-    return NMPCLimits(**values)
+    resolved = VehicleLimits(**values)
+    if not resolved.max_steer_rad < math.pi / 2:
+        raise ValueError(f"NMPC limit max_steer_rad must be < pi/2, got {resolved.max_steer_rad}")
+    return resolved
 
 
 class NMPC:
@@ -217,8 +196,9 @@ class NMPC:
     ``NMPC(config=NMPCConfig(), limits=None, *, wheelbase_m=None, max_speed_mps=None, ...)``:
     a limit given as keyword wins over the attribute of ``limits`` (any object with
     ``wheelbase_m, max_speed_mps, max_steer_rad, max_accel_mps2, max_decel_mps2,
-    max_steer_rate_radps`` and optionally ``min_speed_mps``, e.g. ``VehicleParams`` or
-    ``observenet.dynamics.VehicleLimits``), which wins over the ``VehicleParams`` defaults.
+    max_steer_rate_radps`` and optionally ``min_speed_mps``, e.g. a ``VehicleLimits`` or a
+    ``VehicleParams``), which wins over the ``VehicleLimits()`` defaults. ``self.limits`` is
+    the resolved ``VehicleLimits``.
     """
 
     def __init__(self, config: NMPCConfig | None = None, limits: Any = None, *,
@@ -310,9 +290,9 @@ class NMPC:
             opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v
                          for k, v in cfg.ipopt_options})
         else:
-            # sqpmethod + qrqp (active set), exact Hessian without convexification: measured
-            # ~4x faster than IPOPT here, but it has no CPU-time bound, and in CasADi 3.8 the
-            # "regularize" strategy made it fail on a 10 m step and "eigen-*" broke stats().
+            # sqpmethod + qrqp (active set), exact Hessian without convexification: faster than
+            # IPOPT here (see docs/experiments/) but with no CPU-time bound; in CasADi 3.8 the
+            # "regularize" strategy fails on a 10 m step and "eigen-*" breaks stats().
             opts = {
                 "print_time": False, "error_on_fail": False, "record_time": True,
                 "print_header": False, "print_iteration": False, "print_status": False,

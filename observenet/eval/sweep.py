@@ -1,6 +1,6 @@
 """``SweepSummary``: a Hydra callback that, at the end of a multirun, gathers every run's
 closed-loop results into ``<sweep dir>/summary.csv``, ``summary.md`` and the paper's Fig. 10
-plots (``observenet.eval.report.summarise_sweep``). Configured in ``conf/train.yaml`` under
+plots (``observenet.eval.report_sweep.summarise_sweep``). Configured in ``conf/train.yaml`` under
 ``hydra.callbacks``; a run without results (failed, or closed loop off) is listed as missing."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from hydra.experimental.callback import Callback
 
 class SweepSummary(Callback):
     def on_multirun_end(self, config, **kwargs: Any) -> None:
-        from .report import summarise_sweep
+        from .report_sweep import summarise_sweep
 
         sweep_dir = Path(config.hydra.sweep.dir)
         try:

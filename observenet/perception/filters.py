@@ -33,7 +33,7 @@ class PerceptionConfig:
         ``|a| >= 180 - T_v`` (rear), i.e. drop the two ``2 * (90 - T_v) = 20`` deg side wedges
         centred on +y and -y. Boundaries are kept; ``T_v = 90`` keeps every azimuth.
     backend: "voxel" (numpy) or "octomap" (pyoctomap OcTree); both give the same grid. The
-        default is the faster one as measured by ``observenet.perception.bench``.
+        default is the faster one (``python -m observenet.perception.bench`` times both).
     voxel_m: leaf size of the voxel / octree stage; None: the grid resolution.
     """
 

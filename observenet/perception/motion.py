@@ -5,17 +5,15 @@ ahead (forward splatting, so a moving car keeps its shape instead of smearing).
 It is both the ``const_vel`` baseline of the prediction metrics and ObserveNet's motion prior
 (``ObserveNetConfig.motion_prior``): one function, so the network's input in training and in the
 closed loop is the same extrapolation. ``flow`` picks the dense flow:
-  "farneback": Farneback on the full grid; the baseline of the prediction metrics, always, and
-    the default prior;
-  "farneback_half": Farneback on the grid at half resolution, flow scaled back up: about 1 ms
-    instead of 3.6 ms on a 128-cell grid (one thread); as a baseline its dynamic IoU is 0.0118
-    against 0.0136 at 0.5 s (600 test windows). Trained from scratch with it, the network missed
-    the MSE target at 0.5 s and collided more often in the closed loop (README's training
-    section), so it is the option for a tighter ``predict`` budget, not the default.
-  "dis": OpenCV's DIS flow (ultrafast preset, patches matched down to half resolution): about
-    0.8 ms. The default model, trained with the Farneback prior, predicts as well given this one
-    instead; trained from scratch with it, the network missed the MSE target at 0.5 and 1 s by
-    less than 0.01 (README's training section).
+  "farneback": Farneback on the full grid (about 3.6 ms on a 128-cell grid, one thread); the
+    baseline of the prediction metrics, always, and the default prior;
+  "farneback_half": Farneback on the grid at half resolution, flow scaled back up (about 1 ms):
+    the option for a tighter ``predict`` budget;
+  "dis": OpenCV's DIS flow (ultrafast preset, patches matched down to half resolution; about
+    0.8 ms); swapped in at inference (``predict(prior_flow="dis")``) under a model trained with
+    the Farneback prior, it predicts as well.
+The prior is a network input, so a model is trained with one flow. docs/model.md compares the
+flows and says why farneback is the default; the runs behind it are in docs/experiments/.
 """
 
 from __future__ import annotations

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from sim_pybullet.route import wrap_angle
+from sim_pybullet.route import Polyline, resample, wrap_angle
 
 from ..dynamics import VehicleLimits, arc_rollout, ramp
 from ..perception.grid import GridSpec
@@ -45,68 +45,55 @@ from .trajectory import Trajectory
 
 @dataclass(frozen=True)
 class DWAConfig:
-    """DWA parameters. Defaults are sized for a passenger car at ~10 m/s on a 0.8 m grid."""
+    """DWA parameters. Defaults are sized for a passenger car at ~10 m/s on a 0.8 m grid.
 
-    # Forward simulation. 3 s covers braking from 10 m/s at the 6 m/s^2 limit (1.7 s, 8 m) plus
-    # reaction, and sees 30 m ahead at 10 m/s; 0.1 s steps (the control tick) keep the body
-    # discs' travel per step (<= 2 m at 20 m/s) below their 1.38 m radius x 2.
+    The road bounds are distances from the reference path, the centre of the right lane of a
+    two-lane road (3.5 m lanes, 1.5 m shoulders): right kerb 1.75 + 1.5 m, left kerb
+    1.75 + 3.5 + 1.5 m, checked at the path-cost steps. Measurements behind the defaults:
+    docs/experiments/ and docs/planning.md.
+    """
+
+    # Forward simulation: 3 s covers braking from 10 m/s at 6 m/s^2 plus reaction; 0.1 s steps
+    # keep the discs' travel per step (<= 2 m at 20 m/s) below twice their 1.38 m radius.
     sim_time_s: float = 3.0
     dt_s: float = 0.1
-    # Dynamic window: targets reachable within 1 s (ROS uses the controller period; a car's
-    # plan has to commit to speed changes over longer than one 0.1 s tick to brake in time).
+    # Targets reachable within 1 s: a car has to commit to speed changes over longer than one
+    # tick to brake in time (ROS uses the controller period).
     window_s: float = 1.0
     n_speed: int = 7  # speed targets across the window (0.5-1.5 m/s apart at 10 m/s)
     n_steer: int = 15  # steering targets, odd so that "straight" / "hold" is a sample
     include_stop: bool = True  # always offer a full stop, whatever the window
     target_speed_mps: float = 10.0  # preferred speed (the scenarios' reference speed)
-    # No candidate is faster than this times the preferred speed (or the current speed, if that
-    # is higher): a car closing from behind is to be let pass, not outrun; without the cap the
-    # planner accelerated 7.3 -> 12 m/s away from the rear_passby car and met it on its cut-in.
+    # Speed cap, times the preferred speed (or the current speed if higher): a car closing from
+    # behind is let pass, not outrun into its cut-in.
     max_speed_ratio: float = 1.1
-    # 4 m/s^2 (0.4 g): comfortable, below tyre friction (mu = 1) and the expert's 5 m/s^2 bound.
-    max_lat_accel_mps2: float = 4.0
-    # Collision model.
+    max_lat_accel_mps2: float = 4.0  # 0.4 g: comfortable, below tyre friction and the expert's bound
     occupied_threshold: float = 0.5  # a cell with value > this is occupied (grids in [0, 1])
     n_discs: int = 3  # 3 discs of radius 1.38 m cover the 4.5 x 2.32 m body
-    # Margin beyond the discs: absorbs the linear interpolation of distances between cells and
-    # frames and the steering / speed tracking error of the controller.
+    # Margin beyond the discs: absorbs the interpolation of distances between cells and frames
+    # and the controller's tracking error.
     collision_margin_m: float = 0.3
     clearance_scale_m: float = 2.0  # clearance below this (beyond the margin) is penalised
-    # Reference path handling.
     lookahead_m: float = 30.0  # local goal this far along the path (10 m/s x sim_time_s)
     path_spacing_m: float = 2.0  # path resampled to this; chord error 2^2 / (8 R) = 2.5 cm at R = 20 m
     path_eval_stride: int = 5  # path distance evaluated every 5th step (0.5 s) and at the end
     path_cost_cap_m: float = 10.0  # distance to the path saturates (a lane and a half)
-    # Cost weights. Path deviation dominates goal progress per metre (like ROS' 32 vs 24), so
-    # the ego leaves the path only for an obstacle; speed weight 0.5 per m/s makes slowing by
-    # 2 m/s cost about one metre of lateral deviation.
+    # Path deviation outweighs goal progress per metre (like ROS' 32 vs 24), so the ego leaves
+    # the path only for an obstacle.
     path_weight_per_m: float = 1.0
     goal_weight_per_m: float = 0.3
-    speed_weight_per_mps: float = 0.5
+    speed_weight_per_mps: float = 0.5  # slowing by 2 m/s costs about 1 m of path deviation
     obstacle_weight: float = 2.0  # at zero clearance beyond the margin: 2 m of path deviation
     steer_change_weight_per_rad: float = 2.0  # 0.1 rad of steering change = 0.2 m of deviation
-    # With plan_in_time's check_time_s: a candidate free only over check_time_s (it meets an
-    # obstacle later) costs this much more, 3 m of path deviation: one free over all of
-    # sim_time_s wins unless the other is much better (a pass that a single arc cannot make;
-    # 10 would make waiting behind a stopped car always win, 1 drives on toward obstacles).
+    # With check_time_s, a candidate that meets an obstacle after it costs this (3 m of path
+    # deviation): more makes waiting behind a stopped car always win, less drives on at obstacles.
     late_contact_cost: float = 3.0
-    # The paved road, as distances (m) from the reference path to its edges; a candidate whose
-    # body crosses one (further than the start already is) is infeasible, like a contact. The
-    # scenarios' reference is the centre of the right lane of a two-lane road (3.5 m lanes, 1.5 m
-    # shoulders): right kerb 1.75 + 1.5, left kerb 1.75 + 3.5 + 1.5. Without it (None) the
-    # planners passed a slow leader on the shoulder and drove off the road where the kerb had
-    # no barrier, into the next one. On the right the body may overhang the kerb by 0.5 m: at
-    # 3.25 the oracle had no room to let opposite's swerving car pass on its right (seeds 16,
-    # 18). Checked at the path-cost steps (every 0.5 s and the end).
+    # Kerbs (m from the path, see above; None: no bound); a body that crosses one is infeasible.
+    # The right one lets the body overhang by 0.5 m, room to let a swerving oncoming car pass.
     road_right_m: float | None = 3.75
     road_left_m: float | None = 6.75
-    # A start that already breaks a rule must still have a way out: with the start closer than
-    # collision_margin_m to an obstacle (the discs overhang the body by up to 0.4 m, so a car
-    # that pulled over beside a barrier is "inside" it), a candidate is feasible if it gets no
-    # closer than the start's clearance minus this; with the body within this of a kerb or
-    # beyond it, the kerb moves out to the start minus this. Without it every candidate, even
-    # stopping, was infeasible there (a heading toward the kerb moves the body outward while
-    # it stops), and the braking fallback crawled along the barrier for 10 s (rear_passby).
+    # A start already too close to an obstacle or a kerb may get this much closer, so that
+    # there is always a way out (the discs overhang the body by up to 0.4 m).
     escape_tolerance_m: float = 0.1
 
     def __post_init__(self) -> None:
@@ -279,9 +266,10 @@ def sample_fields_px(fields: np.ndarray, u: np.ndarray, v: np.ndarray, i0, i1, w
 
 
 # -- reference path -------------------------------------------------------------------------------
-class ReferencePath:
-    """A polyline in the grid frame, resampled to ``spacing_m``, with arc length, projection and
-    distance queries. path_xy: (M, 2), M >= 1 finite points (non-finite rows are dropped)."""
+class ReferencePath(Polyline):
+    """The planner's reference: a ``Polyline`` in the grid frame, resampled to ``spacing_m``,
+    with the batched distance queries of the path cost. path_xy: (M, 2), M >= 1 finite points
+    (non-finite rows and repeated points are dropped)."""
 
     def __init__(self, path_xy: np.ndarray, spacing_m: float = 2.0):
         pts = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
@@ -290,56 +278,38 @@ class ReferencePath:
             raise ValueError("the reference path needs at least one finite point")
         keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-9])
         pts = pts[keep]
-        if len(pts) > 1:
-            s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
-            n = max(2, int(math.ceil(s[-1] / spacing_m)) + 1)
-            s_new = np.linspace(0.0, s[-1], n)
-            pts = np.stack([np.interp(s_new, s, pts[:, 0]), np.interp(s_new, s, pts[:, 1])], -1)
-        self.points = pts
-        seg = np.diff(pts, axis=0)
-        self._seg = seg
+        super().__init__(resample(pts, spacing_m) if len(pts) > 1 else pts)
+        seg = self.segments
         self._seg_len2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-18)
-        self._seg_len = np.sqrt(self._seg_len2)
         self._seg_scaled = seg / self._seg_len2[:, None]  # projection parameter per unit offset
-        self.s = np.concatenate([[0.0], np.cumsum(self._seg_len)]) if len(seg) else np.zeros(1)
-
-    @property
-    def length_m(self) -> float:
-        return float(self.s[-1])
 
     def offset(self, lateral_m: float) -> "ReferencePath":
         """The path shifted ``lateral_m`` to its left (negative: right), along the normal at
         each point (the mean of the adjacent segments' directions), resampled as this one."""
-        if len(self._seg) == 0 or lateral_m == 0.0:
+        if len(self.segments) == 0 or lateral_m == 0.0:
             return self
-        u = self._seg / self._seg_len[:, None]
+        u = self.segments / self.segment_lengths[:, None]
         tangent = np.concatenate([u[:1], u[:-1] + u[1:], u[-1:]])
         tangent /= np.maximum(np.hypot(tangent[:, 0], tangent[:, 1]), 1e-9)[:, None]
         normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
-        spacing = self.length_m / max(len(self._seg), 1)
+        spacing = self.length_m / max(len(self.segments), 1)
         return ReferencePath(self.points + lateral_m * normal, spacing)
 
-    def _closest(self, p: np.ndarray, lo: int = 0, hi: int | None = None, arc: bool = True,
-                 signed: bool = False):
+    def _distances(self, p: np.ndarray, lo: int, hi: int, signed: bool) -> np.ndarray:
         """Distances (N,) of points p (N, 2) to the segments between path points lo .. hi - 1,
-        and (if ``arc``) the arc length of the closest point, else None (then the distances
-        are computed in float32, see below).
+        in float32 (see ``distance``); signed: negative on the right.
 
         Every segment against every point in (M, N) arrays, points on the inner axis: numpy
         runs the elementwise steps along rows of N (~700 points per DWA call) instead of
         M (~25 segments), and the minimum over segments is an elementwise minimum of rows;
         temporaries are updated in place."""
-        if len(self._seg) == 0:  # no direction: no side either
-            d = np.hypot(p[:, 0] - self.points[0, 0], p[:, 1] - self.points[0, 1])
-            return d, (np.zeros(len(p)) if arc else None)
-        hi = len(self.points) if hi is None else hi
-        a, seg, sc = self.points[lo:hi - 1], self._seg[lo:hi - 1], self._seg_scaled[lo:hi - 1]
-        px, py = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
-        if not arc:
-            # Distances only (the DWA's path cost, a capped mean): float32 runs the passes below
-            # ~1.6x faster; its error, ~1e-5 m at ego-frame coordinates up to ~100 m, is below
-            # the float32 noise the obstacle cost already carries. Arc lengths stay float64.
-            px, py, a, seg, sc = (x.astype(np.float32) for x in (px, py, a, seg, sc))
+        if len(self.segments) == 0:  # no direction: no side either
+            return np.hypot(p[:, 0] - self.points[0, 0], p[:, 1] - self.points[0, 1])
+        a, seg, sc = self.points[lo:hi - 1], self.segments[lo:hi - 1], self._seg_scaled[lo:hi - 1]
+        # float32 runs the passes below ~1.6x faster; its error, ~1e-5 m at ego-frame
+        # coordinates up to ~100 m, is below the float32 noise the obstacle cost already carries.
+        px, py, a, seg, sc = (x.astype(np.float32) for x in (np.ascontiguousarray(p[:, 0]),
+                                                             np.ascontiguousarray(p[:, 1]), a, seg, sc))
         dx = px[None, :] - a[:, 0, None]  # (M, N) offsets from each segment's start
         dy = py[None, :] - a[:, 1, None]
         t = dx * sc[:, 0, None]  # t = clip(offset . seg / |seg|^2, 0, 1): the closest point's fraction
@@ -356,20 +326,8 @@ class ReferencePath:
             j = np.argmin(dx, axis=0)
             cols = np.arange(len(p))
             d = np.sqrt(dx[j, cols]).astype(np.float64)
-            return np.where(side[j, cols] < 0, -d, d), None
-        if not arc:
-            return np.sqrt(dx.min(axis=0)).astype(np.float64), None
-        j = np.argmin(dx, axis=0)
-        cols = np.arange(len(p))
-        return np.sqrt(dx[j, cols]), self.s[lo + j] + t[j, cols] * self._seg_len[lo + j]
-
-    def project(self, xy) -> float:
-        """Arc length (m) of the path point closest to xy (2,)."""
-        return float(self._closest(np.asarray(xy, dtype=np.float64).reshape(1, 2))[1][0])
-
-    def point_at(self, s_m: float) -> np.ndarray:
-        """(2,) path point at arc length s (clamped to the path)."""
-        return np.array([np.interp(s_m, self.s, self.points[:, 0]), np.interp(s_m, self.s, self.points[:, 1])])
+            return np.where(side[j, cols] < 0, -d, d)
+        return np.sqrt(dx.min(axis=0)).astype(np.float64)
 
     def distance(self, xy: np.ndarray, s_lo_m: float = -np.inf, s_hi_m: float = np.inf, *,
                  signed: bool = False) -> np.ndarray:
@@ -383,7 +341,7 @@ class ReferencePath:
         hi = min(n, int(np.searchsorted(self.s, s_hi_m, side="left")) + 1)
         if hi - lo < 2:  # the window misses the path: use the whole of it
             lo, hi = 0, n
-        return self._closest(p.reshape(-1, 2), lo, hi, arc=False, signed=signed)[0].reshape(p.shape[:-1])
+        return self._distances(p.reshape(-1, 2), lo, hi, signed).reshape(p.shape[:-1])
 
 
 @dataclass(frozen=True)
@@ -638,9 +596,8 @@ class DWAPlanner:
         signed offsets there). A start within reach of a kerb or beyond it moves that kerb out
         to the start, less ``escape_tolerance_m`` and less the excursion a forward turn back
         needs, ``R_min (1 - cos psi)`` for a heading ``psi`` outward from the path's direction:
-        with only the tolerance a car that stopped on the shoulder heading outward had nothing
-        feasible but standing still (every way back first moves the body a little further out;
-        rear_passby, 0.23 m at 0.31 rad), and stood there until the episode timed out."""
+        with only the tolerance, a car stopped on the shoulder heading outward has nothing
+        feasible but standing still (every way back first moves the body a little further out)."""
         cfg, lim = self.config, self.limits
         hw = 0.5 * lim.width_m
         lat0 = float(path.distance(start[None, :2], signed=True)[0])
@@ -651,7 +608,7 @@ class DWAPlanner:
         near = ((cfg.road_right_m is not None and lat0 - hw - out_right - r_min < -cfg.road_right_m)
                 or (cfg.road_left_m is not None and lat0 + hw + out_left + r_min > cfg.road_left_m))
         if near and len(path.s) > 1:
-            s0 = path.project(start[:2])
+            s0 = path.project(start[:2]).s_m
             tangent = path.point_at(s0 + 1.0) - path.point_at(s0 - 1.0)
             rel = float(wrap_angle(start[3] - math.atan2(tangent[1], tangent[0])))
             out_right += r_min * (1.0 - math.cos(min(max(-rel, 0.0), math.pi / 2)))
@@ -668,7 +625,7 @@ class DWAPlanner:
         cfg = self.config
         n_t = states.shape[1] - 1
         idx = self._path_idx
-        s0 = path.project(start[:2])
+        s0 = path.project(start[:2]).s_m
         reach = max(start[2], samples[:, 0].max()) * cfg.sim_time_s + 2 * cfg.path_spacing_m
         # The ego drives forward: the path behind the start and beyond its reach is irrelevant.
         lateral = path.distance(states[:, idx, :2], s0 - 2 * cfg.path_spacing_m, s0 + reach, signed=True)

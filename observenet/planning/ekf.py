@@ -33,8 +33,8 @@ class EKFConfig:
     (sub-metre positions at 0.8 m grid cells, ~0.5 m/s speeds, ~3 deg headings).
     Process noise: driving inputs the model does not know, a comfortable 1.5 m/s^2 of
     acceleration and 0.15 rad/s of steering rate (a fifth of the steering-rate limit), plus a
-    little position / heading noise for model mismatch (the simulated car yaws 15-20% less than
-    eq. 2 predicts).
+    little position / heading noise for model mismatch (the simulated car yaws less than eq. 2
+    predicts; see docs/experiments/).
     Initial state: the measured odometry (tight), the steering loosely (it is not measured).
     """
 

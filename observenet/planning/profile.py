@@ -16,11 +16,10 @@ TOPP-RA checks the velocity bound at its gridpoints only, so each gridpoint take
 bound of the path vertices within one grid spacing of it: between two gridpoints ``v^2`` is
 linear in s (constant acceleration), hence below the bound at every vertex in between.
 ``v_cap`` takes part only ahead of each gridpoint: it is the planner's intention, not a limit of
-the car, and a plan that speeds up from rest puts its low start speeds a few centimetres into
-the path, which the two-sided window spread over the whole first grid spacing (a third of a
-metre, 3 s at 0.1 m/s): the profile then held the start speed, the NMPC commanded it, and a car
-that had stopped never started again. Ahead-only, a cap rising as the plan accelerates (``v^2``
-linear in s) still bounds the interpolated speeds exactly.
+the car. A plan that speeds up from rest puts its low start speeds a few centimetres into the
+path; a two-sided window would spread them over the whole first grid spacing, the profile would
+hold the start speed, and a stopped car would never start again. Ahead-only, a cap rising as the
+plan accelerates (``v^2`` linear in s) still bounds the interpolated speeds exactly.
 
 The start speed is the current speed; the end speed is free (a receding-horizon plan does not
 stop at its end), via the controllable set's final interval ``[0, v_bound(end)]``.
@@ -42,6 +41,8 @@ import numpy as np
 import toppra
 import toppra.algorithm as ta
 import toppra.constraint as tc
+
+from sim_pybullet.route import Polyline
 
 from ..dynamics import VehicleLimits
 from .trajectory import Trajectory
@@ -109,7 +110,8 @@ class Profile:
 def path_geometry(xy: np.ndarray, min_segment_m: float = 1e-3):
     """Merge near-duplicate points of the finite (N, 2) xy; return (xy (M, 2), s (M,),
     kappa (M,), keep (M,)): arc length, the turning angle per length at each vertex
-    (endpoints copy their neighbour) and the input index of each kept point."""
+    (endpoints copy their neighbour; unsmoothed, unlike ``Polyline.curvature``: TOPP-RA bounds
+    the speed at every vertex) and the input index of each kept point."""
     p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     if len(p) == 0 or not np.all(np.isfinite(p)):
         raise ValueError("the path needs at least one point, all finite")
@@ -121,13 +123,11 @@ def path_geometry(xy: np.ndarray, min_segment_m: float = 1e-3):
     p = p[keep]
     if len(p) == 1:
         return p, np.zeros(1), np.zeros(1), keep
-    d = np.diff(p, axis=0)
-    ds = np.hypot(d[:, 0], d[:, 1])
-    s = np.concatenate([[0.0], np.cumsum(ds)])
+    line = Polyline(p)
+    ds, s = line.segment_lengths, line.s
     kappa = np.zeros(len(p))
     if len(p) > 2:
-        heading = np.arctan2(d[:, 1], d[:, 0])
-        turn = (np.diff(heading) + np.pi) % (2 * np.pi) - np.pi
+        turn = (np.diff(line.heading[:-1]) + np.pi) % (2 * np.pi) - np.pi
         kappa[1:-1] = turn / (0.5 * (ds[:-1] + ds[1:]))
         kappa[0], kappa[-1] = kappa[1], kappa[-2]
     return p, s, kappa, keep

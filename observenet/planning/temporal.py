@@ -55,62 +55,35 @@ from .trajectory import Trajectory
 
 @dataclass(frozen=True)
 class TemporalConfig:
-    """Temporal planner parameters (the DWA's own are in its ``DWAConfig``)."""
+    """Temporal planner parameters (the DWA's own are in its ``DWAConfig``). The measurements
+    behind the defaults: docs/experiments/ and docs/planning.md."""
 
-    # Predicted grids are MSE-regressed probabilities: a car with two equally likely futures is
-    # drawn at ~0.5 in each, with three at ~0.33; 0.3 keeps such cells occupied.
+    # Predictions are MSE-regressed probabilities: a car with two or three equally likely
+    # futures is drawn at ~0.5 or ~0.33 in each, which 0.3 keeps occupied.
     predicted_occupied_threshold: float = 0.3
     static_memory: bool = True  # OR cells occupied in every observed frame into the predictions
     static_min_frames: int = 2  # a single frame cannot tell static from moving
-    # ẑ is a second, softer reference: 0.5 per metre of mean distance to the predicted states
-    # within a candidate's span, half the path's 1 per metre, so in free space the route wins
-    # and ẑ decides between near-equal options (which side to pass, swerve or slow down);
-    # obstacles are never traded against it (infeasible candidates are discarded first).
+    # Weight of ẑ, half the path's: in free space the route wins and ẑ decides between
+    # near-equal options; obstacles are never traded against it (infeasible is discarded first).
     prior_weight_per_m: float = 0.5
-    # A step with nothing feasible takes the candidate whose first contact comes latest
-    # ("latest"), not the classic DWA's held-steering stop ("brake"), which against an
-    # oncoming or cutting-in car is often the earliest contact of all.
+    # Nothing feasible: the candidate whose first contact comes latest ("latest"); the classic
+    # held-steering stop ("brake") is often the earliest contact with an oncoming car.
     fallback: str = "latest"
-    # Chaining greedy steps can drive into a dead end: step 1 takes the cheapest candidate
-    # free for sim_time_s, and a later step finds every candidate blocked. When that happens,
-    # up to this many other first steps (the cheapest feasible one of each kind: slower,
-    # steering left, right, holding) are chained too, and the chain with the fewest blocked
-    # steps wins (then the lowest cost). 0: greedy only. Costs nothing while no step is blocked.
+    # A blocked greedy chain is retried from up to this many other first steps (cheapest of each
+    # kind: slower, left, right, holding); fewest blocked steps, then lowest cost, wins. 0: greedy.
     alternatives: int = 4
-    # A constant-curvature DWA candidate cannot change lanes: an arc that clears a car ahead
-    # within 3 s keeps turning into the roadside. Chained steps are followed for one frame and
-    # then replaced by the next step's plan, so each needs to be free only this long (the last
-    # step: its whole sim_time_s); a step that leads into a dead end shows as blocked steps
-    # after it (see alternatives). None: every step checked over its whole sim_time_s.
+    # Each chained step must be free this long (it is replaced a frame later; the last step: its
+    # whole sim_time_s): a constant-curvature arc cannot change lanes within 3 s. None: all of it.
     step_check_s: float | None = 1.5
-    # A chain still blocked after those alternatives, where braking to a stop would not stay
-    # clear either (something comes at the ego), is chained again toward the reference path
-    # shifted sideways by each of these offsets (m, positive left: +3.5 is the next lane to
-    # the left, the oncoming lane of a two-lane road); the one with the fewest blocked steps
-    # wins, ties keep the unshifted chain. The greedy steps above pull every chain back to the
-    # route, so without this a swerve around an oncoming car whose path crosses the ego lane is
-    # never found: each step prefers the lane, and the blockage shows only steps later. Where
-    # stopping is clear the ego stays in its lane: a blocked chain behind a slow car then
-    # pulled ObserveNet Control into the oncoming lane before the oncoming car was in view
-    # (README, closed-loop section). Empty: off.
+    # Path shifts (m, positive left) to chain toward when the chain stays blocked and braking is
+    # not clear either: greedy steps alone never leave the lane to swerve. Empty: off.
     offset_alternatives_m: tuple[float, ...] = (3.5, -1.75)
-    # With this > 0 the shifted paths are also tried when nothing is blocked but the chain gets
-    # less than this fraction of the way that ``target_speed`` would cover in the horizon
-    # (stuck behind a slow car): an unblocked shifted chain then wins if it gets
-    # ``offset_min_gain_m`` further along the route. Off by default: the grid reaches 51 m
-    # ahead, so a pass is started before an oncoming car 2-3 s away can be seen, let alone
-    # predicted (0.7 on seeds 0-19: the oracle completed 20/20 overtakes, ObserveNet Control
-    # collided in 12/20; README, closed-loop section).
+    # > 0: also try the shifted paths when the chain covers less than this fraction of the
+    # target-speed distance (stuck behind a slow car). Off: passes start before oncoming cars are seen.
     offset_slow_fraction: float = 0.0
-    offset_min_gain_m: float = 5.0
-    # Reachability gate on the predictions: an object cannot appear from nowhere, so a cell
-    # predicted occupied at t + tau counts only if something observed moving (occupied in the
-    # newest frame, free around it in the oldest) or the grid's border is within
-    # ``reach_speed_mps * tau + reach_margin_m`` of it. The network, trained on scenes that
-    # always have traffic, drew phantom cars on an empty road in front of a stopped ego
-    # (overtake, multi_vehicle), and the planner stood behind them until the episode timed out.
-    # Static cells are not sources (they stay static and are OR-ed in anyway), so a car that was
-    # standing still is gated until it has moved a cell. None: off (the predictions as they are).
+    offset_min_gain_m: float = 5.0  # a shifted chain wins over an unblocked one if this much further
+    # Reachability gate: a predicted cell counts only within reach_speed * tau + reach_margin of
+    # a moving cell or the grid's border (removes phantom cars on an empty road). None: off.
     reach_speed_mps: float | None = 17.0
     reach_margin_m: float = 2.0
 
@@ -184,7 +157,8 @@ def reachable(free_oldest: np.ndarray, free_newest: np.ndarray, times_s: np.ndar
     free_oldest, free_newest: (H, W) free masks of the oldest and newest observed frames (the
     same ego frame). Moving cells are occupied in the newest frame with no occupied cell within
     one cell of them in the oldest: lidar flicker on a wall's edge is not motion, a car that
-    moved over the memory's span is."""
+    moved over the memory's span is. Static cells are no sources (they are OR-ed in anyway), so
+    a car that stood still is gated until it has moved a cell."""
     res = spec.resolution_m
     occ_old = np.ascontiguousarray(~free_oldest).view(np.uint8)
     near_old = cv2.dilate(occ_old, np.ones((3, 3), np.uint8)).view(bool)
@@ -322,10 +296,10 @@ class TemporalPlanner:
                 if chain[0] == 0:
                     break
         offset = 0.0
-        s0 = path.project(start[:2])
+        s0 = path.project(start[:2]).s_m
 
         def progress(c) -> float:  # along the route itself, whichever path the chain followed
-            return path.project(c[5][-1, :2]) - s0
+            return path.project(c[5][-1, :2]).s_m - s0
 
         v_goal = dwa.config.target_speed_mps if target_speed_mps is None else float(target_speed_mps)
         slow = (cfg.offset_slow_fraction > 0 and chain[0] == 0
