@@ -24,20 +24,10 @@ defaults:
   - generate_schema
   - _self_
 
-scenarios: [overtake, opposite, side_cutoff_left, side_cutoff_right, rear_passby, multi_vehicle]
-n_samples: 90000         # lidar + state pairs at the 10 Hz tick
-samples_per_shard: 3000  # one shard: one resumable unit of work
-seed: 0
-out_dir: null            # null: $OBSERVENET_CACHE/datasets/<hash of the spec> (~/.cache/observenet)
-workers: 2
-shard_index: 0
-num_shards: 1
-lidar_noise_std_m: 0.02  # Gaussian range noise, m
-lidar_culling: true      # cast only the rays that can give a point passing the perception filters (identical grids, half the rays)
+# Every value but the grid is the GenerateConfig schema's (observenet/config.py).
 grid:                    # observenet.perception.GridSpec
   size_m: 102.4          # 128 x 128 cells of 0.8 m: a car 50 m ahead is inside
   resolution_m: 0.8
-perception: {}           # observenet.perception.PerceptionConfig overrides (T_d, V_L, V_H, FoV, backend)
 
 hydra:
   run:

@@ -17,26 +17,8 @@ defaults:
   - study: null          # a point of the ablation study grid (experiment=ablation_study sweeps it)
   - _self_
 
-frame_dt_s: 0.5   # s between predictor frames (a multiple of the 0.1 s control tick)
-tau_i: 5          # past frames in (2 s of history at 0.5 s)
-seed: 0
-ckpt_path: null   # last: resume from <run_dir>/checkpoints/last.ckpt; or a path
-run_test: true
-eval_scenarios: []
-run_dir: null     # null: Hydra's output directory below
-
-# The closed-loop evaluation at the end of fit (observenet/eval/callback.py): drives the
-# scenarios with DWA and ObserveNet Control and writes <run_dir>/closed_loop/final/results.md.
-closed_loop:
-  enabled: false          # the scenario experiments and paper_table switch it on
-  scenarios: []           # []: eval_scenarios, or all six when that is empty too
-  drivers: [dwa, observenet]  # observenet = the run's ablation driver (no_kalman, next_state_only)
-  seeds: 20               # per scenario
-  first_seed: 0
-  every_n_epochs: null    # also after every n-th validation; null: only at the end of fit
-  workers: 1              # parallel episode processes
-  video: false            # an MP4 per episode
-  max_ticks: null         # cut episodes short (smoke tests)
+# Every value is the TrainConfig schema's (observenet/config.py); this file only composes the
+# groups. python train.py --cfg job prints the composed config.
 
 hydra:
   run:

@@ -11,12 +11,17 @@ import dataclasses
 import difflib
 import math
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, NoReturn, Optional
+from typing import Any, Dict, List, Mapping, Optional
 
 from hydra.core.config_store import ConfigStore
 
+
 from sim_pybullet.config import ScenarioConfig
 from sim_pybullet.scenarios import SCENARIOS
+
+from .errors import ConfigError, fail, is_int
+from .model.hparams import ModelConfig  # the model schema, defined beside the model
+from .perception.grid import GridSpec
 
 
 @dataclass
@@ -27,7 +32,7 @@ class GenerateConfig:
     n_samples: int = 90_000  # lidar + state pairs, one per 10 Hz tick
     samples_per_shard: int = 3_000
     seed: int = 0
-    out_dir: Optional[str] = None  # null: outputs/datasets/<digest of the generation spec>
+    out_dir: Optional[str] = None  # null: $OBSERVENET_CACHE/datasets/<digest of the generation spec>
     workers: int = 2  # local process pool
     shard_index: int = 0  # this job's share of the shards: k % num_shards == shard_index
     num_shards: int = 1
@@ -41,16 +46,18 @@ class GenerateConfig:
 
 @dataclass
 class GridConfig:
-    size_m: float = 102.4  # side of the square ego-centred grid
-    resolution_m: float = 0.8  # cell side -> 128 x 128 cells
-    forward_offset_m: float = 0.0  # grid centre ahead of the rear axle
+    """``GridSpec``'s fields, with its defaults."""
+
+    size_m: float = GridSpec.size_m  # side of the square ego-centred grid
+    resolution_m: float = GridSpec.resolution_m  # cell side
+    forward_offset_m: float = GridSpec.forward_offset_m  # grid centre ahead of the rear axle
 
 
 @dataclass
 class DataConfig:
     """The dataset (generated and cached when ``data_dir`` has none) and its loaders."""
 
-    data_dir: Optional[str] = None  # null: outputs/datasets/<digest of the generation spec>
+    data_dir: Optional[str] = None  # null: $OBSERVENET_CACHE/datasets/<digest of the generation spec>
     scenarios: List[str] = field(default_factory=lambda: list(SCENARIOS))
     n_samples: int = 90_000  # lidar + state pairs at the 10 Hz tick
     samples_per_shard: int = 3_000
@@ -64,28 +71,6 @@ class DataConfig:
     pin_memory: bool = False
     split_seed: int = 0  # the 80/10/10 split by episode
     eval_window_stride: int = 1  # validate / test on every n-th window (neighbours are 0.1 s apart)
-
-
-@dataclass
-class ModelConfig:
-    """ObserveNet's sizes and the system's loss and optimiser (``ObserveNetModule``)."""
-
-    core: str = "convgru"  # convgru | gru
-    enc_channels: List[int] = field(default_factory=lambda: [24, 48])
-    hidden_channels: int = 32
-    branch_channels: int = 16
-    motion_prior: bool = True  # branches see the constant-velocity extrapolation of the input
-    prior_flow: str = "farneback"  # its dense flow: farneback | farneback_half | dis (README)
-    grid_loss: str = "bce"  # mse (the paper's) | bce | focal
-    pos_weight: float = 1.0  # weight of occupied cells in bce / focal
-    focal_gamma: float = 2.0
-    moving_weight: float = 20.0  # extra grid-loss weight of the moving-object layer's cells at 1 s
-    moving_weight_exponent: float = 0.5  # ... times (t_k / 1 s)^exponent at future step t_k
-    state_loss_weight: float = 1.0
-    lr: float = 5.0e-4  # Adam's peak lr (the paper: 3e-4, constant)
-    weight_decay: float = 0.0
-    lr_decay_epochs: int = 10  # cosine decay of lr to 0 over the last N of trainer.max_epochs (>= it: all; 0: constant)
-    init_from: Optional[str] = None  # a shipped name or checkpoint: its tensors of matching name and shape
 
 
 @dataclass
@@ -145,8 +130,8 @@ class EvaluateConfig:
     """``python -m observenet.evaluate``: drivers x scenarios x seeds in closed loop."""
 
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)  # conf/scenario/<name>.yaml
-    drivers: List[str] = field(default_factory=lambda: ["dwa", "observenet"])
-    ckpt: Optional[str] = None  # needed only by the learned drivers (observenet, no_kalman, next_state_only)
+    drivers: List[str] = field(default_factory=lambda: ["dwa", "observenet"])  # names of observenet.registry
+    ckpt: Optional[str] = None  # a checkpoint or a shipped name; null: the default shipped model
     seeds: int = 20  # per scenario: first_seed, first_seed + 1, ...
     first_seed: int = 0
     out_dir: Optional[str] = None  # null: Hydra's run dir
@@ -156,9 +141,9 @@ class EvaluateConfig:
     lidar_noise_std_m: float = 0.02
     oracle_horizon_s: Optional[float] = None  # the oracles' and const_vel's; null: the checkpoint's horizon, else 5 s
     real_time: bool = False  # true: NMPC solves also bounded by wall/CPU time (results then depend on load)
-    predict_precision: str = "32"  # "bf16": ObserveNet's forward under a bfloat16 autocast (faster on AMX CPUs)
-    predict_prior_flow: Optional[str] = None  # null: the checkpoint's motion-prior flow; dis: ~3 ms faster (README)
-    predict_backend: str = "torch"  # onnxruntime: the forward by ONNX Runtime, about half its time (float32; README)
+    predict_precision: str = "32"  # "bf16": the forward under a bfloat16 autocast (CPUs with native bf16)
+    predict_prior_flow: Optional[str] = None  # null: the checkpoint's motion-prior flow; dis: ~3 ms faster (docs/model.md)
+    predict_backend: str = "torch"  # onnxruntime: the forward by ONNX Runtime, about half its time (float32; docs/model.md)
     temporal: Dict[str, Any] = field(default_factory=dict)  # TemporalConfig overrides (checked by EvalSpec)
 
 
@@ -202,22 +187,9 @@ class TrainConfig:
 
 # -- value checks the schemas cannot express ---------------------------------------------------
 
-class ConfigError(ValueError):
-    """A config value that is out of range; the message is ``<dotted key>=<value>: <allowed>``."""
-
-
-def _fail(key: str, value, allowed: str) -> NoReturn:
-    raise ConfigError(f"{key}={value!r}: {allowed}")
-
-
 def _did_you_mean(name: str, known, prefix: str = "") -> str:
     match = difflib.get_close_matches(name, list(known), n=1)
     return f"; did you mean {prefix}{match[0]}?" if match else ""
-
-
-def is_int(v) -> bool:
-    """An int that is not a bool (True is an int to Python, not a count to a user)."""
-    return isinstance(v, int) and not isinstance(v, bool)
 
 
 def _is_number(v) -> bool:
@@ -235,7 +207,7 @@ def check_keys(c: Mapping, schema: type, prefix: str = "") -> None:
             hint = _did_you_mean(name, known, prefix)
             if schema is TrainerConfig and name in _trainer_params():
                 hint = f"; pass Lightning's {name} as trainer.extra.{name}"
-            _fail(key, value, f"unknown key{hint} (keys: {', '.join(known)})")
+            fail(key, value, f"unknown key{hint} (keys: {', '.join(known)})")
         sub = getattr(defaults, name)
         if dataclasses.is_dataclass(sub) and isinstance(value, Mapping):
             check_keys(value, type(sub), f"{key}.")
@@ -243,23 +215,21 @@ def check_keys(c: Mapping, schema: type, prefix: str = "") -> None:
 
 def check_grid(grid: Mapping, key: str = "grid"):
     """``GridSpec(**grid)`` with the errors naming ``<key>.<field>``; returns the GridSpec."""
-    from .perception import GridSpec
-
     known = {f.name: f.default for f in dataclasses.fields(GridSpec)}
     for name, value in grid.items():
         if name not in known:
-            _fail(f"{key}.{name}", value,
+            fail(f"{key}.{name}", value,
                   f"unknown key{_did_you_mean(name, known, f'{key}.')} (keys: {', '.join(known)})")
     g = {**known, **grid}
     for name in ("size_m", "resolution_m"):
         if not (_is_number(g[name]) and g[name] > 0):
-            _fail(f"{key}.{name}", g[name], "must be > 0 m")
+            fail(f"{key}.{name}", g[name], "must be > 0 m")
     if not _is_number(g["forward_offset_m"]):
-        _fail(f"{key}.forward_offset_m", g["forward_offset_m"], "must be a finite number of m")
+        fail(f"{key}.forward_offset_m", g["forward_offset_m"], "must be a finite number of m")
     try:
         return GridSpec(**grid)
     except ValueError:  # what is left: size_m / resolution_m is not a whole number of cells
-        _fail(f"{key}.size_m", g["size_m"], f"must be a whole multiple of {key}.resolution_m={g['resolution_m']!r} "
+        fail(f"{key}.size_m", g["size_m"], f"must be a whole multiple of {key}.resolution_m={g['resolution_m']!r} "
               f"(a whole number of cells, got {g['size_m'] / g['resolution_m']:g})")
 
 
@@ -360,7 +330,7 @@ def _check_devices(v, accelerator: str) -> None:
             and len(set(v)) == len(v))
         allowed = "'auto', a device count >= 1, -1 (all) or a list of device indices such as [0, 1]"
     if not ok:
-        _fail("trainer.devices", v, allowed)
+        fail("trainer.devices", v, allowed)
 
 
 def check_trainer(t: Mapping) -> None:
@@ -373,7 +343,7 @@ def check_trainer(t: Mapping) -> None:
             continue
         if name in t and str(t[name]) not in choices[name]:
             value = t[name]
-            _fail(f"trainer.{name}", value,
+            fail(f"trainer.{name}", value,
                   f"choose from {', '.join(choices[name])}{_did_you_mean(str(value), choices[name])}")
     if "devices" in t:
         _check_devices(t["devices"], str(t.get("accelerator", "auto")))
@@ -381,20 +351,20 @@ def check_trainer(t: Mapping) -> None:
     own = [f.name for f in dataclasses.fields(TrainerConfig)]
     for name, value in t.items():
         if name != "extra" and name in TRAINER_ARGS and not TRAINER_ARGS[name][0](value):
-            _fail(f"trainer.{name}", value, TRAINER_ARGS[name][1])
+            fail(f"trainer.{name}", value, TRAINER_ARGS[name][1])
     for name, value in (t.get("extra") or {}).items():
         key = f"trainer.extra.{name}"
         if name in own:
-            _fail(key, value, f"set trainer.{name} instead (train() passes it to the Trainer itself)")
+            fail(key, value, f"set trainer.{name} instead (train() passes it to the Trainer itself)")
         if name in _SET_BY_TRAIN:
-            _fail(key, value, f"set by train() from {_SET_BY_TRAIN[name]}; remove it")
+            fail(key, value, f"set by train() from {_SET_BY_TRAIN[name]}; remove it")
         if name not in params:
             match = difflib.get_close_matches(name, params, n=1)
             hint = (f"; did you mean trainer.{match[0]}?" if match[0] in own else
                     f"; did you mean trainer.extra.{match[0]}?") if match else ""
-            _fail(key, value, f"not a lightning.Trainer argument{hint}")
+            fail(key, value, f"not a lightning.Trainer argument{hint}")
         if name in TRAINER_ARGS and not TRAINER_ARGS[name][0](value):
-            _fail(key, value, TRAINER_ARGS[name][1])
+            fail(key, value, TRAINER_ARGS[name][1])
 
 
 # ModelCheckpoint keeps the lowest value of its monitor (CheckpointConfig has no mode).
@@ -426,7 +396,7 @@ def check_monitor(c: Mapping) -> None:
         return  # a bad horizon_s / frame_dt_s: check_config names it
     names = [n for n in names if n.split("/")[-1].split("@")[0] not in HIGHER_IS_BETTER]
     if monitor not in names:
-        _fail("callbacks.checkpoint.monitor", monitor,
+        fail("callbacks.checkpoint.monitor", monitor,
               f"a metric logged during fit, lower is better: {', '.join(names)}{_did_you_mean(monitor, names)}")
 
 

@@ -67,13 +67,14 @@ class DriverEntry:
     needs_model: bool = False  # a trained ObserveNet checkpoint
     takes_model_spec: bool = False  # a given checkpoint's horizon, history and grid, without its weights
     ablation: str | None = None  # the training ablation whose closed-loop driver this is
+    plans_on_network_grids: bool = False  # plans on the network's predicted grids (not a next-state-only net's)
 
 
 DRIVERS: dict[str, DriverEntry] = {}  # in registration order: the order of the CLI's choices and reports
 
 
 def register(name: str, *, summary: str, needs_model: bool = False, takes_model_spec: bool = False,
-             ablation: str | None = None) -> Callable[[Factory], Factory]:
+             ablation: str | None = None, plans_on_network_grids: bool = False) -> Callable[[Factory], Factory]:
     """Decorator: ``factory`` builds the driver ``name``."""
     def add(factory: Factory) -> Factory:
         if name in DRIVERS:
@@ -82,7 +83,8 @@ def register(name: str, *, summary: str, needs_model: bool = False, takes_model_
             raise ValueError(f"driver {name!r}: needs_model and takes_model_spec exclude each other")
         if ablation is not None and ablation in {e.ablation for e in DRIVERS.values()}:
             raise ValueError(f"driver {name!r}: ablation {ablation!r} has a driver already")
-        DRIVERS[name] = DriverEntry(name, factory, summary, needs_model, takes_model_spec, ablation)
+        DRIVERS[name] = DriverEntry(name, factory, summary, needs_model, takes_model_spec, ablation,
+                                    plans_on_network_grids)
         return factory
     return add
 
@@ -171,14 +173,14 @@ def _dwa(module, options: DriverOptions):
     return DWADriver(**({} if module is None else {"grid": module.grid}), **_back_end(options))
 
 
-@register("observenet", needs_model=True, ablation="none",
+@register("observenet", needs_model=True, ablation="none", plans_on_network_grids=True,
           summary="ObserveNet Control: the temporal planner on the network's predictions, EKF on its states")
 def _observenet(module, options: DriverOptions):
     from .drivers import observenet_driver
     return observenet_driver(module, kalman=True, **_network(options), **_temporal(options), **_back_end(options))
 
 
-@register("no_kalman", needs_model=True, ablation="no_kalman",
+@register("no_kalman", needs_model=True, ablation="no_kalman", plans_on_network_grids=True,
           summary="ObserveNet Control without the EKF over the predicted states")
 def _no_kalman(module, options: DriverOptions):
     from .drivers import observenet_driver

@@ -23,10 +23,10 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressB
 
 from .data.dataset import frame_stride, horizon_frames
 from .config import ConfigError, check_grid, check_train_config  # ConfigError re-exported
-from .model.system import GRID_LOSSES, ObserveNetModule
+from .model.network import ObserveNetConfig
+from .model.system import ObserveNetModule, check_training_args
 from .perception import GridSpec, PerceptionConfig
-from .perception.motion import FLOWS
-from .registry import ablation_drivers
+from .registry import DRIVERS, ablation_drivers
 
 # The closed-loop driver that stands for "observenet" under each ablation (``observenet.registry``).
 LEARNED_DRIVER = ablation_drivers()
@@ -36,7 +36,9 @@ LOGGERS = ("csv", "tensorboard")
 # (glibc's largest mmap threshold) come from the heap, and up to 1 GiB of free heap stays mapped
 TRAIN_MMAP_THRESHOLD_BYTES = 32 << 20
 TRAIN_TRIM_THRESHOLD_BYTES = 1 << 30
-CORES = ("convgru", "gru")
+# ModelConfig keys that check_training_args takes (the loss and the optimiser)
+TRAINING_ARGS = ("grid_loss", "pos_weight", "focal_gamma", "moving_weight", "moving_weight_exponent",
+                 "state_loss_weight", "lr", "weight_decay", "lr_decay_epochs")
 
 
 def _container(cfg) -> dict:
@@ -83,26 +85,19 @@ def check_config(c: dict) -> None:
         PerceptionConfig(**d["perception"])
     except (TypeError, ValueError) as e:
         raise ConfigError(f"data.perception: {e}") from e
-    need(m["core"] in CORES, "model.core", m["core"], f"choose from {', '.join(CORES)}")
-    need(m["prior_flow"] in FLOWS, "model.prior_flow", m["prior_flow"], f"choose from {', '.join(FLOWS)}")
-    need(m["grid_loss"] in GRID_LOSSES, "model.grid_loss", m["grid_loss"], f"choose from {', '.join(GRID_LOSSES)}")
-    for key in ("lr", "pos_weight", "state_loss_weight"):
-        need(m[key] > 0 and math.isfinite(m[key]), f"model.{key}", m[key], "must be a finite number > 0")
-    need(m["moving_weight"] >= 0 and math.isfinite(m["moving_weight"]), "model.moving_weight", m["moving_weight"],
-         "must be a finite number >= 0")
-    need(0 <= m["moving_weight_exponent"] <= 2, "model.moving_weight_exponent", m["moving_weight_exponent"],
-         "must be in [0, 2]")
-    need(m["weight_decay"] >= 0, "model.weight_decay", m["weight_decay"], "must be >= 0")
     max_epochs = c["trainer"]["max_epochs"]
-    need(m["lr_decay_epochs"] >= 0, "model.lr_decay_epochs", m["lr_decay_epochs"], "must be >= 0 (0: constant lr)")
     max_steps = (c["trainer"].get("extra") or {}).get("max_steps", -1)
     need(m["lr_decay_epochs"] == 0 or max_epochs >= 1 or max_steps > 0, "model.lr_decay_epochs",
          m["lr_decay_epochs"], f"needs a finite trainer.max_epochs or trainer.extra.max_steps "
          f"(got max_epochs={max_epochs}, max_steps={max_steps}); 0: constant lr")
-    need(len(m["enc_channels"]) == 2 and all(x >= 1 for x in m["enc_channels"]), "model.enc_channels",
-         m["enc_channels"], "two channel counts >= 1")
-    for key in ("hidden_channels", "branch_channels"):
-        need(m[key] >= 1, f"model.{key}", m[key], "must be >= 1")
+    try:  # the model's own ranges, named model.<key>
+        check_training_args(**{k: m[k] for k in TRAINING_ARGS})
+        ObserveNetConfig(grid_cells=grid.cells, tau_i=c["tau_i"], horizon_frames=1, core=m["core"],
+                         enc_channels=m["enc_channels"], hidden_channels=m["hidden_channels"],
+                         branch_channels=m["branch_channels"], motion_prior=m["motion_prior"],
+                         prior_flow=m["prior_flow"])
+    except ConfigError as e:
+        raise ConfigError(f"model.{e}") from e
     need(c["logger"]["name"] in LOGGERS, "logger.name", c["logger"]["name"], f"choose from {', '.join(LOGGERS)}")
     ck = c["callbacks"]["checkpoint"]
     need(ck["save_top_k"] >= -1, "callbacks.checkpoint.save_top_k", ck["save_top_k"],
@@ -140,7 +135,7 @@ def _closed_loop_spec(c: dict, out_dir: str = "closed_loop"):
     learned = LEARNED_DRIVER.get(c["ablation"]["name"], "observenet")
     drivers = tuple(dict.fromkeys(learned if d == "observenet" else d for d in cl["drivers"]))
     if learned == "next_state_only":  # a one-branch network predicts no grids to plan on
-        drivers = tuple(d for d in drivers if d not in ("observenet", "no_kalman"))
+        drivers = tuple(d for d in drivers if not (d in DRIVERS and DRIVERS[d].plans_on_network_grids))
     return EvalSpec(scenarios=scenario_list(cl["scenarios"] or c["eval_scenarios"] or "all"), drivers=drivers,
                     seeds=cl["seeds"], first_seed=cl["first_seed"], out_dir=out_dir, workers=cl["workers"],
                     video=cl["video"], max_ticks=cl["max_ticks"])

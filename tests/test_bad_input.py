@@ -80,8 +80,8 @@ VALUE_ROWS = [
      "null, 0 (off) or >= 1"),
     ("train", ["model.enc_channels=[24]"], "model.enc_channels", [24], "two channel counts >= 1"),
     ("train", ["model.enc_channels=[24,0]"], "model.enc_channels", [24, 0], "two channel counts >= 1"),
-    ("train", ["model.hidden_channels=0"], "model.hidden_channels", 0, "must be >= 1"),
-    ("train", ["model.branch_channels=0"], "model.branch_channels", 0, "must be >= 1"),
+    ("train", ["model.hidden_channels=0"], "model.hidden_channels", 0, "must be an integer >= 1"),
+    ("train", ["model.branch_channels=0"], "model.branch_channels", 0, "must be an integer >= 1"),
     ("train", ["model.pos_weight=0"], "model.pos_weight", 0.0, "must be a finite number > 0"),
     ("train", ["model.moving_weight=-1"], "model.moving_weight", -1.0, "must be a finite number >= 0"),
     ("train", ["model.moving_weight_exponent=2.5"], "model.moving_weight_exponent", 2.5, "must be in [0, 2]"),
@@ -240,7 +240,8 @@ def test_the_train_checks_accept_the_defaults_the_rows_change(tmp_path, monkeypa
     """The other side of the rows: valid values of the keys the table breaks pass check_config
     (so the rows fail for their own value, not for a check that rejects everything)."""
     check_config(as_dict(compose_train([
-        "trainer.max_epochs=-1", "+trainer.extra.max_steps=100", "callbacks.checkpoint.save_top_k=-1", "callbacks.checkpoint.every_n_train_steps=0",
+        "trainer.max_epochs=-1", "+trainer.extra.max_steps=100", "callbacks.checkpoint.save_top_k=-1",
+        "callbacks.checkpoint.every_n_train_steps=0",
         "horizon=2s", "frame_dt_s=1.0", CL, "closed_loop.scenarios=[overtake]", "closed_loop.every_n_epochs=1",
         "closed_loop.max_ticks=1"])))
     spec_from_config(compose_conf("evaluate", ["drivers=[dwa,oracle]", "oracle_horizon_s=2", "max_ticks=1",
@@ -364,6 +365,7 @@ def _cli(module: str, *args: str) -> subprocess.CompletedProcess:
                           timeout=300, env={**os.environ, "HYDRA_FULL_ERROR": "0"})
 
 
+@pytest.mark.slow
 def test_evaluate_cli_exits_2_on_a_bad_value_without_episodes(tmp_path):
     out = tmp_path / "ev"
     r = _cli("observenet.evaluate", "seeds=0", f"out_dir={out}")
@@ -443,6 +445,7 @@ def test_evaluate_accepts_the_real_checkpoint(real_ckpt, corrupt_ckpt):
     EvalSpec(scenarios=("overtake",), drivers=("observenet",), ckpt=str(corrupt_ckpt)).check(need_model=False)
 
 
+@pytest.mark.slow
 def test_evaluate_cli_exits_2_naming_a_corrupt_checkpoint(real_ckpt, tmp_path):
     corrupt_ckpt = write_corrupt("truncated", real_ckpt, tmp_path / "x.ckpt")
     out = tmp_path / "ev"
@@ -504,3 +507,16 @@ def test_train_generates_a_missing_data_dir_as_documented(tmp_path, monkeypatch)
         train(tiny_cfg(missing, tmp_path / "run", "trainer.max_epochs=1"))
     assert [out for _, out in calls] == [missing]
     assert calls[0][0].n_samples == 600 and calls[0][0].scenarios == ("overtake", "side_cutoff_left")
+
+
+@pytest.mark.parametrize("key, bad", [("lr", 0.0), ("pos_weight", -1.0), ("moving_weight_exponent", 2.5),
+                                      ("weight_decay", -0.1), ("lr_decay_epochs", -1), ("grid_loss", "l1"),
+                                      ("hidden_channels", 0), ("core", "lstm"), ("prior_flow", "lk")])
+def test_train_py_and_the_module_name_a_bad_model_value_alike(key, bad):
+    """One validation layer: check_config reports the module's (or network's) own check, prefixed model."""
+    with pytest.raises(ConfigError) as from_train:
+        check_config(as_dict(compose_train([f"model.{key}={bad}"])))
+    with pytest.raises(ConfigError) as from_module:
+        ObserveNetModule(grid_size_m=25.6, **{key: bad})
+    assert str(from_train.value) == f"model.{from_module.value}"
+    assert str(from_module.value).startswith(f"{key}={bad!r}: ")

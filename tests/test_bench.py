@@ -49,6 +49,7 @@ def test_main_prints_one_json_line(capsys, monkeypatch):
     _check(json.loads(lines[0]), 72)
 
 
+@pytest.mark.slow
 def test_model_bench_reports_every_flow_precision_and_backend():
     from observenet.model import bench as model_bench
 

@@ -192,7 +192,7 @@ def test_ray_culling_changes_no_grid(scenario, seed):
     report bit-identical hits, no skipped ray's hit passes the perception filters, and the
     occupancy and moving layers are identical to the full scan's, tick after tick."""
     from observenet.data.generate import perception_ray_region
-    from observenet.expert import ExpertDriver
+    from observenet.data.expert import ExpertDriver
     from observenet.perception import Perception, PerceptionConfig, sensor_to_ego
     from sim_pybullet import scenarios
     from sim_pybullet.lidar import Lidar, LidarConfig
@@ -239,6 +239,7 @@ def test_ray_culling_changes_no_grid(scenario, seed):
     assert seen["moving"] >= 10, "other vehicles were in view: the moving layer was compared too"
 
 
+@pytest.mark.slow
 def test_launcher_fan_out_equals_one_process(dataset, tmp_path):
     """Two shard jobs run by Hydra's joblib launcher (conf/hydra/launcher/local.yaml) give the
     single-process dataset byte for byte, meta.json included (the last job writes it)."""

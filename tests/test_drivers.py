@@ -183,6 +183,7 @@ def test_constant_velocity_driver_plans_on_its_predictions_without_ekf():
     assert_commands_within_limits(a, driver)
 
 
+@pytest.mark.slow
 def test_causal_oracle_sees_only_the_traffic_in_view_and_carries_it_on_straight():
     # opposite, seed 0, at 7.8 s: the oncoming car is ~75 m ahead, beyond the grid's 51 m (the
     # grids are in the ego frame of now); the oracle draws where it will be in 5 s, 35 m ahead,

@@ -75,6 +75,7 @@ def run_rss(tmp_path: Path, mode: str, seeds: int, scenarios: str = "overtake,mu
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_rss_stays_flat_over_episodes(tmp_path):
     # 8 episodes of 10 ticks, DWA and the oracle; measured after the first episode: +1 to +2 MB
     # with the trim, +44 MB without (437 MB after the second, 450 after the first multi_vehicle)

@@ -27,6 +27,7 @@ def read_rows(out: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_two_episode_evaluation_writes_every_report_file(tmp_path):
     spec = EvalSpec(scenarios=("overtake",), drivers=("dwa", "observenet"), seeds=1, out_dir=str(tmp_path),
                     module=ObserveNetModule(horizon_s=2.0), video=True, max_ticks=30)
@@ -99,6 +100,7 @@ def test_the_same_seed_gives_the_same_metrics(tmp_path):
     assert once(tmp_path / "a") == once(tmp_path / "b")
 
 
+@pytest.mark.slow
 def test_episodes_run_in_worker_processes(tmp_path):
     out = evaluate(EvalSpec(scenarios=("opposite",), drivers=("dwa", "oracle"), seeds=1, out_dir=str(tmp_path),
                             workers=2, max_ticks=15), progress=False)
@@ -141,6 +143,7 @@ def run_cli(*args, timeout=300):
                           text=True, timeout=timeout, env={**os.environ, "HYDRA_FULL_ERROR": "0"})
 
 
+@pytest.mark.slow
 def test_the_command_line_writes_the_table_and_rejects_bad_input(tmp_path):
     r = run_cli("scenario=overtake", "drivers=[dwa]", "seeds=1", "max_ticks=10", f"out_dir={tmp_path}")
     assert r.returncode == 0, r.stderr[-2000:]
@@ -163,6 +166,7 @@ def test_training_ends_with_the_closed_loop_table(tiny_dataset, tmp_path):
     assert "closed_loop/overtake/dwa/collisions" in logged and "closed_loop/overtake/observenet/e_ct_m" in logged
 
 
+@pytest.mark.slow
 def test_a_local_multirun_writes_the_sweep_summary(tiny_dataset, tmp_path):
     sweep = tmp_path / "sweep"
     r = subprocess.run([sys.executable, "train.py", "-m", "hydra/launcher=local", "study=h1s,h2s", "data=tiny",

@@ -1,4 +1,4 @@
-"""The privileged expert driver (observenet.expert): safe, varied, within the vehicle limits."""
+"""The privileged expert driver (observenet.data.expert): safe, varied, within the vehicle limits."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from observenet.expert import ExpertDriver, ExpertStyle
+from observenet.data.expert import ExpertDriver, ExpertStyle
 from sim_pybullet import scenarios
 from sim_pybullet.runner import Driver, EpisodeLog, run_episode
 from sim_pybullet.scenarios.base import empty_road
@@ -32,6 +32,7 @@ def test_is_a_driver():
 
 
 @pytest.mark.parametrize("name,seed", CASES)
+@pytest.mark.slow
 def test_completes_without_collision(name, seed):
     log = _episode(name, seed)
     assert log.error is None, log.error
@@ -56,6 +57,7 @@ def test_commands_within_vehicle_limits():
         assert np.all(np.abs(np.diff(cmd[:, 1])) <= p.max_steer_rate_radps * 0.1 + 1e-9)
 
 
+@pytest.mark.slow
 def test_styles_differ_and_change_the_trajectory():
     styles = [ExpertStyle.sample(np.random.default_rng(s)) for s in (0, 1, 2)]
     assert styles[0] != styles[1] != styles[2]
@@ -70,6 +72,7 @@ def test_styles_differ_and_change_the_trajectory():
     assert diff[:2].max() > 1.0 or diff[2] > 0.5, diff
 
 
+@pytest.mark.slow
 def test_same_rng_same_episode():
     logs = []
     for _ in range(2):

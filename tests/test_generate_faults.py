@@ -126,6 +126,7 @@ def _kill_and_resume(out: Path, ref: Path, *, workers: int, kills: int, seed: in
     return progress
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_moments_then_resume(reference, tmp_path):
     """One worker, the whole process group killed 5 times at seeded moments of the run."""
     out = tmp_path / "ds"

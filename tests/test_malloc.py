@@ -19,6 +19,7 @@ def test_bad_thresholds_are_refused_naming_both():
 
 
 @pytest.mark.skipif(not GLIBC, reason="glibc only")
+@pytest.mark.slow
 def test_forward_passes_fault_in_no_fresh_pages_once_freed_memory_is_kept():
     # in its own process: the setting is process-wide, and a fresh heap is what a driver starts from
     code = textwrap.dedent("""

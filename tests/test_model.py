@@ -48,7 +48,7 @@ def test_next_state_only_has_one_state_branch_and_no_grids():
     b = batch(k=1)
     logits, states = net(b["past_grids"], b["route"], b["past_states"])
     assert logits is None and states.shape == (2, 1, 4)
-    with pytest.raises(ValueError, match="horizon_frames must be 1"):
+    with pytest.raises(ValueError, match=r"horizon_frames=10: must be 1 with next_state_only"):
         ObserveNetConfig(horizon_frames=10, next_state_only=True)
 
 

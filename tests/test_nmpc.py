@@ -352,6 +352,7 @@ def test_accepts_dynamics_vehicle_limits():
     assert NMPC(UNTIMED).limits == dynamics.VehicleLimits()  # the one limits type, its defaults
 
 
+@pytest.mark.slow
 def test_same_problem_as_python_control_and_faster():
     out = python_control_ratio(n_solves=1)
     assert out["python_control_success"]

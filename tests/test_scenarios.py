@@ -17,6 +17,7 @@ MIN_COLLISION_RATE = 0.9  # issue: a reference-follower must collide in >= 90% o
 
 
 @pytest.mark.parametrize("name", COLLIDING)
+@pytest.mark.slow
 def test_reference_follower_collides(name):
     collided = []
     for seed in HARD_SEEDS:
@@ -28,6 +29,7 @@ def test_reference_follower_collides(name):
     assert rate >= MIN_COLLISION_RATE, f"{name}: reference follower collided in {rate:.0%} of seeds"
 
 
+@pytest.mark.slow
 def test_rear_passby_passes_closer_than_safe_gap():
     for seed in HARD_SEEDS:
         with scenarios.build("rear_passby", seed) as sc:

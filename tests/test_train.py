@@ -79,6 +79,7 @@ def test_wrong_type_and_unknown_key_fail_at_composition():
         compose_train(["model.learning_rate=0.1"])
 
 
+@pytest.mark.slow
 def test_train_py_exits_non_zero_with_the_key_before_any_work(tmp_path):
     r = subprocess.run([sys.executable, "train.py", "frame_dt_s=0.33", f"run_dir={tmp_path}",
                         f"hydra.run.dir={tmp_path}/hydra"], cwd=ROOT,  # nothing under the repo's outputs/

@@ -12,6 +12,7 @@ import time
 import warnings
 from pathlib import Path
 
+import pytest
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 
@@ -47,6 +48,7 @@ def _val_loss_by_epoch(*paths: Path) -> dict[int, float]:
     return {int(r["epoch"]): float(r["val/loss"]) for p in paths for r in _rows(p) if r.get("val/loss")}
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_from_its_step_checkpoint_and_keeps_every_log_row(tiny_dataset, tmp_path):
     run = tmp_path / "run"
     ck = run / "checkpoints"

@@ -185,6 +185,7 @@ def test_init_from_loads_matching_tensors_and_leaves_the_rest_fresh(run, tmp_wei
                              ckpt)["loaded"] == report["loaded"]
 
 
+@pytest.mark.slow
 def test_package_data_installs_with_a_non_editable_build(tmp_path):
     """`pip install .` ships the weights: the wheel a non-editable install builds holds them."""
     names = weights.shipped()

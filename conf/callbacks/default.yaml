@@ -1,6 +1,3 @@
-checkpoint:
-  monitor: val/loss
-  save_top_k: 1
-  every_n_train_steps: 500   # also checkpoints/rolling.ckpt (overwritten) every N steps: a killed run loses < N steps
-  save_last: true
-progress_bar: true
+# Checkpointing and the progress bar: every value is the CallbacksConfig schema's
+# (observenet/config.py), e.g. callbacks.checkpoint.every_n_train_steps=500 also writes
+# checkpoints/rolling.ckpt every N steps, so a killed run loses fewer than N steps.

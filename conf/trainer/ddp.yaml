@@ -25,5 +25,4 @@ defaults:
 accelerator: gpu
 devices: -1
 strategy: ddp
-num_nodes: 1
 precision: 16-mixed

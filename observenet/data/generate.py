@@ -41,7 +41,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from ..config import GenerateConfig, check_grid, check_keys, is_int  # importing registers the schemas
-from ..expert import ExpertDriver
+from .expert import ExpertDriver
 from ..perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego
 from .format import (FORMAT_VERSION, DatasetError, EpisodeRecord, pack_grids, read_shard, shard_name,
                      write_shard)

@@ -12,13 +12,14 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from ..registry import names
 from .metrics import FALLBACK_KEYS, METRIC_KEYS
 from .report_csv import META_COLUMNS, is_error
 
 EXTRA_NUMERIC = ("duration_s", "wall_s")  # aggregated like metrics
 TICK_KEYS = ("tick_ms_median", "tick_ms_p95")  # aggregated as a median over episodes
-# The order of drivers in every table and legend; other drivers follow in the order first seen.
-DRIVER_ORDER = ("dwa", "observenet", "no_kalman", "next_state_only", "const_vel", "oracle_cv", "oracle")
+# The order of drivers in every table and legend, the registry's; other drivers follow as first seen.
+DRIVER_ORDER = names()
 
 
 def _values(rows: Iterable[dict], key: str) -> list[float]:

@@ -37,9 +37,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ..errors import is_int, need
 from ..perception.motion import FLOWS, constant_velocity_batch
+from .hparams import DEFAULTS
 
 SPACE_TO_DEPTH = 4
+CORES = ("convgru", "gru")  # the recurrent core: a ConvGRU over maps, or a GRU over a flat vector
 # x, y (m), v (m/s), phi (rad) -> order one: positions within the 5 s horizon reach ~100 m
 STATE_SCALE = (20.0, 20.0, 10.0, 1.0)
 GRU_SQUEEZE = 8  # channels of the "gru" core's flattened input
@@ -52,34 +55,27 @@ class ObserveNetConfig:
     grid_cells: int = 128  # H = W of the input and output grids
     tau_i: int = 5  # past frames in
     horizon_frames: int = 10  # K future frames out (horizon_s / frame_dt_s)
-    core: str = "convgru"  # "convgru" | "gru"
-    enc_channels: tuple[int, int] = (24, 48)  # at H/4 and H/8
-    hidden_channels: int = 32  # recurrent state: (hidden, H/8, W/8) maps, or hidden*8 features for "gru"
-    branch_channels: int = 16  # per output branch
+    core: str = DEFAULTS.core  # "convgru" | "gru"
+    enc_channels: tuple[int, int] = tuple(DEFAULTS.enc_channels)  # at H/4 and H/8
+    hidden_channels: int = DEFAULTS.hidden_channels  # recurrent state: (hidden, H/8, W/8) maps, or hidden*8 features for "gru"
+    branch_channels: int = DEFAULTS.branch_channels  # per output branch
     next_state_only: bool = False  # the paper's third ablation: only the t+1 branch, states only
-    motion_prior: bool = True  # branch k also sees the constant-velocity extrapolation of the input
-    prior_flow: str = "farneback"  # the prior's dense flow (``motion.FLOWS``); not a weight: no shape change
+    motion_prior: bool = DEFAULTS.motion_prior  # branch k also sees the constant-velocity extrapolation of the input
+    prior_flow: str = DEFAULTS.prior_flow  # the prior's dense flow (``motion.FLOWS``); not a weight: no shape change
 
     def __post_init__(self) -> None:
-        def positive_int(name, value):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"ObserveNetConfig.{name} must be an integer >= 1, got {value!r}")
+        """Raises ConfigError ``<field>=<value>: <allowed>`` for the first field out of range."""
         for name in ("grid_cells", "tau_i", "horizon_frames", "hidden_channels", "branch_channels"):
-            positive_int(name, getattr(self, name))
-        if self.prior_flow not in FLOWS:
-            raise ValueError(f"ObserveNetConfig.prior_flow={self.prior_flow!r}: choose from {', '.join(FLOWS)}")
-        if self.grid_cells % (2 * SPACE_TO_DEPTH):
-            raise ValueError(f"ObserveNetConfig.grid_cells must be a multiple of {2 * SPACE_TO_DEPTH}, "
-                             f"got {self.grid_cells}")
-        if self.core not in ("convgru", "gru"):
-            raise ValueError(f"ObserveNetConfig.core must be 'convgru' or 'gru', got {self.core!r}")
-        if len(self.enc_channels) != 2:
-            raise ValueError(f"ObserveNetConfig.enc_channels must have 2 entries, got {self.enc_channels!r}")
-        for c in self.enc_channels:
-            positive_int("enc_channels", c)
-        if self.next_state_only and self.horizon_frames != 1:
-            raise ValueError("ObserveNetConfig.next_state_only=True predicts only the t+1 branch: "
-                             f"horizon_frames must be 1, got {self.horizon_frames}")
+            value = getattr(self, name)
+            need(is_int(value) and value >= 1, name, value, "must be an integer >= 1")
+        need(self.prior_flow in FLOWS, "prior_flow", self.prior_flow, f"choose from {', '.join(FLOWS)}")
+        need(self.grid_cells % (2 * SPACE_TO_DEPTH) == 0, "grid_cells", self.grid_cells,
+             f"must be a multiple of {2 * SPACE_TO_DEPTH} (the grid's side in cells)")
+        need(self.core in CORES, "core", self.core, f"choose from {', '.join(CORES)}")
+        need(len(self.enc_channels) == 2 and all(is_int(c) and c >= 1 for c in self.enc_channels),
+             "enc_channels", self.enc_channels, "two channel counts >= 1")
+        need(not self.next_state_only or self.horizon_frames == 1, "horizon_frames", self.horizon_frames,
+             "must be 1 with next_state_only=True (only the t+1 branch)")
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -22,10 +22,12 @@ import torch
 from torch.nn import functional as F
 
 from ..data.dataset import frame_stride, horizon_frames, to_frame
+from ..errors import is_int, need
 from ..perception import GridSpec, rasterise_route
 from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
 from ..precision import PREDICT_BACKENDS, PREDICT_PRECISIONS
 from ..perception.motion import FLOWS, constant_velocity
+from .hparams import DEFAULTS as D
 from .network import ObserveNet, ObserveNetConfig, STATE_SCALE, count_parameters
 
 GRID_LOSSES = ("mse", "bce", "focal")
@@ -33,6 +35,26 @@ GRID_LOSSES = ("mse", "bce", "focal")
 
 class CheckpointMismatch(ValueError):
     """A checkpoint that does not fit what the caller asked for (horizon, grid, ...)."""
+
+
+def check_training_args(*, grid_loss: str, pos_weight: float, focal_gamma: float, moving_weight: float,
+                        moving_weight_exponent: float, state_loss_weight: float, lr: float,
+                        weight_decay: float, lr_decay_epochs: int) -> None:
+    """The ranges of ``ObserveNetModule``'s loss and optimiser arguments: raises ConfigError
+    ``<argument>=<value>: <allowed>`` for the first one out of range (train.py prefixes ``model.``)."""
+    def finite(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    need(grid_loss in GRID_LOSSES, "grid_loss", grid_loss, f"choose from {', '.join(GRID_LOSSES)}")
+    for name, value in (("lr", lr), ("pos_weight", pos_weight), ("state_loss_weight", state_loss_weight)):
+        need(finite(value) and value > 0, name, value, "must be a finite number > 0")
+    need(finite(focal_gamma) and focal_gamma >= 0, "focal_gamma", focal_gamma, "must be a finite number >= 0")
+    need(finite(moving_weight) and moving_weight >= 0, "moving_weight", moving_weight, "must be a finite number >= 0")
+    need(finite(moving_weight_exponent) and 0 <= moving_weight_exponent <= 2, "moving_weight_exponent",
+         moving_weight_exponent, "must be in [0, 2]")
+    need(finite(weight_decay) and weight_decay >= 0, "weight_decay", weight_decay, "must be >= 0")
+    need(is_int(lr_decay_epochs) and lr_decay_epochs >= 0, "lr_decay_epochs", lr_decay_epochs,
+         "must be an integer >= 0 (0: constant lr)")
 
 
 class ObserveNetModule(L.LightningModule):
@@ -52,28 +74,22 @@ class ObserveNetModule(L.LightningModule):
     position is uncertain (see the README's training section).
     """
 
-    def __init__(self, *, grid_size_m: float = 102.4, grid_resolution_m: float = 0.8,
-                 grid_forward_offset_m: float = 0.0, tau_i: int = 5, horizon_s: float = 5.0,
-                 frame_dt_s: float = 0.5, core: str = "convgru", enc_channels: tuple[int, int] = (24, 48),
-                 hidden_channels: int = 32, branch_channels: int = 16, next_state_only: bool = False,
-                 motion_prior: bool = True, prior_flow: str = "farneback",
-                 grid_loss: str = "bce", pos_weight: float = 1.0, focal_gamma: float = 2.0,
-                 moving_weight: float = 20.0, moving_weight_exponent: float = 0.5,
-                 state_loss_weight: float = 1.0, lr: float = 5e-4, weight_decay: float = 0.0,
-                 lr_decay_epochs: int = 10, net: torch.nn.Module | None = None):
+    def __init__(self, *, grid_size_m: float = GridSpec.size_m, grid_resolution_m: float = GridSpec.resolution_m,
+                 grid_forward_offset_m: float = GridSpec.forward_offset_m, tau_i: int = 5, horizon_s: float = 5.0,
+                 frame_dt_s: float = 0.5, core: str = D.core, enc_channels: tuple[int, int] = tuple(D.enc_channels),
+                 hidden_channels: int = D.hidden_channels, branch_channels: int = D.branch_channels,
+                 next_state_only: bool = False, motion_prior: bool = D.motion_prior, prior_flow: str = D.prior_flow,
+                 grid_loss: str = D.grid_loss, pos_weight: float = D.pos_weight, focal_gamma: float = D.focal_gamma,
+                 moving_weight: float = D.moving_weight, moving_weight_exponent: float = D.moving_weight_exponent,
+                 state_loss_weight: float = D.state_loss_weight, lr: float = D.lr,
+                 weight_decay: float = D.weight_decay, lr_decay_epochs: int = D.lr_decay_epochs,
+                 net: torch.nn.Module | None = None):
         super().__init__()
         self.save_hyperparameters(ignore=["net"])
-        if grid_loss not in GRID_LOSSES:
-            raise ValueError(f"grid_loss={grid_loss!r}: choose one of {', '.join(GRID_LOSSES)}")
-        for name, value in (("pos_weight", pos_weight), ("lr", lr), ("state_loss_weight", state_loss_weight)):
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}={value} must be a finite number > 0")
-        if not (isinstance(lr_decay_epochs, int) and lr_decay_epochs >= 0):
-            raise ValueError(f"lr_decay_epochs={lr_decay_epochs!r} must be an integer >= 0")
-        if not (math.isfinite(moving_weight) and moving_weight >= 0):
-            raise ValueError(f"moving_weight={moving_weight} must be a finite number >= 0")
-        if not (math.isfinite(moving_weight_exponent) and 0 <= moving_weight_exponent <= 2):
-            raise ValueError(f"moving_weight_exponent={moving_weight_exponent} must be in [0, 2]")
+        check_training_args(grid_loss=grid_loss, pos_weight=pos_weight, focal_gamma=focal_gamma,
+                            moving_weight=moving_weight, moving_weight_exponent=moving_weight_exponent,
+                            state_loss_weight=state_loss_weight, lr=lr, weight_decay=weight_decay,
+                            lr_decay_epochs=lr_decay_epochs)
         frame_stride(frame_dt_s)
         self.grid = GridSpec(size_m=grid_size_m, resolution_m=grid_resolution_m,
                              forward_offset_m=grid_forward_offset_m)
