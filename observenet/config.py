@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional
 
@@ -19,7 +18,7 @@ from hydra.core.config_store import ConfigStore
 from sim_pybullet.config import ScenarioConfig
 from sim_pybullet.scenarios import SCENARIOS
 
-from .errors import ConfigError, fail, is_int
+from .errors import ConfigError, fail, is_int, is_number
 from .model.hparams import ModelConfig  # the model schema, defined beside the model
 from .perception.grid import GridSpec
 
@@ -192,10 +191,6 @@ def _did_you_mean(name: str, known, prefix: str = "") -> str:
     return f"; did you mean {prefix}{match[0]}?" if match else ""
 
 
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def check_keys(c: Mapping, schema: type, prefix: str = "") -> None:
     """Keys of ``c`` that the dataclass ``schema`` lacks (Hydra lets ``+key=value`` add them to a
     structured config, and nothing would read them); free-form ``Dict`` fields are not entered."""
@@ -222,9 +217,9 @@ def check_grid(grid: Mapping, key: str = "grid"):
                   f"unknown key{_did_you_mean(name, known, f'{key}.')} (keys: {', '.join(known)})")
     g = {**known, **grid}
     for name in ("size_m", "resolution_m"):
-        if not (_is_number(g[name]) and g[name] > 0):
+        if not (is_number(g[name]) and g[name] > 0):
             fail(f"{key}.{name}", g[name], "must be > 0 m")
-    if not _is_number(g["forward_offset_m"]):
+    if not is_number(g["forward_offset_m"]):
         fail(f"{key}.forward_offset_m", g["forward_offset_m"], "must be a finite number of m")
     try:
         return GridSpec(**grid)
@@ -266,7 +261,7 @@ def _lightning_choices() -> dict[str, list[str]]:
 
 
 def _batches(v) -> bool:  # Lightning's limit_*_batches: a fraction in [0, 1] or a count
-    return v is None or (_is_number(v) and (0 <= v <= 1 or (v > 1 and float(v).is_integer())))
+    return v is None or (is_number(v) and (0 <= v <= 1 or (v > 1 and float(v).is_integer())))
 
 
 def _duration(v) -> bool:  # val_check_interval as a time: 'DD:HH:MM:SS' or timedelta kwargs
@@ -291,12 +286,12 @@ TRAINER_ARGS: dict[str, tuple] = {
     "limit_test_batches": (_batches, BATCHES),
     "limit_predict_batches": (_batches, BATCHES),
     "overfit_batches": (_batches, BATCHES),
-    "val_check_interval": (lambda v: v is None or (_is_number(v) and (0 < v <= 1 or (v > 1 and float(v).is_integer())))
+    "val_check_interval": (lambda v: v is None or (is_number(v) and (0 < v <= 1 or (v > 1 and float(v).is_integer())))
                            or _duration(v),
                            "a fraction of the epoch in (0.0, 1.0], a batch count >= 1, or a duration "
                            "'DD:HH:MM:SS' or {minutes: N}"),
     "log_every_n_steps": (lambda v: v is None or (is_int(v) and v >= 0), "0 (no step logging) or an integer >= 1"),
-    "gradient_clip_val": (lambda v: v is None or (_is_number(v) and v >= 0), "null or a number >= 0 (0: no clipping)"),
+    "gradient_clip_val": (lambda v: v is None or (is_number(v) and v >= 0), "null or a number >= 0 (0: no clipping)"),
     "gradient_clip_algorithm": (lambda v: v in (None, "norm", "value"), "null, norm or value"),
     "fast_dev_run": (lambda v: isinstance(v, bool) or (is_int(v) and v >= 0), "true, false or a batch count >= 0"),
     "deterministic": (lambda v: v in (True, False, None, "warn"), "true, false or warn"),

@@ -7,6 +7,7 @@ them as its parameters; a command line that builds it re-raises with its key's p
 
 from __future__ import annotations
 
+import math
 from typing import NoReturn
 
 
@@ -19,6 +20,11 @@ def is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+def is_number(v) -> bool:
+    """A finite int or float that is not a bool."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def fail(name: str, value, allowed: str) -> NoReturn:
     raise ConfigError(f"{name}={value!r}: {allowed}")
 
@@ -28,4 +34,4 @@ def need(ok: bool, name: str, value, allowed: str) -> None:
         fail(name, value, allowed)
 
 
-__all__ = ["ConfigError", "fail", "is_int", "need"]
+__all__ = ["ConfigError", "fail", "is_int", "is_number", "need"]

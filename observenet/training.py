@@ -8,8 +8,8 @@ be a DictConfig or a plain dict of the ``TrainConfig`` layout.
 
 from __future__ import annotations
 
+import inspect
 import json
-import math
 import os
 import sys
 import time
@@ -23,6 +23,7 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressB
 
 from .data.dataset import frame_stride, horizon_frames
 from .config import ConfigError, check_grid, check_train_config  # ConfigError re-exported
+from .errors import is_number, need
 from .model.network import ObserveNetConfig
 from .model.system import ObserveNetModule, check_training_args
 from .perception import GridSpec, PerceptionConfig
@@ -37,8 +38,7 @@ LOGGERS = ("csv", "tensorboard")
 TRAIN_MMAP_THRESHOLD_BYTES = 32 << 20
 TRAIN_TRIM_THRESHOLD_BYTES = 1 << 30
 # ModelConfig keys that check_training_args takes (the loss and the optimiser)
-TRAINING_ARGS = ("grid_loss", "pos_weight", "focal_gamma", "moving_weight", "moving_weight_exponent",
-                 "state_loss_weight", "lr", "weight_decay", "lr_decay_epochs")
+TRAINING_ARGS = tuple(inspect.signature(check_training_args).parameters)
 
 
 def _container(cfg) -> dict:
@@ -50,15 +50,11 @@ def _container(cfg) -> dict:
 
 def check_config(c: dict) -> None:
     """Range checks of a composed ``TrainConfig`` (types are checked by the Hydra schema)."""
-    def need(ok: bool, key: str, value, allowed: str):
-        if not ok:
-            raise ConfigError(f"{key}={value!r}: {allowed}")
-
     check_train_config(c)  # unknown keys, grid, trainer arguments, checkpoint monitor
     from sim_pybullet.scenarios import SCENARIOS
     d, m = c["data"], c["model"]
     for key in ("horizon_s", "frame_dt_s"):
-        need(isinstance(c[key], (int, float)) and math.isfinite(c[key]) and c[key] > 0, key, c[key], "must be > 0 s")
+        need(is_number(c[key]) and c[key] > 0, key, c[key], "must be > 0 s")
     try:
         frame_stride(c["frame_dt_s"])
     except ValueError:

@@ -22,7 +22,7 @@ import torch
 from torch.nn import functional as F
 
 from ..data.dataset import frame_stride, horizon_frames, to_frame
-from ..errors import is_int, need
+from ..errors import is_int, is_number, need
 from ..perception import GridSpec, rasterise_route
 from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
 from ..precision import PREDICT_BACKENDS, PREDICT_PRECISIONS
@@ -42,17 +42,14 @@ def check_training_args(*, grid_loss: str, pos_weight: float, focal_gamma: float
                         weight_decay: float, lr_decay_epochs: int) -> None:
     """The ranges of ``ObserveNetModule``'s loss and optimiser arguments: raises ConfigError
     ``<argument>=<value>: <allowed>`` for the first one out of range (train.py prefixes ``model.``)."""
-    def finite(v) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
     need(grid_loss in GRID_LOSSES, "grid_loss", grid_loss, f"choose from {', '.join(GRID_LOSSES)}")
     for name, value in (("lr", lr), ("pos_weight", pos_weight), ("state_loss_weight", state_loss_weight)):
-        need(finite(value) and value > 0, name, value, "must be a finite number > 0")
-    need(finite(focal_gamma) and focal_gamma >= 0, "focal_gamma", focal_gamma, "must be a finite number >= 0")
-    need(finite(moving_weight) and moving_weight >= 0, "moving_weight", moving_weight, "must be a finite number >= 0")
-    need(finite(moving_weight_exponent) and 0 <= moving_weight_exponent <= 2, "moving_weight_exponent",
+        need(is_number(value) and value > 0, name, value, "must be a finite number > 0")
+    need(is_number(focal_gamma) and focal_gamma >= 0, "focal_gamma", focal_gamma, "must be a finite number >= 0")
+    need(is_number(moving_weight) and moving_weight >= 0, "moving_weight", moving_weight, "must be a finite number >= 0")
+    need(is_number(moving_weight_exponent) and 0 <= moving_weight_exponent <= 2, "moving_weight_exponent",
          moving_weight_exponent, "must be in [0, 2]")
-    need(finite(weight_decay) and weight_decay >= 0, "weight_decay", weight_decay, "must be >= 0")
+    need(is_number(weight_decay) and weight_decay >= 0, "weight_decay", weight_decay, "must be >= 0")
     need(is_int(lr_decay_epochs) and lr_decay_epochs >= 0, "lr_decay_epochs", lr_decay_epochs,
          "must be an integer >= 0 (0: constant lr)")
 
