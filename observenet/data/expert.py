@@ -598,9 +598,6 @@ class ExpertDriver:
     def __init__(self, rng: np.random.Generator, style: ExpertStyle | None = None):
         self.rng = rng
         self.style = style if style is not None else ExpertStyle.sample(rng)
-        self.debug = False  # keep the last tick's cost terms in ``debug_terms``
-        self.debug_terms: dict | None = None
-        self.last_choice: dict | None = None  # the chosen manoeuvre of the last tick
 
     # -- episode setup --------------------------------------------------------------------
     def reset(self, scenario: "Scenario") -> None:
@@ -619,7 +616,6 @@ class ExpertDriver:
         self._lat: _LateralPlan | None = None
         self._v_target: float | None = None
         self._v_next: float | None = None  # the plan's speed at the next tick
-        self.last_choice: dict | None = None
 
     # -- one tick -------------------------------------------------------------------------
     def act(self, obs: "Observation") -> Command:
@@ -633,11 +629,7 @@ class ExpertDriver:
         terms = self._cost_terms(start, lat, lon, roll, pred)
         cost = terms.total()
         k, n = _select(cost)
-        if self.debug:
-            self.debug_terms = dict(cost=cost, big=terms.big, soft=terms.soft, lat=terms.lat, speed=terms.speed,
-                                    acc=terms.acc, comf=terms.comf, hyst=terms.hyst, side=terms.side,
-                                    lat_t=lat.target_m, lat_L=lat.length_m, vt=lon.target_mps, accel=lon.accel_mps2)
-        self._commit(start, lat, lon, k, n, cost, terms.big)
+        self._commit(start, lat, lon, k, n)
         delta, v_cmd = self._track(obs.ego, start, lon, n)
         return self._noise_and_limits(delta, v_cmd, obs.steering_rad)
 
@@ -805,13 +797,10 @@ class ExpertDriver:
 
     # -- commit and track -----------------------------------------------------------------
     def _commit(self, start: _StartState, lat: _LateralCandidates, lon: _LongitudinalCandidates,
-                k: int, n: int, cost: np.ndarray, big: np.ndarray) -> None:
+                k: int, n: int) -> None:
         """Keep the chosen pair as the plan: its lateral ramp (started here) and target speed."""
         self._lat = _LateralPlan(start.s_m, float(lat.length_m[k]), lat.coef[k].copy(), float(lat.target_m[k]))
         self._v_target = float(lon.target_mps[n])
-        self.last_choice = {"target_m": float(lat.target_m[k]), "ramp_m": float(lat.length_m[k]),
-                            "v_target": float(lon.target_mps[n]), "accel": float(lon.accel_mps2[n]),
-                            "cost": float(cost[k, n]), "big": float(big[k, n])}
 
     def _planned_path(self, start: _StartState) -> Route:
         """The plan's path: the reference route shifted by the plan's offsets, from a little
