@@ -70,6 +70,7 @@ class DataConfig:
     pin_memory: bool = False
     split_seed: int = 0  # the 80/10/10 split by episode
     eval_window_stride: int = 1  # validate / test on every n-th window (neighbours are 0.1 s apart)
+    precompute_windows: bool = True  # every window computed once into $OBSERVENET_CACHE/windows (observenet.data.windows)
 
 
 @dataclass

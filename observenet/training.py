@@ -403,7 +403,8 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         frame_dt_s=c["frame_dt_s"], batch_size=d["batch_size"], num_workers=d["num_workers"],
         pin_memory=d["pin_memory"], split_seed=d["split_seed"], generate_workers=d["generate_workers"],
         test_scenarios=tuple(c["eval_scenarios"]), eval_window_stride=d["eval_window_stride"],
-        motion_prior=m["motion_prior"] and not next_state_only, prior_flow=m["prior_flow"], with_moving=module.uses_moving_layer)
+        motion_prior=m["motion_prior"] and not next_state_only, prior_flow=m["prior_flow"], with_moving=module.uses_moving_layer,
+        precompute_windows=d["precompute_windows"])
     module.run_dir = run_dir
     init = None
     if m.get("init_from") and c["ckpt_path"] is None:  # a resume restores its own weights

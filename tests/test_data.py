@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from observenet.data.datamodule import ObserveNetDataModule
 from observenet.data.dataset import (frame_stride, horizon_frames, list_episodes, open_splits,
@@ -128,6 +129,43 @@ def test_windows_stay_inside_episodes_in_the_anchor_frame(dataset):
     for shard_i, t, ep in ds.index:
         e = read_shard(ds.shard_paths[shard_i]).episodes[ep]
         assert e.start <= t - 2 * stride and t + k * stride < e.start + e.length
+
+
+def test_precomputed_windows_equal_the_computed_ones_and_resume(dataset, monkeypatch, tmp_path):
+    from observenet.data.windows import WindowSpec, build_windows, window_cache_dir
+
+    monkeypatch.setenv("OBSERVENET_CACHE", str(tmp_path))
+    spec = WindowSpec(tau_i=3, horizon_s=1.0, frame_dt_s=0.5)
+    cache = build_windows(dataset, spec, SPEC.grid, workers=1, progress=False)
+    assert cache == window_cache_dir(dataset, spec, SPEC.grid) and cache.is_relative_to(tmp_path)
+    kw = dict(grid=SPEC.grid, tau_i=3, horizon_s=1.0, frame_dt_s=0.5, motion_prior=True, with_moving=True)
+    computed, cached = open_splits(dataset, **kw), open_splits(dataset, **kw, windows=cache)
+    n = 0
+    for split in ("train", "val", "test"):
+        assert len(cached[split]) == len(computed[split])
+        for i in range(len(computed[split])):
+            a, b = computed[split][i], cached[split][i]
+            assert a.keys() == b.keys() == {"past_grids", "future_grids", "route", "past_states",
+                                            "future_states", "motion_prior", "future_moving"}
+            for key in a:
+                assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), (split, i, key)
+            n += 1
+    assert len(computed["train"]) > 0 and n == sum(json.loads((cache / "meta.json").read_text())["windows"].values())
+    # without the optional layers the cache serves the same subset of keys
+    plain = open_splits(dataset, grid=SPEC.grid, tau_i=3, horizon_s=1.0, frame_dt_s=0.5, windows=cache)["train"][0]
+    assert set(plain) == {"past_grids", "future_grids", "route", "past_states", "future_states"}
+    # an interrupted build resumes: only the missing shard is computed again
+    frames = sorted(cache.glob("*.frames.npy"))
+    kept_mtime = frames[0].stat().st_mtime_ns
+    (cache / "meta.json").unlink()
+    frames[1].unlink()
+    build_windows(dataset, spec, SPEC.grid, workers=1, progress=False)
+    assert frames[1].exists() and frames[0].stat().st_mtime_ns == kept_mtime
+    # another horizon is another cache; a truncated one fails naming the file and the fix
+    assert window_cache_dir(dataset, WindowSpec(3, 1.5, 0.5), SPEC.grid) != cache
+    np.save(frames[0], np.zeros((1, 1, 1, 1), np.uint8))
+    with pytest.raises(DatasetError, match=f"{frames[0].name} holds 1 windows.*delete"):
+        open_splits(dataset, **kw, windows=cache)["train"][0]
 
 
 def test_split_is_by_episode():

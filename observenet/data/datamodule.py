@@ -10,18 +10,21 @@ from torch.utils.data import DataLoader, Subset
 
 from .dataset import frame_stride, horizon_frames, open_splits
 from .generate import GenerationSpec, default_out_dir, generate
+from .windows import WindowSpec, build_windows
 
 
 class ObserveNetDataModule(L.LightningDataModule):
     """``data_dir=None`` caches the dataset under ``$OBSERVENET_CACHE/datasets/<hash of the spec>``
-    (``generate.cache_root()``: ``~/.cache/observenet`` by default)."""
+    (``generate.cache_root()``: ``~/.cache/observenet`` by default). ``precompute_windows`` computes
+    every window once into ``<cache root>/windows/<key>`` (``observenet.data.windows``) and serves
+    the windows from there."""
 
     def __init__(self, *, spec: GenerationSpec, data_dir: str | None = None, tau_i: int = 5,
                  horizon_s: float = 2.0, frame_dt_s: float = 0.5, batch_size: int = 16,
                  num_workers: int = 0, pin_memory: bool = False, split_seed: int = 0,
                  generate_workers: int = 2, test_scenarios: tuple[str, ...] = (),
                  eval_window_stride: int = 1, motion_prior: bool = False,
-                 prior_flow: str = "farneback", with_moving: bool = False):
+                 prior_flow: str = "farneback", with_moving: bool = False, precompute_windows: bool = False):
         super().__init__()
         frame_stride(frame_dt_s)
         horizon_frames(horizon_s, frame_dt_s)
@@ -39,11 +42,17 @@ class ObserveNetDataModule(L.LightningDataModule):
         self.eval_window_stride = eval_window_stride
         self.motion_prior, self.prior_flow = motion_prior, prior_flow
         self.with_moving = with_moving  # every split carries future_moving (the loss's moving_weight)
+        self.precompute_windows = precompute_windows  # read windows from observenet.data.windows's cache
         self.splits = None
 
     def prepare_data(self) -> None:
         if not (self.data_dir / "meta.json").exists():
             generate(self.spec, self.data_dir, workers=self.generate_workers)
+        if self.precompute_windows:
+            build_windows(self.data_dir, self._window_spec(), self.spec.grid, workers=self.generate_workers)
+
+    def _window_spec(self) -> WindowSpec:
+        return WindowSpec(self.tau_i, self.horizon_s, self.frame_dt_s, self.prior_flow)
 
     def setup(self, stage: str | None = None) -> None:
         if self.splits is None:
@@ -51,7 +60,10 @@ class ObserveNetDataModule(L.LightningDataModule):
                                       horizon_s=self.horizon_s, frame_dt_s=self.frame_dt_s,
                                       split_seed=self.split_seed, test_scenarios=self.test_scenarios,
                                       motion_prior=self.motion_prior, prior_flow=self.prior_flow,
-                                      with_moving=self.with_moving)
+                                      with_moving=self.with_moving,
+                                      windows=(build_windows(self.data_dir, self._window_spec(), self.spec.grid,
+                                                             workers=self.generate_workers)
+                                               if self.precompute_windows else None))
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         data = self.splits[split]

@@ -105,12 +105,14 @@ class WindowDataset(Dataset):
       past_states (tau_i, 4), future_states (K, 4): ``[x, y, v, phi]`` in the anchor frame;
       future_moving (K, H, W) only with ``with_moving`` (evaluation label, never an input);
       motion_prior (K, H, W) only with ``motion_prior``: ``constant_velocity(past_grids, K, prior_flow)``.
-    Shards are memory-mapped lazily in each DataLoader worker.
+    Shards are memory-mapped lazily in each DataLoader worker. With ``windows`` (a cache of
+    ``observenet.data.windows.build_windows`` for this dataset, ``tau_i``, horizon, frame and
+    ``prior_flow``) each item is read from it: the same tensors, to the bit (tested).
     """
 
     def __init__(self, root: str | Path, episodes: list[EpisodeRef], *, shard_paths: list[Path],
                  grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float, with_moving: bool = False,
-                 motion_prior: bool = False, prior_flow: str = "farneback"):
+                 motion_prior: bool = False, prior_flow: str = "farneback", windows: str | Path | None = None):
         if tau_i < 1:
             raise ValueError(f"tau_i={tau_i} must be >= 1")
         self.root = Path(root)
@@ -128,22 +130,74 @@ class WindowDataset(Dataset):
                              np.full(e.length - before - after, e.episode)], 1)
                    for e in episodes if e.length > before + after]
         self.index = np.concatenate(anchors) if anchors else np.zeros((0, 3), np.int64)
-        self._shards: dict[int, object] = {}
+        self._shards: dict[tuple[str, int], object] = {}
         self._pid = None
+        self.windows = Path(windows) if windows is not None else None
+        if self.windows is not None:
+            self._window_pos, self._window_counts = self._cached_positions(before, after)
+
+    def _cached_positions(self, before: int, after: int) -> tuple[np.ndarray, dict[int, int]]:
+        """Each window's row in its shard's cache (which holds the windows of all the shard's
+        episodes, in order), and each shard's number of cached windows."""
+        _, refs = list_episodes(self.root)
+        counts: dict[int, int] = {}
+        first = {}  # (shard, episode) -> (row of its first window, its first anchor tick)
+        for e in refs:
+            n = max(0, e.length - before - after)
+            first[(e.shard, e.episode)] = (counts.get(e.shard, 0), e.start + before)
+            counts[e.shard] = counts.get(e.shard, 0) + n
+        if len(self.index) == 0:
+            return np.zeros(0, np.int64), counts
+        episodes, inverse = np.unique(self.index[:, [0, 2]], axis=0, return_inverse=True)
+        base = np.array([first[(int(s), int(ep))] for s, ep in episodes], np.int64)  # per episode, not window
+        inverse = inverse.reshape(-1)
+        pos = base[inverse, 0] + self.index[:, 1] - base[inverse, 1]
+        return pos, counts
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def _shard(self, i: int):
-        if self._pid != os.getpid():  # memory maps are per process: reopen in each worker
+    def _opened(self) -> dict:
+        """This process's open shards: memory maps are per process, so each worker reopens them."""
+        if self._pid != os.getpid():
             self._shards, self._pid = {}, os.getpid()
             # a window's arrays (0.1-1 MB each) from the heap, not a fresh mmap per array
             keep_freed_memory(WORKER_MMAP_THRESHOLD_BYTES, WORKER_TRIM_THRESHOLD_BYTES)
-        if i not in self._shards:
-            self._shards[i] = read_shard(self.shard_paths[i], grid_shape=(self.grid.cells, self.grid.cells))
-        return self._shards[i]
+        return self._shards
+
+    def _shard(self, i: int):
+        opened = self._opened()
+        if ("shard", i) not in opened:
+            opened["shard", i] = read_shard(self.shard_paths[i], grid_shape=(self.grid.cells, self.grid.cells))
+        return opened["shard", i]
+
+    def _shard_windows(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        opened = self._opened()
+        if ("windows", i) not in opened:
+            from .windows import open_shard_windows
+            opened["windows", i] = open_shard_windows(self.windows, self.shard_paths[i].name,
+                                                      self._window_counts.get(i, 0))
+        return opened["windows", i]
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        if self.windows is None:
+            return self.compute(item)
+        from .windows import frame_slices
+        frames, states = self._shard_windows(int(self.index[item, 0]))
+        pos = int(self._window_pos[item])
+        g = unpack_grids(np.asarray(frames[pos]), self.grid.cells).astype(np.float32)
+        sl = frame_slices(self.tau_i, self.k)
+        st = np.array(states[pos])  # a copy: the map is read-only
+        out = {"past_grids": g[sl["past_grids"]], "future_grids": g[sl["future_grids"]], "route": g[sl["route"]][0],
+               "past_states": st[:self.tau_i], "future_states": st[self.tau_i:]}
+        if self.motion_prior:
+            out["motion_prior"] = g[sl["motion_prior"]]
+        if self.with_moving:
+            out["future_moving"] = g[sl["future_moving"]]
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
+
+    def compute(self, item: int) -> dict[str, torch.Tensor]:
+        """Window ``item`` computed from the shards (what the window cache holds)."""
         shard_i, t, ep = (int(v) for v in self.index[item])
         shard = self._shard(shard_i)
         a = shard.arrays
@@ -179,7 +233,7 @@ class WindowDataset(Dataset):
 def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float,
                 split_seed: int = 0, with_moving: bool = False,
                 test_scenarios: tuple[str, ...] = (), motion_prior: bool = False,
-                prior_flow: str = "farneback") -> dict[str, WindowDataset]:
+                prior_flow: str = "farneback", windows: str | Path | None = None) -> dict[str, WindowDataset]:
     """Train/val/test WindowDatasets (the test split with the moving layer); ``test_scenarios``
     keeps only those scenarios' episodes in the test split (empty: all)."""
     paths, refs = list_episodes(Path(root))
@@ -198,7 +252,7 @@ def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: floa
         splits["test"] = [e for e in splits["test"] if e.scenario in test_scenarios]
     return {name: WindowDataset(root, eps, shard_paths=paths, grid=grid, tau_i=tau_i, horizon_s=horizon_s,
                                 frame_dt_s=frame_dt_s, with_moving=with_moving or name == "test",
-                                motion_prior=motion_prior, prior_flow=prior_flow)
+                                motion_prior=motion_prior, prior_flow=prior_flow, windows=windows)
             for name, eps in splits.items()}
 
 
