@@ -77,7 +77,7 @@ class DataConfig:
 class TrainerConfig:
     """Lightning ``Trainer`` arguments (a subset; ``extra`` passes any other)."""
 
-    max_epochs: int = 10  # the paper trained 10,000 epochs; a config value, not our default
+    max_epochs: int = 8  # of 40 % of the training windows each (limit_train_batches); the paper trained 10,000
     accelerator: str = "cpu"
     devices: Any = 1
     strategy: str = "auto"

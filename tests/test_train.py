@@ -152,7 +152,8 @@ def test_lr_decay_added_on_resume_follows_the_global_step(tiny_dataset, tmp_path
     train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=1", "model.lr_decay_epochs=0", *common))
     last = tmp_path / "checkpoints" / "last.ckpt"
     saved = torch.load(last, map_location="cpu", weights_only=False)
-    assert saved["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(5e-4)
+    from observenet.model.hparams import DEFAULTS
+    assert saved["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(DEFAULTS.lr)
     assert saved["lr_schedulers"] == []
     # a checkpoint without the scheduler resumed with it: the lr reaches 0 at the last step of
     # epoch 2, as if the run had started with lr_decay_epochs=2 (the scheduler's own counter would not)
