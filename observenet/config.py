@@ -19,26 +19,33 @@ from sim_pybullet.config import ScenarioConfig
 from sim_pybullet.scenarios import SCENARIOS
 
 from .errors import ConfigError, fail, is_int, is_number
+from .data.windows import WINDOW  # the window's defaults
 from .model.hparams import ModelConfig  # the model schema, defined beside the model
 from .perception.grid import GridSpec
 
 
 @dataclass
-class GenerateConfig:
-    """``python -m observenet.data.generate``."""
+class DatasetConfig:
+    """The generation spec's fields that both command lines share (``GenerationSpec``)."""
 
     scenarios: List[str] = field(default_factory=lambda: list(SCENARIOS))
     n_samples: int = 90_000  # lidar + state pairs, one per 10 Hz tick
     samples_per_shard: int = 3_000
-    seed: int = 0
+    seed: int = 0  # generation seed
+    lidar_noise_std_m: float = 0.02
+    perception: Dict[str, Any] = field(default_factory=dict)  # PerceptionConfig fields
+
+
+@dataclass
+class GenerateConfig(DatasetConfig):
+    """``python -m observenet.data.generate``."""
+
     out_dir: Optional[str] = None  # null: $OBSERVENET_CACHE/datasets/<digest of the generation spec>
     workers: int = 2  # local process pool
     shard_index: int = 0  # this job's share of the shards: k % num_shards == shard_index
     num_shards: int = 1
-    lidar_noise_std_m: float = 0.02
     lidar_culling: bool = True  # cast only the rays that can pass the perception filters (same grids)
     grid: Dict[str, Any] = field(default_factory=dict)  # GridSpec fields (size_m, resolution_m, ...)
-    perception: Dict[str, Any] = field(default_factory=dict)  # PerceptionConfig fields
 
 
 # -- training: python train.py -----------------------------------------------------------------
@@ -53,18 +60,12 @@ class GridConfig:
 
 
 @dataclass
-class DataConfig:
+class DataConfig(DatasetConfig):
     """The dataset (generated and cached when ``data_dir`` has none) and its loaders."""
 
     data_dir: Optional[str] = None  # null: $OBSERVENET_CACHE/datasets/<digest of the generation spec>
-    scenarios: List[str] = field(default_factory=lambda: list(SCENARIOS))
-    n_samples: int = 90_000  # lidar + state pairs at the 10 Hz tick
-    samples_per_shard: int = 3_000
-    seed: int = 0  # generation seed
-    lidar_noise_std_m: float = 0.02
     generate_workers: int = 2
     grid: GridConfig = field(default_factory=GridConfig)
-    perception: Dict[str, Any] = field(default_factory=dict)  # PerceptionConfig fields
     batch_size: int = 32
     num_workers: int = 2  # DataLoader worker processes
     pin_memory: bool = False
@@ -77,7 +78,7 @@ class DataConfig:
 class TrainerConfig:
     """Lightning ``Trainer`` arguments (a subset; ``extra`` passes any other)."""
 
-    max_epochs: int = 8  # of 40 % of the training windows each (limit_train_batches); the paper trained 10,000
+    max_epochs: int = 9  # of 40 % of the training windows each (limit_train_batches); the paper trained 10,000
     accelerator: str = "cpu"
     devices: Any = 1
     strategy: str = "auto"
@@ -174,9 +175,9 @@ class TrainConfig:
     callbacks: CallbacksConfig = field(default_factory=CallbacksConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     ablation: AblationConfig = field(default_factory=AblationConfig)
-    horizon_s: float = 5.0  # prediction horizon (the horizon group: 1s 2s 5s 10s 20s)
-    frame_dt_s: float = 0.5  # predictor frame spacing, a multiple of the 0.1 s tick
-    tau_i: int = 5  # past frames in the Augmented Memory
+    horizon_s: float = WINDOW.horizon_s  # prediction horizon (the horizon group: 1s 2s 5s 10s 20s)
+    frame_dt_s: float = WINDOW.frame_dt_s  # predictor frame spacing, a multiple of the 0.1 s tick
+    tau_i: int = WINDOW.tau_i  # past frames in the Augmented Memory
     seed: int = 0
     ckpt_path: Optional[str] = None  # "last": resume from <run_dir>/checkpoints/last.ckpt
     run_test: bool = True  # prediction metrics on the test split after fit

@@ -64,23 +64,22 @@ def check_config(c: dict) -> None:
     except ValueError:
         need(False, "horizon_s", c["horizon_s"], f"must be a multiple of frame_dt_s={c['frame_dt_s']}")
     need(c["tau_i"] >= 2, "tau_i", c["tau_i"], "must be >= 2 past frames")
-    bad = [s for s in d["scenarios"] if s not in SCENARIOS]
-    need(not bad and len(d["scenarios"]) > 0, "data.scenarios", d["scenarios"], f"choose from {', '.join(SCENARIOS)}")
     bad = [s for s in c["eval_scenarios"] if s not in SCENARIOS]
     need(not bad, "eval_scenarios", c["eval_scenarios"], f"choose from {', '.join(SCENARIOS)}")
-    need(d["n_samples"] >= 1, "data.n_samples", d["n_samples"], "must be >= 1")
-    need(d["samples_per_shard"] >= 1, "data.samples_per_shard", d["samples_per_shard"], "must be >= 1")
     need(d["batch_size"] >= 1, "data.batch_size", d["batch_size"], "must be >= 1")
     need(d["eval_window_stride"] >= 1, "data.eval_window_stride", d["eval_window_stride"], "must be >= 1")
     need(d["num_workers"] >= 0, "data.num_workers", d["num_workers"], "must be >= 0")
     need(d["generate_workers"] >= 1, "data.generate_workers", d["generate_workers"], "must be >= 1")
-    need(d["lidar_noise_std_m"] >= 0, "data.lidar_noise_std_m", d["lidar_noise_std_m"], "must be >= 0 m")
     grid = check_grid(d["grid"], "data.grid")  # already checked by check_train_config: no error here
     need(grid.cells % 8 == 0, "data.grid", d["grid"], f"size_m / resolution_m must be a multiple of 8 cells, got {grid.cells}")
     try:
-        PerceptionConfig(**d["perception"])
+        perception = PerceptionConfig(**d["perception"])
     except (TypeError, ValueError) as e:
         raise ConfigError(f"data.perception: {e}") from e
+    try:  # the generation spec's own ranges, named data.<key>
+        _generation_spec(d, grid, perception)
+    except ConfigError as e:
+        raise ConfigError(f"data.{e}") from e
     max_epochs = c["trainer"]["max_epochs"]
     max_steps = (c["trainer"].get("extra") or {}).get("max_steps", -1)
     need(m["lr_decay_epochs"] == 0 or max_epochs >= 1 or max_steps > 0, "model.lr_decay_epochs",
@@ -137,10 +136,11 @@ def _closed_loop_spec(c: dict, out_dir: str = "closed_loop"):
                     video=cl["video"], max_ticks=cl["max_ticks"])
 
 
-def _generation_spec(d: dict):
+def _generation_spec(d: dict, grid: GridSpec | None = None, perception: PerceptionConfig | None = None):
     from .data.generate import GenerationSpec
     return GenerationSpec(tuple(d["scenarios"]), d["n_samples"], d["samples_per_shard"], d["seed"],
-                          GridSpec(**d["grid"]), PerceptionConfig(**d["perception"]), d["lidar_noise_std_m"])
+                          grid or GridSpec(**d["grid"]), perception or PerceptionConfig(**d["perception"]),
+                          d["lidar_noise_std_m"])
 
 
 class Throughput(Callback):

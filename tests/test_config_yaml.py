@@ -51,5 +51,5 @@ def test_the_yaml_overrides_only_what_differs_from_the_schema(path):
 def test_the_check_finds_a_repeated_default(tmp_path):
     (tmp_path / "trainer").mkdir()
     bad = tmp_path / "trainer" / "cpu.yaml"
-    bad.write_text("max_epochs: 8\nprecision: 32-true\n")
-    assert repeated_defaults(bad, tmp_path) == ["max_epochs = 8"]
+    bad.write_text("max_epochs: 9\nprecision: 32-true\n")
+    assert repeated_defaults(bad, tmp_path) == ["max_epochs = 9"]

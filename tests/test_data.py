@@ -161,6 +161,11 @@ def test_precomputed_windows_equal_the_computed_ones_and_resume(dataset, monkeyp
     frames[1].unlink()
     build_windows(dataset, spec, SPEC.grid, workers=1, progress=False)
     assert frames[1].exists() and frames[0].stat().st_mtime_ns == kept_mtime
+    # a pool of worker processes writes the same bytes
+    monkeypatch.setenv("OBSERVENET_CACHE", str(tmp_path / "pool"))
+    pooled = build_windows(dataset, spec, SPEC.grid, workers=2, progress=False)
+    assert pooled != cache and sorted(p.name for p in pooled.glob("*.npy")) == sorted(p.name for p in cache.glob("*.npy"))
+    assert all((pooled / p.name).read_bytes() == p.read_bytes() for p in cache.glob("*.npy"))
     # another horizon is another cache; a truncated one fails naming the file and the fix
     assert window_cache_dir(dataset, WindowSpec(3, 1.5, 0.5), SPEC.grid) != cache
     np.save(frames[0], np.zeros((1, 1, 1, 1), np.uint8))

@@ -10,7 +10,7 @@ from torch.utils.data import DataLoader, Subset
 
 from .dataset import frame_stride, horizon_frames, open_splits
 from .generate import GenerationSpec, default_out_dir, generate
-from .windows import WindowSpec, build_windows
+from .windows import WINDOW, WindowSpec, build_windows
 
 
 class ObserveNetDataModule(L.LightningDataModule):
@@ -19,8 +19,8 @@ class ObserveNetDataModule(L.LightningDataModule):
     every window once into ``<cache root>/windows/<key>`` (``observenet.data.windows``) and serves
     the windows from there."""
 
-    def __init__(self, *, spec: GenerationSpec, data_dir: str | None = None, tau_i: int = 5,
-                 horizon_s: float = 2.0, frame_dt_s: float = 0.5, batch_size: int = 16,
+    def __init__(self, *, spec: GenerationSpec, data_dir: str | None = None, tau_i: int = WINDOW.tau_i,
+                 horizon_s: float = WINDOW.horizon_s, frame_dt_s: float = WINDOW.frame_dt_s, batch_size: int = 16,
                  num_workers: int = 0, pin_memory: bool = False, split_seed: int = 0,
                  generate_workers: int = 2, test_scenarios: tuple[str, ...] = (),
                  eval_window_stride: int = 1, motion_prior: bool = False,

@@ -230,6 +230,15 @@ class WindowDataset(Dataset):
         return out
 
 
+def check_grid_shape(paths: list[Path], grid: GridSpec) -> None:
+    """DatasetError naming the first shard's meta.json if the dataset's grids are not ``grid``'s."""
+    meta = json.loads((paths[0] / "meta.json").read_text())
+    if tuple(meta["grid_shape"]) != (grid.cells, grid.cells):
+        raise DatasetError(f"{paths[0] / 'meta.json'}: the dataset's grids are {tuple(meta['grid_shape'])} cells, "
+                           f"the config asks for {(grid.cells, grid.cells)}; point data_dir at a dataset made "
+                           f"with this grid, or let the DataModule generate one")
+
+
 def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float,
                 split_seed: int = 0, with_moving: bool = False,
                 test_scenarios: tuple[str, ...] = (), motion_prior: bool = False,
@@ -237,11 +246,7 @@ def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: floa
     """Train/val/test WindowDatasets (the test split with the moving layer); ``test_scenarios``
     keeps only those scenarios' episodes in the test split (empty: all)."""
     paths, refs = list_episodes(Path(root))
-    meta = json.loads((Path(root) / paths[0].name / "meta.json").read_text())
-    if tuple(meta["grid_shape"]) != (grid.cells, grid.cells):
-        raise DatasetError(f"{paths[0] / 'meta.json'}: the dataset's grids are {tuple(meta['grid_shape'])} cells, "
-                           f"the config asks for {(grid.cells, grid.cells)}; point data_dir at a dataset made "
-                           f"with this grid, or let the DataModule generate one")
+    check_grid_shape(paths, grid)
     splits = split_episodes(refs, split_seed)
     if test_scenarios:
         present = {e.scenario for e in refs}

@@ -40,7 +40,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from ..config import GenerateConfig, check_grid, check_keys, is_int  # importing registers the schemas
+from ..config import GenerateConfig, check_grid, check_keys  # importing registers the schemas
+from ..errors import is_int, is_number, need
 from .expert import ExpertDriver
 from ..perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego
 from .format import (FORMAT_VERSION, DatasetError, EpisodeRecord, pack_grids, read_shard, shard_name,
@@ -66,16 +67,14 @@ class GenerationSpec:
         from sim_pybullet.scenarios import SCENARIOS
 
         bad = [s for s in self.scenarios if s not in SCENARIOS]
-        if bad or not self.scenarios:
-            raise ValueError(f"scenarios={list(self.scenarios)}: unknown {bad}; valid: {', '.join(SCENARIOS)}")
-        if self.n_samples < 1:
-            raise ValueError(f"n_samples={self.n_samples}: must be >= 1")
-        if self.samples_per_shard < 1:
-            raise ValueError(f"samples_per_shard={self.samples_per_shard}: must be >= 1")
-        if self.seed < 0:
-            raise ValueError(f"seed={self.seed}: must be >= 0")
-        if self.lidar_noise_std_m < 0:
-            raise ValueError(f"lidar_noise_std_m={self.lidar_noise_std_m}: must be >= 0")
+        need(not bad and len(self.scenarios) > 0, "scenarios", list(self.scenarios),
+             f"unknown {bad}; valid: {', '.join(SCENARIOS)}")
+        need(is_int(self.n_samples) and self.n_samples >= 1, "n_samples", self.n_samples, "must be >= 1")
+        need(is_int(self.samples_per_shard) and self.samples_per_shard >= 1, "samples_per_shard",
+             self.samples_per_shard, "must be >= 1")
+        need(is_int(self.seed) and self.seed >= 0, "seed", self.seed, "must be >= 0")
+        need(is_number(self.lidar_noise_std_m) and self.lidar_noise_std_m >= 0, "lidar_noise_std_m",
+             self.lidar_noise_std_m, "must be >= 0 m")
 
     @property
     def n_shards(self) -> int:

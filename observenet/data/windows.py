@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..model.hparams import DEFAULTS as MODEL_DEFAULTS
 from ..perception import GridSpec
 from .format import DatasetError, pack_grids
 
@@ -36,12 +37,21 @@ FRAME_LAYOUT = ("past_grids", "future_grids", "future_moving", "motion_prior", "
 @dataclass(frozen=True)
 class WindowSpec:
     """The shape of a window: ``tau_i`` past frames and ``horizon_s / frame_dt_s`` future ones,
-    ``frame_dt_s`` apart, and the dense flow of its motion prior."""
+    ``frame_dt_s`` apart, and the dense flow of its motion prior. Its defaults are the project's
+    (``WINDOW``): ``train.py``'s schema, the model and the DataModule take theirs from it."""
 
-    tau_i: int
-    horizon_s: float
-    frame_dt_s: float
-    prior_flow: str = "farneback"
+    tau_i: int = 5  # past frames in the Augmented Memory: 2 s of history
+    horizon_s: float = 5.0  # prediction horizon (train.py's horizon group: 1s 2s 5s 10s 20s)
+    frame_dt_s: float = 0.5  # predictor frame spacing, a multiple of the 0.1 s tick
+    prior_flow: str = MODEL_DEFAULTS.prior_flow
+
+    @property
+    def horizon_frames(self) -> int:
+        """K = horizon_s / frame_dt_s."""
+        return int(round(self.horizon_s / self.frame_dt_s))
+
+
+WINDOW = WindowSpec()
 
 
 def frame_slices(tau_i: int, k: int) -> dict[str, slice]:
@@ -112,13 +122,14 @@ def build_windows(data_dir: str | Path, spec: WindowSpec, grid: GridSpec, *, wor
                   progress: bool = True) -> Path:
     """Precompute every window of the dataset at ``data_dir`` (skipping shards already done) and
     return the cache directory; its ``meta.json`` is written last, when every shard is there."""
-    from .dataset import list_episodes
+    from .dataset import check_grid_shape, list_episodes
 
+    paths, _ = list_episodes(Path(data_dir))
+    check_grid_shape(paths, grid)
     out = window_cache_dir(data_dir, spec, grid)
     if (out / "meta.json").exists():
         return out
     out.mkdir(parents=True, exist_ok=True)
-    paths, _ = list_episodes(Path(data_dir))
     jobs = [(str(data_dir), out, i, spec, grid) for i in range(len(paths))]
     bar = None
     if progress:
@@ -160,5 +171,5 @@ def open_shard_windows(cache: Path, name: str, expected: int) -> tuple[np.ndarra
     return frames, states
 
 
-__all__ = ["FRAME_LAYOUT", "WindowSpec", "build_windows", "frame_slices", "open_shard_windows",
+__all__ = ["FRAME_LAYOUT", "WINDOW", "WindowSpec", "build_windows", "frame_slices", "open_shard_windows",
            "window_cache_dir"]

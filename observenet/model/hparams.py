@@ -25,7 +25,7 @@ class ModelConfig:
     moving_weight: float = 20.0  # extra grid-loss weight of the moving-object layer's cells at 1 s
     moving_weight_exponent: float = 0.5  # ... times (t_k / 1 s)^exponent at future step t_k
     state_loss_weight: float = 1.0
-    lr: float = 3.0e-4  # Adam's peak lr (the paper's; it keeps it constant)
+    lr: float = 5.0e-4  # Adam's peak lr (the paper: 3e-4, constant)
     weight_decay: float = 0.0
     lr_decay_epochs: int = 10  # cosine decay of lr to 0 over the last N of trainer.max_epochs (>= it: all; 0: constant)
     init_from: Optional[str] = None  # a shipped name or checkpoint: its tensors of matching name and shape

@@ -39,6 +39,7 @@ from torch.nn import functional as F
 
 from ..errors import is_int, need
 from ..perception.motion import FLOWS, constant_velocity_batch
+from ..data.windows import WINDOW
 from .hparams import DEFAULTS
 
 SPACE_TO_DEPTH = 4
@@ -53,8 +54,8 @@ class ObserveNetConfig:
     """Sizes of ObserveNet. ``grid_cells`` must be a multiple of 8."""
 
     grid_cells: int = 128  # H = W of the input and output grids
-    tau_i: int = 5  # past frames in
-    horizon_frames: int = 10  # K future frames out (horizon_s / frame_dt_s)
+    tau_i: int = WINDOW.tau_i  # past frames in
+    horizon_frames: int = WINDOW.horizon_frames  # K future frames out (horizon_s / frame_dt_s)
     core: str = DEFAULTS.core  # "convgru" | "gru"
     enc_channels: tuple[int, int] = tuple(DEFAULTS.enc_channels)  # at H/4 and H/8
     hidden_channels: int = DEFAULTS.hidden_channels  # recurrent state: (hidden, H/8, W/8) maps, or hidden*8 features for "gru"

@@ -22,6 +22,7 @@ import torch
 from torch.nn import functional as F
 
 from ..data.dataset import frame_stride, horizon_frames, to_frame
+from ..data.windows import WINDOW
 from ..errors import is_int, is_number, need
 from ..perception import GridSpec, rasterise_route
 from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
@@ -72,8 +73,8 @@ class ObserveNetModule(L.LightningModule):
     """
 
     def __init__(self, *, grid_size_m: float = GridSpec.size_m, grid_resolution_m: float = GridSpec.resolution_m,
-                 grid_forward_offset_m: float = GridSpec.forward_offset_m, tau_i: int = 5, horizon_s: float = 5.0,
-                 frame_dt_s: float = 0.5, core: str = D.core, enc_channels: tuple[int, int] = tuple(D.enc_channels),
+                 grid_forward_offset_m: float = GridSpec.forward_offset_m, tau_i: int = WINDOW.tau_i,
+                 horizon_s: float = WINDOW.horizon_s, frame_dt_s: float = WINDOW.frame_dt_s, core: str = D.core, enc_channels: tuple[int, int] = tuple(D.enc_channels),
                  hidden_channels: int = D.hidden_channels, branch_channels: int = D.branch_channels,
                  next_state_only: bool = False, motion_prior: bool = D.motion_prior, prior_flow: str = D.prior_flow,
                  grid_loss: str = D.grid_loss, pos_weight: float = D.pos_weight, focal_gamma: float = D.focal_gamma,

@@ -289,11 +289,9 @@ class TemporalPlanner:
         tried = 0
         if cfg.alternatives and chain[0] > 0 and not chain[1][0].fallback:
             for first in self._alternative_firsts(chain[1][0], start[2], float(delta_rad)):
-                # more blocked steps than the best chain's can never win: abandoned there
-                alt = self._chain(plan_step, n_steps, start, float(delta_rad), dt_f, first=first,
-                                  max_blocked=chain[0])
+                alt = self._chain(plan_step, n_steps, start, float(delta_rad), dt_f, first=first)
                 tried += 1
-                if alt is not None and alt[:1] + alt[-1:] < chain[:1] + chain[-1:]:  # (blocked steps, cost)
+                if alt[:1] + alt[-1:] < chain[:1] + chain[-1:]:  # (blocked steps, cost)
                     chain = alt
                 if chain[0] == 0:
                     break
@@ -311,15 +309,13 @@ class TemporalPlanner:
         if cfg.offset_alternatives_m and (slow or cornered):
             for off in cfg.offset_alternatives_m:
                 shifted = path.offset(off)
-                # it wins only with fewer blocked steps, or none when the chain has none:
-                # abandoned as soon as it has as many
                 alt = self._chain(lambda k, z, d: plan_step(k, z, d, shifted), n_steps, start,
-                                  float(delta_rad), dt_f, max_blocked=max(chain[0] - 1, 0))
+                                  float(delta_rad), dt_f)
                 tried += 1
                 # fewer blocked steps; or, both unblocked, clearly further: costs against
                 # different paths do not compare
-                if alt is not None and (alt[0] < chain[0] or (
-                        alt[0] == chain[0] == 0 and progress(alt) > progress(chain) + cfg.offset_min_gain_m)):
+                if alt[0] < chain[0] or (alt[0] == chain[0] == 0 and
+                                         progress(alt) > progress(chain) + cfg.offset_min_gain_m):
                     chain, offset = alt, off
                 if chain[0] == 0 and not slow:
                     break
@@ -332,11 +328,11 @@ class TemporalPlanner:
                               frame_times_s=times, alternatives_tried=tried, path_offset_m=offset)
 
     def _chain(self, plan_step, n_steps: int, z: np.ndarray, delta: float, dt_f: float,
-               first: DWAResult | None = None, max_blocked: int | None = None):
+               first: DWAResult | None = None):
         """Chain ``n_steps`` DWA steps, each followed for one frame (``first`` replaces step 1's
         own choice). Returns (blocked steps, step results, segment states, segment steering,
         segment times, (K, 4) frame states, (K,) frame steering, summed cost of the unblocked
-        steps), or None as soon as more than ``max_blocked`` steps are blocked."""
+        steps)."""
         dt = self.dwa.config.dt_s
         t_seg_rel = np.arange(int(math.ceil(dt_f / dt - 1e-9))) * dt  # a segment's sample times
         steps, segments, seg_delta, seg_t = [], [], [], []
@@ -346,8 +342,6 @@ class TemporalPlanner:
             t0 = k * dt_f
             res = first if (k == 0 and first is not None) else plan_step(k, z, delta)
             steps.append(res)
-            if max_blocked is not None and sum(r.fallback for r in steps) > max_blocked:
-                return None
             if not res.fallback:
                 cost += float(res.costs[res.best_index])
             # Follow the chosen candidate for one frame: its samples in [t0, t0 + dt_f) and the
