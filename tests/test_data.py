@@ -168,6 +168,10 @@ def test_precomputed_windows_equal_the_computed_ones_and_resume(dataset, monkeyp
     assert all((pooled / p.name).read_bytes() == p.read_bytes() for p in cache.glob("*.npy"))
     # another horizon is another cache; a truncated one fails naming the file and the fix
     assert window_cache_dir(dataset, WindowSpec(3, 1.5, 0.5), SPEC.grid) != cache
+    import observenet.data.windows as windows_module
+    with monkeypatch.context() as m:  # so is another computation of the windows
+        m.setattr(windows_module, "_code_fingerprint", lambda: "changed")
+        assert window_cache_dir(dataset, spec, SPEC.grid) != pooled
     np.save(frames[0], np.zeros((1, 1, 1, 1), np.uint8))
     with pytest.raises(DatasetError, match=f"{frames[0].name} holds 1 windows.*delete"):
         open_splits(dataset, **kw, windows=cache)["train"][0]

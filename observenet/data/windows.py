@@ -4,8 +4,9 @@ unpack instead of eight warps, a route raster and a dense optical flow (about 8 
 one core, the loader's share of a training step on two cores: docs/experiments/).
 
 The cache lives under ``$OBSERVENET_CACHE/windows/<key>``: the key hashes the dataset's
-``meta.json`` (its spec digest and every shard's checksums) with the window's shape
-(``WindowSpec``), so a regenerated dataset or another horizon never reuses a stale cache. Each
+``meta.json`` (its spec digest and every shard's checksums), the window's shape
+(``WindowSpec``), the grid and the sources that compute a window, so a regenerated dataset,
+another horizon or changed code never reuses a stale cache. Each
 shard's windows are written to a temporary name and renamed when complete: an interrupted build
 resumes at the first missing shard.
 
@@ -72,8 +73,22 @@ def window_cache_dir(data_dir: str | Path, spec: WindowSpec, grid: GridSpec) -> 
     if not meta_path.exists():
         raise DatasetError(f"{meta_path} is missing: no complete dataset at {data_dir} to precompute windows of")
     blob = json.dumps({"version": WINDOWS_FORMAT_VERSION, "window": asdict(spec), "grid": asdict(grid),
-                       "dataset": hashlib.sha256(meta_path.read_bytes()).hexdigest()}, sort_keys=True)
+                       "dataset": hashlib.sha256(meta_path.read_bytes()).hexdigest(),
+                       "code": _code_fingerprint()}, sort_keys=True)
     return cache_root() / "windows" / hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def _code_fingerprint() -> str:
+    """A hash of the sources that compute a window (the cutting, the warps, the route raster, the
+    motion prior): a changed computation never reuses windows of the old one (a changed comment
+    rebuilds them too: 7 min for the 90K default)."""
+    from . import dataset
+    from ..perception import grid as grid_module, motion, warp
+
+    h = hashlib.sha256()
+    for module in (dataset, grid_module, motion, warp):
+        h.update(Path(module.__file__).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _shard_files(out: Path, name: str) -> tuple[Path, Path]:
