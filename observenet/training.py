@@ -73,11 +73,11 @@ def check_config(c: dict) -> None:
     grid = check_grid(d["grid"], "data.grid")  # already checked by check_train_config: no error here
     need(grid.cells % 8 == 0, "data.grid", d["grid"], f"size_m / resolution_m must be a multiple of 8 cells, got {grid.cells}")
     try:
-        perception = PerceptionConfig(**d["perception"])
+        PerceptionConfig(**d["perception"])
     except (TypeError, ValueError) as e:
         raise ConfigError(f"data.perception: {e}") from e
     try:  # the generation spec's own ranges, named data.<key>
-        _generation_spec(d, grid, perception)
+        _generation_spec(d)
     except ConfigError as e:
         raise ConfigError(f"data.{e}") from e
     max_epochs = c["trainer"]["max_epochs"]
@@ -136,11 +136,10 @@ def _closed_loop_spec(c: dict, out_dir: str = "closed_loop"):
                     video=cl["video"], max_ticks=cl["max_ticks"])
 
 
-def _generation_spec(d: dict, grid: GridSpec | None = None, perception: PerceptionConfig | None = None):
+def _generation_spec(d: dict):
     from .data.generate import GenerationSpec
     return GenerationSpec(tuple(d["scenarios"]), d["n_samples"], d["samples_per_shard"], d["seed"],
-                          grid or GridSpec(**d["grid"]), perception or PerceptionConfig(**d["perception"]),
-                          d["lidar_noise_std_m"])
+                          GridSpec(**d["grid"]), PerceptionConfig(**d["perception"]), d["lidar_noise_std_m"])
 
 
 class Throughput(Callback):

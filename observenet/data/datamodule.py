@@ -24,7 +24,7 @@ class ObserveNetDataModule(L.LightningDataModule):
                  num_workers: int = 0, pin_memory: bool = False, split_seed: int = 0,
                  generate_workers: int = 2, test_scenarios: tuple[str, ...] = (),
                  eval_window_stride: int = 1, motion_prior: bool = False,
-                 prior_flow: str = "farneback", with_moving: bool = False, precompute_windows: bool = False):
+                 prior_flow: str = WINDOW.prior_flow, with_moving: bool = False, precompute_windows: bool = False):
         super().__init__()
         frame_stride(frame_dt_s)
         horizon_frames(horizon_s, frame_dt_s)

@@ -134,7 +134,9 @@ class WindowDataset(Dataset):
         self._pid = None
         self.windows = Path(windows) if windows is not None else None
         if self.windows is not None:
+            from .windows import frame_slices
             self._window_pos, self._window_counts = self._cached_positions(before, after)
+            self._frame_slices = frame_slices(tau_i, self.k)
 
     def _cached_positions(self, before: int, after: int) -> tuple[np.ndarray, dict[int, int]]:
         """Each window's row in its shard's cache (which holds the windows of all the shard's
@@ -182,19 +184,19 @@ class WindowDataset(Dataset):
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         if self.windows is None:
             return self.compute(item)
-        from .windows import frame_slices
         frames, states = self._shard_windows(int(self.index[item, 0]))
         pos = int(self._window_pos[item])
-        g = unpack_grids(np.asarray(frames[pos]), self.grid.cells).astype(np.float32)
-        sl = frame_slices(self.tau_i, self.k)
-        st = np.array(states[pos])  # a copy: the map is read-only
+        g = unpack_grids(np.asarray(frames[pos]), self.grid.cells)  # (F, H, W) uint8
+        sl = self._frame_slices
+        st = states[pos]
         out = {"past_grids": g[sl["past_grids"]], "future_grids": g[sl["future_grids"]], "route": g[sl["route"]][0],
                "past_states": st[:self.tau_i], "future_states": st[self.tau_i:]}
         if self.motion_prior:
             out["motion_prior"] = g[sl["motion_prior"]]
         if self.with_moving:
             out["future_moving"] = g[sl["future_moving"]]
-        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
+        # astype copies: float32 tensors of their own, off the read-only map, only of the parts served
+        return {k: torch.from_numpy(v.astype(np.float32)) for k, v in out.items()}
 
     def compute(self, item: int) -> dict[str, torch.Tensor]:
         """Window ``item`` computed from the shards (what the window cache holds)."""

@@ -46,11 +46,6 @@ class WindowSpec:
     frame_dt_s: float = 0.5  # predictor frame spacing, a multiple of the 0.1 s tick
     prior_flow: str = MODEL_DEFAULTS.prior_flow
 
-    @property
-    def horizon_frames(self) -> int:
-        """K = horizon_s / frame_dt_s."""
-        return int(round(self.horizon_s / self.frame_dt_s))
-
 
 WINDOW = WindowSpec()
 
@@ -116,14 +111,13 @@ def _build_shard(args) -> tuple[str, int]:
     ds = WindowDataset(data_dir, [e for e in refs if e.shard == shard_i], shard_paths=paths, grid=grid,
                        tau_i=spec.tau_i, horizon_s=spec.horizon_s, frame_dt_s=spec.frame_dt_s,
                        with_moving=True, motion_prior=True, prior_flow=spec.prior_flow)
-    n, f = len(ds), spec.tau_i + 3 * ds.k + 1
+    n, f = len(ds), frame_slices(spec.tau_i, ds.k)[FRAME_LAYOUT[-1]].stop
     tmp_frames, tmp_states = frames_path.with_suffix(".tmp.npy"), states_path.with_suffix(".tmp.npy")
     frames = np.lib.format.open_memmap(tmp_frames, "w+", np.uint8, (n, f, grid.cells, (grid.cells + 7) // 8))
     states = np.lib.format.open_memmap(tmp_states, "w+", np.float32, (n, spec.tau_i + ds.k, 4))
     for i in range(n):  # one window at a time: each is WindowDataset's own computation
         item = ds.compute(i)
-        frames[i] = pack_grids(np.concatenate([item[k].numpy() if item[k].ndim == 3 else item[k].numpy()[None]
-                                               for k in FRAME_LAYOUT]))
+        frames[i] = pack_grids(np.concatenate([item[k].numpy().reshape(-1, *grid.shape) for k in FRAME_LAYOUT]))
         states[i, :spec.tau_i] = item["past_states"].numpy()
         states[i, spec.tau_i:] = item["future_states"].numpy()
     frames.flush(), states.flush()
@@ -146,23 +140,20 @@ def build_windows(data_dir: str | Path, spec: WindowSpec, grid: GridSpec, *, wor
         return out
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(str(data_dir), out, i, spec, grid) for i in range(len(paths))]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(jobs), desc=f"precomputing windows -> {out}", unit="shard")
+    from tqdm import tqdm
+
     counts = {}
-    if workers > 1:
-        import multiprocessing as mp
-        with mp.get_context("spawn").Pool(workers, initializer=_one_thread) as pool:
-            for name, n in pool.imap_unordered(_build_shard, jobs):
+    with tqdm(total=len(jobs), desc=f"precomputing windows -> {out}", unit="shard", disable=not progress) as bar:
+        if workers > 1:
+            import multiprocessing as mp
+            with mp.get_context("spawn").Pool(workers, initializer=_one_thread) as pool:
+                for name, n in pool.imap_unordered(_build_shard, jobs):
+                    counts[name] = n
+                    bar.update()
+        else:
+            for name, n in map(_build_shard, jobs):
                 counts[name] = n
-                bar and bar.update()
-    else:
-        for job in jobs:
-            name, n = _build_shard(job)
-            counts[name] = n
-            bar and bar.update()
-    bar and bar.close()
+                bar.update()
     meta = {"version": WINDOWS_FORMAT_VERSION, "data_dir": str(data_dir), "window": asdict(spec),
             "grid": asdict(grid), "layout": list(FRAME_LAYOUT), "windows": dict(sorted(counts.items()))}
     tmp = out / "meta.json.tmp"

@@ -39,6 +39,7 @@ from torch.nn import functional as F
 
 from ..errors import is_int, need
 from ..perception.motion import FLOWS, constant_velocity_batch
+from ..data.dataset import horizon_frames
 from ..data.windows import WINDOW
 from .hparams import DEFAULTS
 
@@ -55,7 +56,7 @@ class ObserveNetConfig:
 
     grid_cells: int = 128  # H = W of the input and output grids
     tau_i: int = WINDOW.tau_i  # past frames in
-    horizon_frames: int = WINDOW.horizon_frames  # K future frames out (horizon_s / frame_dt_s)
+    horizon_frames: int = horizon_frames(WINDOW.horizon_s, WINDOW.frame_dt_s)  # K future frames out
     core: str = DEFAULTS.core  # "convgru" | "gru"
     enc_channels: tuple[int, int] = tuple(DEFAULTS.enc_channels)  # at H/4 and H/8
     hidden_channels: int = DEFAULTS.hidden_channels  # recurrent state: (hidden, H/8, W/8) maps, or hidden*8 features for "gru"
