@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sim_pybullet.lidar import LidarConfig
 from sim_pybullet.state import Command
 
 from .control import NMPC, NMPCConfig
@@ -56,7 +57,8 @@ from .malloc import keep_freed_memory as _keep_freed_memory
 from .dynamics import VehicleLimits
 from .memory import AugmentedMemory
 from .perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego, world_to_ego
-from .planning import DWAConfig, DWAPlanner, EKFConfig, AckermannEKF, TemporalConfig, TemporalPlanner, Trajectory
+from .planning import DWAConfig, DWAPlanner, EKFConfig, AckermannEKF, ReferencePath, TemporalConfig, TemporalPlanner, Trajectory
+from .planning import overtake
 from .predictors import ConstantVelocity, GroundTruthFuture, NetworkPredictor, Prediction, Predictor
 
 if TYPE_CHECKING:
@@ -72,10 +74,17 @@ class DriverStats:
 
     stage_ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     counters: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    # one value per tick of the episode (the pass decision's phase and view), for the series npz
+    ticks: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
 
     def reset(self) -> None:
         self.stage_ms.clear()
         self.counters.clear()
+        self.ticks.clear()
+
+    def tick_series(self) -> dict[str, np.ndarray]:
+        """The per-tick values as arrays, each (T,)."""
+        return {k: np.asarray(v) for k, v in self.ticks.items()}
 
     def summary(self) -> dict[str, float]:
         out = {f"{k}_ms_median": float(np.median(v)) for k, v in self.stage_ms.items() if v}
@@ -93,7 +102,8 @@ class TickDiagnostics:
     step), None when no DWA ran; plan: the trajectory the NMPC tracked; prediction: the
     predictor's output, None on ticks that did not predict; phase: ``dwa`` (the baseline),
     ``warmup`` (history not full yet: plain DWA), ``temporal`` or ``next_state`` (planned on a
-    prediction).
+    prediction). pass_phase: the pass decision's phase (``planning.overtake.PHASES``; "" when
+    the driver has none); pass_view: what it saw this tick (None on warm-up ticks).
     """
 
     grid: np.ndarray | None = None
@@ -102,6 +112,18 @@ class TickDiagnostics:
     plan: Trajectory | None = None
     prediction: Prediction | None = None
     phase: str = ""
+    pass_phase: str = ""
+    pass_view: overtake.LaneView | None = None
+
+
+# the pass decision's per-tick series (DriverStats.ticks): the phase as its index in PHASES, and
+# the view's distances and the leader's speed (nan when not seen)
+PASS_SERIES = ("pass_phase", "pass_free_ahead_m", "pass_blocked_ahead_m", "pass_leader_gap_m",
+               "pass_leader_speed_mps")
+
+
+def _nan_if_none(x) -> float:
+    return float("nan") if x is None else float(x)
 
 
 class _Timer:
@@ -158,6 +180,15 @@ class _ClosedLoopDriver:
         t0 = time.perf_counter()
         out = self._tick(obs)
         self.stats.stage_ms["tick"].append((time.perf_counter() - t0) * 1e3)
+        diag = out[1]
+        if diag.pass_phase:
+            v = diag.pass_view
+            ticks = self.stats.ticks
+            ticks["pass_phase"].append(overtake.PHASES.index(diag.pass_phase))
+            ticks["pass_free_ahead_m"].append(float("nan") if v is None else v.free_ahead_m)
+            ticks["pass_blocked_ahead_m"].append(float("nan") if v is None else v.blocked_ahead_m)
+            ticks["pass_leader_gap_m"].append(float("nan") if v is None else _nan_if_none(v.leader_gap_m))
+            ticks["pass_leader_speed_mps"].append(float("nan") if v is None else _nan_if_none(v.leader_speed_mps))
         return out
 
     def _tick(self, obs) -> tuple[Command, TickDiagnostics]:
@@ -254,15 +285,22 @@ class _PredictingDriver(_ClosedLoopDriver):
         if memory is None:  # history not full yet: plain DWA
             self.stats.counters["warmup_ticks"] += 1
             plan, candidates = self.plain_dwa(obs, grid, path)
-            return self.track(obs, plan), TickDiagnostics(grid, path, candidates, plan, None, "warmup")
+            return self.track(obs, plan), TickDiagnostics(grid, path, candidates, plan, None, "warmup",
+                                                          pass_phase=self._idle_pass_phase())
         with _Timer(self.stats, "predict"):
             prediction = self.predictor.predict(memory, obs.route.points)
-        plan, candidates = self._plan(obs, memory, path, prediction)
-        return self.track(obs, plan), TickDiagnostics(grid, path, candidates, plan, prediction, self.phase)
+        plan, candidates, pass_phase, pass_view = self._plan(obs, memory, path, prediction)
+        return self.track(obs, plan), TickDiagnostics(grid, path, candidates, plan, prediction, self.phase,
+                                                      pass_phase, pass_view)
 
-    def _plan(self, obs, memory: AugmentedMemory, path: np.ndarray,
-              prediction: Prediction) -> tuple[Trajectory, np.ndarray | None]:
-        """(the plan for the NMPC, the candidates of the DWA call that made it or None)."""
+    def _idle_pass_phase(self) -> str:
+        """The pass phase of a warm-up tick ("" for a driver without the pass decision)."""
+        return ""
+
+    def _plan(self, obs, memory: AugmentedMemory, path: np.ndarray, prediction: Prediction
+              ) -> tuple[Trajectory, np.ndarray | None, str, overtake.LaneView | None]:
+        """(the plan for the NMPC, the candidates of the DWA call that made it or None, the pass
+        phase or "", the pass decision's view or None)."""
         raise NotImplementedError
 
 
@@ -275,6 +313,9 @@ class TemporalDriver(_PredictingDriver):
     kalman: smooth the predicted states, when the predictor gives any, with the EKF; False is
     the ``no_kalman`` ablation.
     temporal, ekf, profile: the temporal planner's, the EKF's and the speed profile's settings.
+    With ``temporal.overtake.enabled`` the pass decision (``planning.overtake``) picks the
+    reference each tick (the route, or the passing lane) and, after an abort, the target speed;
+    its passes are counted in ``stats.counters`` (``passes_completed``, ``passes_aborted``).
     """
 
     phase = "temporal"
@@ -289,8 +330,52 @@ class TemporalDriver(_PredictingDriver):
         self.temporal = TemporalPlanner(temporal, self.dwa)
         self.ekf = AckermannEKF(ekf, self.limits)
         self.profiler = SpeedProfiler(profile, self.limits)
+        self.pass_state = overtake.PassState()
 
-    def _plan(self, obs, memory, path, prediction) -> tuple[Trajectory, np.ndarray | None]:
+    def reset(self, scenario) -> None:
+        super().reset(scenario)
+        self.pass_state = overtake.PassState()
+
+    def _idle_pass_phase(self) -> str:
+        return self.pass_state.phase if self.temporal.config.overtake.enabled else ""
+
+    def _decide_pass(self, obs, path: np.ndarray, past_grids: np.ndarray, past_times_s: np.ndarray,
+                     pred_grids) -> tuple[ReferencePath | np.ndarray, float, overtake.LaneView]:
+        """The pass decision's tick: (the reference to plan on, the target speed, its view)."""
+        cfg = self.temporal.config
+        ego = obs.ego
+        ego_s = obs.route.project(np.array([ego.x_m, ego.y_m])).s_m
+        ref = ReferencePath(path, self.dwa.config.path_spacing_m)
+        with _Timer(self.stats, "overtake"):
+            view = overtake.lane_view(
+                ref, past_grids, past_times_s, np.zeros((0,) + self.grid.shape, np.float32) if pred_grids is None
+                else pred_grids, spec=self.grid, limits=self.limits, config=cfg.overtake,
+                seen=self._scan_coverage(obs.scan), ego_s_m=ego_s, ego_speed_mps=ego.v_mps,
+                route_left_m=obs.route.length_m - ego_s,
+                occupied_threshold=self.dwa.config.occupied_threshold,
+                predicted_threshold=cfg.predicted_occupied_threshold)
+            before = self.pass_state
+            state = overtake.decide(before, view, obs.t_s, obs.ref_speed_mps, self.limits, cfg.overtake)
+        self.pass_state = state
+        self.stats.counters["passes_completed"] += state.completed - before.completed
+        self.stats.counters["passes_aborted"] += state.aborted - before.aborted
+        offset = overtake.path_offset_m(state, cfg.overtake)
+        return (ref.offset(offset) if offset else ref), overtake.target_speed_mps(state, obs.ref_speed_mps), view
+
+    def _scan_coverage(self, scan):
+        """points (N, 2) -> (N,) whether ``scan`` would have shown a car there
+        (``overtake.seen_points``, the default lidar's channel elevations); None without a scan."""
+        if scan is None:
+            return None
+        lidar = LidarConfig()
+        elevation = np.radians(np.linspace(lidar.min_elevation_deg, lidar.max_elevation_deg, scan.ranges_m.shape[0]))
+        pc = self.perception.config
+        return lambda xy: overtake.seen_points(xy, scan.ranges_m, elevation, scan.mount_xyz,
+                                               band_m=(pc.min_height_m, pc.max_height_m),
+                                               max_distance_m=pc.max_distance_m, fov_half_deg=pc.fov_half_deg,
+                                               tolerance_m=self.grid.resolution_m)
+
+    def _plan(self, obs, memory, path, prediction):
         ego = obs.ego
         frame_dt_s = self.predictor.frame_dt_s
         pred_grids, pred_states = prediction
@@ -301,11 +386,14 @@ class TemporalDriver(_PredictingDriver):
         _, states_w, times = memory.frames()
         past_grids = memory.frames_in(spec=self.grid)
         past_states = to_frame(np.asarray(states_w, np.float64), ego_pose(ego))
+        reference, target_speed, view = path, obs.ref_speed_mps, None
+        if self.temporal.config.overtake.enabled:
+            reference, target_speed, view = self._decide_pass(obs, path, past_grids, times - obs.t_s, pred_grids)
         with _Timer(self.stats, "temporal"):
-            res = self.temporal.plan(pred_grids, path, frame_dt_s, state=start, delta_rad=obs.steering_rad,
+            res = self.temporal.plan(pred_grids, reference, frame_dt_s, state=start, delta_rad=obs.steering_rad,
                                      past_grids=past_grids, past_states=past_states,
                                      past_times_s=times - obs.t_s, predicted_states=pred_states,
-                                     target_speed_mps=obs.ref_speed_mps)
+                                     target_speed_mps=target_speed)
         self.stats.counters["planner_fallbacks"] += int(res.n_fallback)
         candidates = res.steps[0].candidates if res.steps else None
         desired = res.desired
@@ -314,7 +402,7 @@ class TemporalDriver(_PredictingDriver):
         if prof.fallback:
             self.stats.counters["profile_fallbacks"] += 1
         plan = prof.to_trajectory() if prof.t_s[-1] > 0 else desired
-        return plan, candidates
+        return plan, candidates, (self.pass_state.phase if view is not None else ""), view
 
 
 class NextStateDriver(_PredictingDriver):
@@ -326,13 +414,13 @@ class NextStateDriver(_PredictingDriver):
     def __init__(self, predictor: Predictor, *, name: str = "next_state_only", **kwargs):
         super().__init__(predictor, name=name, **kwargs)
 
-    def _plan(self, obs, memory, path, prediction) -> tuple[Trajectory, None]:
+    def _plan(self, obs, memory, path, prediction):
         if prediction.states is None:
             raise ValueError(f"{self.name}: the predictor {self.predictor.name!r} predicts no states to track")
         nxt = np.asarray(prediction.states[0], np.float64)
         plan = Trajectory(t_s=np.array([0.0, self.predictor.frame_dt_s]),
                           states=np.stack([np.array([0.0, 0.0, obs.ego.v_mps, 0.0]), nxt]))
-        return plan, None
+        return plan, None, "", None
 
 
 # -- builders: a predictor and its driver -----------------------------------------------------------

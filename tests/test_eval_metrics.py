@@ -223,7 +223,7 @@ def test_collisions_and_counters():
     log = make_log(STRAIGHT, [[0.0, 0.0, 0.0, 0.0]] * 4, contacts=contacts, completion=0.8,
                    end_reason="collision", tick_s=[0.001, 0.002, 0.003, 0.010])
     log.gap_m[:] = [5.0, 1.2, 0.0, 0.7]
-    m = M.episode_metrics(log, {"nmpc_fallbacks": 3, "profile_fallbacks": 1.0})
+    m = M.episode_metrics(log, {"nmpc_fallbacks": 3, "profile_fallbacks": 1.0, "passes_aborted": 2})
     assert tuple(m) == M.METRIC_KEYS
     assert m["collisions"] == 3 and isinstance(m["collisions"], int)
     assert m["static_collisions"] == 1  # the cone: counted apart from N_C
@@ -231,6 +231,7 @@ def test_collisions_and_counters():
     assert m["route_completed"] is False
     assert m["min_gap_m"] == 0.0
     assert (m["nmpc_fallbacks"], m["planner_fallbacks"], m["profile_fallbacks"]) == (3, 0, 1)
+    assert (m["passes_completed"], m["passes_aborted"]) == (0, 2)
     assert m["tick_ms_median"] == pytest.approx(2.5)
     assert m["tick_ms_p95"] == pytest.approx(3.0 + 0.85 * 7.0)
     done = make_log(STRAIGHT, [[0.0, 0.0, 0.0, 0.0]], completion=1.0, end_reason="route_completed")
@@ -243,7 +244,8 @@ def test_metric_keys_follow_the_spec():
     assert M.METRIC_KEYS == (
         "collisions", "static_collisions", "e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2",
         "e_delta_rad", "completion_pct", "route_completed", "min_gap_m", "min_ttc_s", "nmpc_fallbacks",
-        "planner_fallbacks", "profile_fallbacks", "tick_ms_median", "tick_ms_p95")
+        "planner_fallbacks", "profile_fallbacks", "passes_completed", "passes_aborted", "tick_ms_median",
+        "tick_ms_p95")
     assert M.SERIES_KEYS == ("e_ct", "e_phi", "e_a", "e_delta")
 
 

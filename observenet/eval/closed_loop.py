@@ -8,7 +8,9 @@ scenario, wraps the driver (and, with ``video=True``, an ``EpisodeVideo``), runs
   out_dir/episodes.csv                 one row per episode, appended as each finishes (the
                                        metrics of ``observenet.eval.metrics``); a re-run skips the
                                        (scenario, seed, driver) rows already there
-  out_dir/series/<stem>.npz            the per-tick series (Fig. 8) and traces (top-view plot)
+  out_dir/series/<stem>.npz            the per-tick series (Fig. 8), traces (top-view plot) and
+                                       the driver's own per-tick values (``DriverStats.ticks``:
+                                       the pass decision's phase and view)
   out_dir/videos/<stem>.mp4            with video=True
   out_dir/results.csv, results.md, fig8_<scenario>.png, trajectories_<scenario>.png  (report)
 
@@ -255,6 +257,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
                     video.close()
                     row["video"] = f"videos/{stem}.mp4"
         stats = driver.stats.summary() if hasattr(driver, "stats") else {}
+        ticks = driver.stats.tick_series() if hasattr(driver, "stats") else {}
         row.update(episode_metrics(log, stats))
         # the driver's own tick time: the runner's includes a video frame's rendering
         row.update({k: stats[k] for k in ("tick_ms_median", "tick_ms_p95") if k in stats})
@@ -265,7 +268,8 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         arrays = log.arrays()
         (out / "series").mkdir(parents=True, exist_ok=True)
         np.savez_compressed(out / "series" / f"{stem}.npz", t_s=arrays["t_s"], ego=arrays["ego"],
-                            agents=arrays["agents"], route_xy=log.route_xy, **s)
+                            agents=arrays["agents"], route_xy=log.route_xy, **s,
+                            **{k: v for k, v in ticks.items() if len(v) == len(arrays["t_s"])})
     except Exception as exc:  # noqa: BLE001 - recorded in the row; the evaluation goes on
         errors.append(f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
         row.setdefault("end_reason", "error")

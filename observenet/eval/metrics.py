@@ -33,9 +33,11 @@ DEFAULT_CENTRE_OFFSET_M = _DEFAULT_PARAMS.centre_offset_m
 METRIC_KEYS = ("collisions", "static_collisions", "e_ct_m", "e_phi_rad", "e_heading_rad",
                "e_a_mps2", "e_delta_rad", "completion_pct", "route_completed", "min_gap_m", "min_ttc_s",
                "nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks",
+               "passes_completed", "passes_aborted",
                "tick_ms_median", "tick_ms_p95")
 SERIES_KEYS = ("e_ct", "e_phi", "e_a", "e_delta")
 FALLBACK_KEYS = ("nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks")
+PASS_KEYS = ("passes_completed", "passes_aborted")  # the pass decision's (observenet.planning.overtake)
 
 # Projection works on (ticks x segments) arrays; blocks of ticks bound their memory (~16 MB per
 # (B, S, 2) array) for long episodes on long routes without a per-tick Python loop.
@@ -233,7 +235,7 @@ def episode_metrics(log: EpisodeLog, stats: Mapping[str, float] | None = None, *
     Error metrics are means of absolute values over ticks; e_a and e_delta average the T-1
     differences (the padded 0 of the first tick is not a sample). Means are nan for an episode
     too short to have samples; tick_ms_* are nan without ticks. ``stats``: the driver's counters
-    (``FALLBACK_KEYS``; 0 when absent). Extra keywords go to ``series``.
+    (``FALLBACK_KEYS`` and ``PASS_KEYS``; 0 when absent). Extra keywords go to ``series``.
     """
     ser = series(log, wheelbase_m, cross_track=cross_track, **series_kw)
     stats = stats or {}
@@ -250,14 +252,14 @@ def episode_metrics(log: EpisodeLog, stats: Mapping[str, float] | None = None, *
         "route_completed": log.end_reason == "route_completed",
         "min_gap_m": float(log.min_gap_m),
         "min_ttc_s": min_time_to_collision_s(log, radius_m=radius_m, centre_offset_m=centre_offset_m),
-        **{k: int(stats.get(k, 0)) for k in FALLBACK_KEYS},
+        **{k: int(stats.get(k, 0)) for k in FALLBACK_KEYS + PASS_KEYS},
         "tick_ms_median": float(np.median(tick_ms)) if tick_ms.size else float("nan"),
         "tick_ms_p95": float(np.percentile(tick_ms, 95)) if tick_ms.size else float("nan"),
     }
     return {k: out[k] for k in METRIC_KEYS}
 
 
-__all__ = ["METRIC_KEYS", "SERIES_KEYS", "FALLBACK_KEYS", "DEFAULT_WHEELBASE_M",
+__all__ = ["METRIC_KEYS", "SERIES_KEYS", "FALLBACK_KEYS", "PASS_KEYS", "DEFAULT_WHEELBASE_M",
            "DEFAULT_TTC_RADIUS_M", "DEFAULT_CENTRE_OFFSET_M", "project_polyline",
            "polynomial_cross_track", "series", "time_to_collision_s", "min_time_to_collision_s",
            "episode_metrics"]

@@ -13,7 +13,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from ..registry import names
-from .metrics import FALLBACK_KEYS, METRIC_KEYS
+from .metrics import FALLBACK_KEYS, METRIC_KEYS, PASS_KEYS
 from .report_csv import META_COLUMNS, is_error
 
 EXTRA_NUMERIC = ("duration_s", "wall_s")  # aggregated like metrics
@@ -92,7 +92,8 @@ def aggregate(rows: Sequence[dict]) -> list[dict[str, Any]]:
     nan cells ignored); the ``min_*`` metrics (inf when nothing came near) are averaged over
     their finite values and also get ``<key>_min`` and ``<key>_n_inf``; bools average to a
     fraction; tick_ms_median / tick_ms_p95 are the median over episodes; fallbacks_total sums
-    the three fallback counters over the episodes.
+    the three fallback counters over the episodes; passes_completed_total and
+    passes_aborted_total sum the pass counts.
     """
     groups: dict[tuple[str, str], list[dict]] = {}
     scen_seen: dict[str, int] = {}
@@ -135,6 +136,9 @@ def aggregate(rows: Sequence[dict]) -> list[dict[str, Any]]:
         fb = [k for k in FALLBACK_KEYS if k in metrics]
         if fb:
             agg["fallbacks_total"] = int(sum(sum(_values(ok, k)) for k in fb))
+        for k in PASS_KEYS:
+            if k in metrics:
+                agg[f"{k}_total"] = int(sum(_values(ok, k)))
         out.append(agg)
     return out
 

@@ -244,6 +244,8 @@ class EpisodeVideo:
         text = None
         if observation is not None:
             text = f"t={observation.t_s:5.1f}s  v={observation.ego.v_mps:4.1f}m/s  {d.name}"
+            if diagnostics.pass_phase:
+                text += f"  {diagnostics.pass_phase.replace('_', ' ')}"
         return render_frame(grid, self.spec, predicted=None if pred is None else pred.grids,
                             candidates=diagnostics.candidates, plan=diagnostics.plan, path=diagnostics.path,
                             scale=self.scale, text=text, limits=getattr(d, "limits", None))

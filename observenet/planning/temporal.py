@@ -44,12 +44,14 @@ braking fallback and is counted in ``n_fallback``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
 from .dwa import DWAPlanner, DWAResult, ReferencePath, StatePrior, free_distance_field
+from .overtake import OvertakeConfig
 from .trajectory import Trajectory
 
 
@@ -86,8 +88,16 @@ class TemporalConfig:
     # a moving cell or the grid's border (removes phantom cars on an empty road). None: off.
     reach_speed_mps: float | None = 17.0
     reach_margin_m: float = 2.0
+    # The pass decision of the drivers that plan with this planner (``planning.overtake``); a
+    # mapping of its fields is accepted (``+temporal.overtake.enabled=true``).
+    overtake: OvertakeConfig = field(default_factory=OvertakeConfig)
 
     def __post_init__(self) -> None:
+        if isinstance(self.overtake, Mapping):
+            object.__setattr__(self, "overtake", OvertakeConfig(**self.overtake))
+        if not isinstance(self.overtake, OvertakeConfig):
+            raise ValueError(f"TemporalConfig.overtake must be an OvertakeConfig or a mapping of its fields, "
+                             f"got {self.overtake!r}")
         if not 0.0 <= self.predicted_occupied_threshold < 1.0:
             raise ValueError("TemporalConfig.predicted_occupied_threshold must lie in [0, 1), got "
                              f"{self.predicted_occupied_threshold!r}")

@@ -1,0 +1,435 @@
+"""The pass decision: when the ego leaves its lane to overtake a slow leader, when it comes back,
+and when it gives up.
+
+It reads only what the ego perceives: the observed grids of the memory, the predictor's grids,
+and the route. Everything is measured along the route in the ego frame at t: a station ``r`` is
+arc length from the ego's rear axle (positive ahead), a lateral offset is positive left.
+
+``lane_view`` samples two lanes of the grids on a raster of stations x lateral offsets:
+
+- its own lane (the route +- 1.2 m): the leader is the nearest occupied station ahead of the
+  ego's front in the newest observed frame; its speed is how far that station moved between the
+  oldest and the newest observed frame (both in the ego frame at t, where static things stay put);
+- the passing lane (``lane_offset_m`` left of the route): a station is *blocked* where it is
+  occupied in the newest observed frame or in any predicted frame, and *hidden* where a car
+  could be there unseen: outside the grid, or where no lidar ray of this scan ran through the
+  cars' height band (``seen_points``: beyond the 50 m range, in the side wedges the perception
+  drops, or in the shadow of a car; two adjacent lateral samples hidden: a car's width).
+
+``decide`` runs the phases (``PHASES``)::
+
+    following --start--> pulling_out --in the lane--> passing --leader passed--> returning
+         ^                    |                          |                           |
+         |                    +--------- blocked --------+--> aborted               |
+         +-------------- back within in_lane_tolerance_m of the route --------------+
+
+- start: a leader, seen ahead for ``min_follow_s``, within ``trigger_gap_m``, slower than
+  ``slow_ratio`` of the reference speed and ``min_speed_gain_mps`` below it, and the ego
+  following it: in its lane, at most ``settle_speed_mps`` faster (a pass begun while still
+  closing in at speed cannot fall back); the passing lane free and visible ``clear_ahead_m``
+  ahead of the ego's front and free ``clear_behind_m`` behind its rear axle; route left for the
+  pass; no abort in the last ``retry_after_s``;
+- abort: anything blocked in the passing lane within ``clear_ahead_m`` ahead of the ego's rear
+  (an oncoming car once it is seen, or where the predictor puts it), or a pass longer than
+  ``max_pass_s``, while the ego can still fall back (``committed``: its front is behind the
+  leader's rear by more than what braking at ``abort_decel_mps2`` to the leader's speed takes);
+  the ego heads back to its lane at the leader's speed and falls in behind it. Committed, it
+  cuts in ahead of the leader once ``urgent_return_gap_m`` clear of it;
+- return: the leader (tracked along the route at its measured speed while it is beside or
+  behind the ego) ``return_gap_m`` behind the ego's rear, and the ego's lane free from there to
+  ``return_gap_m`` ahead of its front.
+
+The assumption about what the sensor cannot see (``unseen_speed_mps``):
+
+- ``None`` (the default): the passing lane beyond the visible ``clear_ahead_m`` is taken as
+  empty when the pass starts. A car that enters the view later is met by the abort: at a closing
+  speed of 16-24 m/s, a car that appears at the lidar's 50 m leaves 2-3 s for it.
+- a speed: a car may wait, unseen, just beyond the visible free stretch and come at this speed.
+  The pass starts only if it ends (``pass_duration_s``) before such a car could arrive:
+  ``visible free >= (reference speed + unseen_speed_mps) * duration``. With a 50 m lidar and
+  the scenarios' slow leaders (3-5.5 m/s, passed at 8-12 m/s in 5-10 s) no pass qualifies:
+  that is the price of driving on the worst case with this sensor.
+
+The ego's phase is the planner's reference: the route shifted ``lane_offset_m`` left while
+pulling out and passing, the route otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from sim_pybullet.layout import LANE_WIDTH_M
+from sim_pybullet.state import VehicleLimits
+
+from ..perception.grid import GridSpec
+from .dwa import ReferencePath
+
+PHASES = ("following", "pulling_out", "passing", "returning", "aborted")
+OWN_LANE_SAMPLES_M = (-1.2, -0.6, 0.0, 0.6, 1.2)  # lateral offsets of the ego's lane sampled (m)
+# lateral offsets sampled in the passing lane, from its centre (m): a car there covers all four,
+# the leader's blur (its edge is 1.16 m from the route) none
+PASSING_LANE_SAMPLES_M = (-0.9, -0.3, 0.3, 0.9)
+STATION_STEP_M = 0.4  # half a grid cell
+LEADER_MATCH_M = 4.0  # a car ahead within this of where the tracked leader should be is the leader
+ONCOMING_SPEED_MPS = 1.0  # a car in the ego's lane coming toward it faster than this is no leader
+LEADER_SPEED_GAIN = 0.3  # weight of a new speed measurement of the same leader (per tick)
+
+
+@dataclass(frozen=True)
+class OvertakeConfig:
+    """The pass decision (module docstring). Lengths in m along the route, speeds in m/s."""
+
+    enabled: bool = False
+    lane_offset_m: float = LANE_WIDTH_M  # the passing lane's centre, left of the route
+    slow_ratio: float = 0.7
+    min_speed_gain_mps: float = 2.0
+    trigger_gap_m: float = 30.0  # leader's rear at most this far ahead of the ego's front
+    clear_ahead_m: float = 40.0  # within the perception's 50 m from the rear axle (46 m from the front)
+    clear_behind_m: float = 15.0
+    return_gap_m: float = 4.0
+    max_pass_s: float = 15.0
+    retry_after_s: float = 1.0
+    min_follow_s: float = 1.5  # the leader seen ahead this long (a car crossing the lane is not one)
+    settle_speed_mps: float = 1.5  # a pass starts from following: at most this much faster than the leader
+    abort_decel_mps2: float = 3.0  # the braking an abort may ask for to fall back behind the leader
+    urgent_return_gap_m: float = 1.0  # the return gap when a car comes in the passing lane
+    lane_change_s: float = 2.5  # each of the two lane changes, in pass_duration_s
+    in_lane_tolerance_m: float = 0.5
+    unseen_speed_mps: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("lane_offset_m", "trigger_gap_m", "clear_ahead_m", "clear_behind_m", "max_pass_s",
+                     "lane_change_s", "in_lane_tolerance_m", "abort_decel_mps2"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"OvertakeConfig.{name} must be a finite number > 0, got {value!r}")
+        for name in ("min_speed_gain_mps", "return_gap_m", "retry_after_s", "min_follow_s", "settle_speed_mps",
+                     "urgent_return_gap_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"OvertakeConfig.{name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 < self.slow_ratio <= 1.0:
+            raise ValueError(f"OvertakeConfig.slow_ratio must lie in (0, 1], got {self.slow_ratio!r}")
+        if self.unseen_speed_mps is not None and not (math.isfinite(self.unseen_speed_mps)
+                                                      and self.unseen_speed_mps >= 0):
+            raise ValueError(f"OvertakeConfig.unseen_speed_mps must be null or >= 0 m/s, got {self.unseen_speed_mps!r}")
+
+
+@dataclass(frozen=True)
+class LaneView:
+    """What one tick perceives of the two lanes (module docstring).
+
+    ego_s_m: the ego's rear axle along the route (the route's own arc length, which the caller
+    keeps from tick to tick); ego_lateral_m: its offset from the route; ego_speed_mps: its
+    speed. leader_gap_m: the leader's rear ahead of the ego's front (None: none in view);
+    leader_speed_mps: its speed along the route, negative toward the ego (None: not measured).
+    free_ahead_m: how far ahead of the ego's front the passing lane is neither blocked nor
+    hidden; blocked_ahead_m: how far ahead of the ego's rear axle it is not blocked (both capped
+    at the sampled reach); clear_behind: nothing blocked from ``clear_behind_m`` behind the rear
+    axle to the front. own_lane_free: (S,) the ego's lane free at ``stations_m`` (S,) in the
+    newest observed frame. route_left_m: route ahead of the rear axle."""
+
+    ego_s_m: float
+    ego_lateral_m: float
+    ego_speed_mps: float
+    leader_gap_m: float | None
+    leader_speed_mps: float | None
+    free_ahead_m: float
+    blocked_ahead_m: float
+    clear_behind: bool
+    stations_m: np.ndarray
+    own_lane_free: np.ndarray
+    route_left_m: float
+
+
+@dataclass(frozen=True)
+class PassState:
+    """The decision's memory across ticks. since_s: when the phase began; started_s: when the
+    last pass began to pull out; retry_at_s: no pass starts before. The leader: its rear along
+    the route (``LaneView.ego_s_m``'s arc length) when last seen ahead (leader_s_m, None: none
+    tracked), its speed (leader_speed_mps), the time (leader_t_s), and since when it has been seen
+    ahead without a break (leader_since_s). completed, aborted: the episode's passes so far."""
+
+    phase: str = "following"
+    since_s: float = 0.0
+    started_s: float = 0.0
+    retry_at_s: float = -math.inf
+    leader_s_m: float | None = None
+    leader_speed_mps: float | None = None
+    leader_t_s: float = 0.0
+    leader_since_s: float | None = None
+    completed: int = 0
+    aborted: int = 0
+
+    def leader_at(self, t_s: float) -> float | None:
+        """The tracked leader's rear at ``t_s``, carried on at its speed (None: none tracked)."""
+        if self.leader_s_m is None:
+            return None
+        return self.leader_s_m + (self.leader_speed_mps or 0.0) * (t_s - self.leader_t_s)
+
+
+def path_offset_m(state: PassState, config: OvertakeConfig) -> float:
+    """Lateral shift of the reference the phase follows: the passing lane while pulling out and
+    passing, the route (0) otherwise."""
+    return config.lane_offset_m if state.phase in ("pulling_out", "passing") else 0.0
+
+
+def _raster(path: ReferencePath, s0_m: float, stations_m: np.ndarray, laterals_m) -> np.ndarray:
+    """(S, L, 2) ego-frame points at ``s0 + stations`` along ``path``, offset ``laterals`` left."""
+    x, y, h = path.pose(s0_m + stations_m)
+    lat = np.asarray(laterals_m, np.float64)
+    nx, ny = -np.sin(h), np.cos(h)
+    return np.stack([x[:, None] + lat[None] * nx[:, None], y[:, None] + lat[None] * ny[:, None]], -1)
+
+
+def seen_points(points_xy: np.ndarray, ranges_m: np.ndarray, elevation_rad: np.ndarray, mount_xyz, *,
+                band_m: tuple[float, float], max_distance_m: float, fov_half_deg: float,
+                tolerance_m: float) -> np.ndarray:
+    """(N,) True where a car at ``points_xy`` (N, 2, ego frame) would have been in this scan.
+
+    A lidar ray certifies the stretch of its path where it runs through the height band of cars
+    (``band_m``: the perception's ``V_L .. V_H``) up to where it hit something: a car there would
+    have stopped it. The sensor sits above the roofs, so a ray at -1 deg passes over a car 8 m
+    ahead and covers 14-50 m behind it, while the lower rays stop at that car. A point counts as
+    seen if the nearest ray in azimuth of some channel covers its horizontal distance from the
+    sensor (within ``tolerance_m``: the cell of a hit is seen), and the perception keeps it
+    (within ``max_distance_m`` of the ego's origin, outside the side wedges of
+    ``fov_half_deg``).
+
+    ranges_m: (C, A) the scan's ranges along each ray (inf: no hit), channels at
+    ``elevation_rad`` (C,), azimuth a at ``2 pi a / A`` counter-clockwise from +x;
+    mount_xyz: the sensor in the ego frame (its height above the road)."""
+    ranges = np.asarray(ranges_m, np.float64)
+    n_az = ranges.shape[1]
+    el = np.asarray(elevation_rad, np.float64).reshape(-1, 1)
+    mount = np.asarray(mount_xyz, np.float64).reshape(3)
+    z_lo, z_hi = band_m
+    slope = np.tan(el)  # height gained per metre of horizontal travel
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d1, d2 = (z_lo - mount[2]) / slope, (z_hi - mount[2]) / slope
+    flat_inside = (slope == 0) & (z_lo <= mount[2]) & (mount[2] <= z_hi)
+    d_lo = np.where(slope == 0, np.where(flat_inside, 0.0, np.inf), np.maximum(np.minimum(d1, d2), 0.0))
+    d_hi = np.where(slope == 0, np.where(flat_inside, np.inf, -np.inf), np.maximum(d1, d2))
+    end = np.minimum(d_hi, ranges * np.cos(el))  # (C, A) horizontal reach inside the band
+
+    p = np.asarray(points_xy, np.float64).reshape(-1, 2)
+    rel = p - mount[:2]
+    d = np.hypot(rel[:, 0], rel[:, 1])
+    ray = np.rint(np.arctan2(rel[:, 1], rel[:, 0]) / (2 * math.pi / n_az)).astype(np.int64) % n_az
+    covered = ((d[None] >= d_lo - tolerance_m) & (d[None] <= end[:, ray] + tolerance_m)).any(axis=0)
+    az = np.abs(np.degrees(np.arctan2(p[:, 1], p[:, 0])))
+    kept = (np.hypot(p[:, 0], p[:, 1]) < max_distance_m) & ((az <= fov_half_deg) | (az >= 180.0 - fov_half_deg))
+    return covered & kept
+
+
+def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predicted: np.ndarray, *,
+              spec: GridSpec, limits: VehicleLimits, config: OvertakeConfig,
+              seen: Callable[[np.ndarray], np.ndarray] | None, ego_s_m: float, ego_speed_mps: float,
+              route_left_m: float, occupied_threshold: float, predicted_threshold: float) -> LaneView:
+    """The ``LaneView`` of one tick.
+
+    path: the route in the ego frame at t. observed: (P, H, W) the memory's grids, oldest first,
+    in the ego frame at t, at ``observed_times_s`` (P,); predicted: (K, H, W) the predictor's
+    grids (K = 0 allowed), occupied above ``predicted_threshold`` (the observed ones above
+    ``occupied_threshold``). seen: points (N, 2) -> (N,) whether the current scan would have
+    shown a car there (``seen_points``); None: every point of the grid. ego_s_m,
+    ego_speed_mps, route_left_m: see ``LaneView``."""
+    cfg = config
+    obs = np.asarray(observed)
+    pred = np.asarray(predicted).reshape((-1,) + spec.shape)
+    t_obs = np.asarray(observed_times_s, np.float64).reshape(-1)
+    origin = np.zeros(2)
+    s0 = path.project(origin).s_m
+    lateral0 = float(path.distance(origin[None], signed=True)[0])
+    front = limits.centre_offset_m + limits.length_m / 2
+    rear = limits.centre_offset_m - limits.length_m / 2
+    reach = spec.x_max_m + 5.0
+    stations = np.arange(-(cfg.clear_behind_m + limits.length_m + 10.0), reach, STATION_STEP_M)
+    n_s = len(stations)
+    own_pts = _raster(path, s0, stations, OWN_LANE_SAMPLES_M)
+    pass_pts = _raster(path, s0, stations, cfg.lane_offset_m + np.asarray(PASSING_LANE_SAMPLES_M))
+    pts = np.concatenate([own_pts, pass_pts], axis=1).reshape(-1, 2)
+    rows, cols = spec.xy_to_cell(pts)
+    inside = spec.inside(rows, cols)
+    rows, cols = np.where(inside, rows, 0), np.where(inside, cols, 0)
+
+    def occupied(grids: np.ndarray, threshold: float) -> np.ndarray:  # (F, S, Lown + Lpass)
+        vals = grids[:, rows, cols] > threshold
+        return (vals & inside).reshape(len(grids), n_s, -1)
+
+    n_own = len(OWN_LANE_SAMPLES_M)
+    occ_new = occupied(obs[-1:], occupied_threshold)[0]
+    occ_old = occupied(obs[:1], occupied_threshold)[0]
+    occ_pred = occupied(pred, predicted_threshold).any(axis=0) if len(pred) else np.zeros_like(occ_new)
+    blocked = occ_new | occ_pred
+
+    # The leader: its rear now, and where it was in the oldest frame (within the distance the
+    # fastest car covers over the memory, behind it).
+    own_new = occ_new[:, :n_own].any(axis=1)
+    ahead = own_new & (stations > front)
+    gap = speed = None
+    # a car whose body reaches back to the ego's front is beside it, not a leader to measure
+    if ahead.any() and stations[np.argmax(ahead)] > front + 2 * STATION_STEP_M:
+        r_new = float(stations[np.argmax(ahead)])
+        gap = r_new - front
+        dt = float(t_obs[-1] - t_obs[0]) if len(t_obs) > 1 else 0.0
+        if dt > 0:
+            own_old = occ_old[:, :n_own].any(axis=1)
+            near = own_old & (stations >= r_new - limits.max_speed_mps * dt - 1.0) & (stations <= r_new + 1.0)
+            if near.any():
+                speed = (r_new - float(stations[np.argmax(near)])) / dt
+
+    blocked_pass = blocked[:, n_own:].any(axis=1)
+    hid = ~inside.reshape(n_s, -1)[:, n_own:]
+    if seen is not None:
+        hid |= ~np.asarray(seen(pass_pts.reshape(-1, 2)), bool).reshape(n_s, -1)
+    hidden_pass = (hid[:, 1:] & hid[:, :-1]).any(axis=1)
+    cap = float(stations[-1])
+
+    def first_from(mask: np.ndarray, r_from: float) -> float:
+        m = mask & (stations >= r_from)
+        return (float(stations[np.argmax(m)]) if m.any() else cap) - r_from
+
+    free_ahead = first_from(blocked_pass | hidden_pass, front)
+    blocked_ahead = first_from(blocked_pass, rear)
+    behind = (stations >= -cfg.clear_behind_m) & (stations <= front)
+    # the lane to return to, as observed now: the leader's predicted future lies ahead of it,
+    # where the slower leader will not be when the ego gets there
+    own_free = ~occ_new[:, :n_own].any(axis=1)
+    return LaneView(ego_s_m=float(ego_s_m), ego_lateral_m=lateral0, ego_speed_mps=float(ego_speed_mps),
+                    leader_gap_m=gap, leader_speed_mps=speed,
+                    free_ahead_m=free_ahead, blocked_ahead_m=blocked_ahead,
+                    clear_behind=not bool((blocked_pass & behind).any()), stations_m=stations,
+                    own_lane_free=own_free, route_left_m=float(route_left_m))
+
+
+def pass_duration_s(gap_m: float, leader_speed_mps: float, speed_mps: float, limits: VehicleLimits,
+                    config: OvertakeConfig) -> float:
+    """How long a pass takes at ``speed_mps`` past a leader ``gap_m`` ahead at
+    ``leader_speed_mps``: the two lane changes plus the time to gain the gap, both cars' lengths
+    and the return gap (inf when the ego is not faster)."""
+    gain = speed_mps - leader_speed_mps
+    if gain <= 0:
+        return math.inf
+    return 2 * config.lane_change_s + (gap_m + 2 * limits.length_m + config.return_gap_m) / gain
+
+
+def may_start(view: LaneView, ref_speed_mps: float, limits: VehicleLimits, config: OvertakeConfig) -> bool:
+    """Whether a pass may start now (the start rule of the module docstring)."""
+    cfg = config
+    if view.leader_gap_m is None or view.leader_speed_mps is None or view.leader_gap_m > cfg.trigger_gap_m:
+        return False
+    v_l = view.leader_speed_mps
+    if v_l > cfg.slow_ratio * ref_speed_mps or ref_speed_mps - v_l < cfg.min_speed_gain_mps:
+        return False
+    if v_l < -ONCOMING_SPEED_MPS:
+        return False  # coming toward the ego in its lane: a car to avoid, not one to pass
+    if view.ego_speed_mps > v_l + cfg.settle_speed_mps or abs(view.ego_lateral_m) > cfg.in_lane_tolerance_m:
+        return False  # still closing in, or off its lane: not following yet
+    if not view.clear_behind or view.free_ahead_m < cfg.clear_ahead_m:
+        return False
+    duration = pass_duration_s(view.leader_gap_m, v_l, ref_speed_mps, limits, cfg)
+    if view.route_left_m < ref_speed_mps * duration:
+        return False
+    if cfg.unseen_speed_mps is not None and view.free_ahead_m < (ref_speed_mps + cfg.unseen_speed_mps) * duration:
+        return False
+    return True
+
+
+def leader_passed(state: PassState, view: LaneView, t_s: float, limits: VehicleLimits,
+                  config: OvertakeConfig, gap_m: float | None = None) -> bool:
+    """Whether the tracked leader's front is ``gap_m`` (default ``return_gap_m``) behind the
+    ego's rear and the ego's lane is free from there to ``gap_m`` ahead of its front."""
+    gap = config.return_gap_m if gap_m is None else gap_m
+    leader_rear = state.leader_at(t_s)
+    if leader_rear is None:
+        return False
+    rear = limits.centre_offset_m - limits.length_m / 2
+    front = limits.centre_offset_m + limits.length_m / 2
+    if view.ego_s_m + rear - (leader_rear + limits.length_m) < gap:
+        return False
+    r = view.stations_m
+    span = (r >= rear - gap) & (r <= front + gap)
+    return bool(view.own_lane_free[span].all())
+
+
+def track_leader(state: PassState, view: LaneView, t_s: float, limits: VehicleLimits) -> PassState:
+    """``state`` with the leader seen in ``view``. While following or pulling out, the car ahead
+    is the leader; later, a car ahead counts only where the tracked leader is expected (within
+    ``LEADER_MATCH_M``): beside or behind the ego the leader is out of the 'ahead' sample and
+    carried on at its speed."""
+    if view.leader_gap_m is None or view.leader_speed_mps is None:
+        return replace(state, leader_since_s=None) if state.phase == "following" else state
+    seen = view.ego_s_m + limits.centre_offset_m + limits.length_m / 2 + view.leader_gap_m
+    expected = state.leader_at(t_s)
+    same = expected is not None and abs(seen - expected) <= LEADER_MATCH_M
+    if state.phase not in ("following", "pulling_out") and not same:
+        return state
+    since = state.leader_since_s if same and state.leader_since_s is not None else t_s
+    speed = view.leader_speed_mps
+    if same and state.leader_speed_mps is not None:  # cells of 0.8 m over the memory's 2 s: smooth
+        speed = (1.0 - LEADER_SPEED_GAIN) * state.leader_speed_mps + LEADER_SPEED_GAIN * speed
+    return replace(state, leader_s_m=seen, leader_speed_mps=speed, leader_t_s=t_s, leader_since_s=since)
+
+
+def committed(state: PassState, view: LaneView, t_s: float, limits: VehicleLimits, config: OvertakeConfig) -> bool:
+    """Whether the ego is too far alongside the leader to fall back behind it: its front beyond
+    the leader's rear less the distance it loses on the leader braking at ``abort_decel_mps2``
+    from its speed to the leader's, plus 1 m."""
+    leader_rear = state.leader_at(t_s)
+    if leader_rear is None:
+        return False
+    closing = max(view.ego_speed_mps - (state.leader_speed_mps or 0.0), 0.0)
+    fall_back = closing ** 2 / (2 * config.abort_decel_mps2) + 1.0
+    return view.ego_s_m + limits.centre_offset_m + limits.length_m / 2 > leader_rear - fall_back
+
+
+def decide(state: PassState, view: LaneView, t_s: float, ref_speed_mps: float, limits: VehicleLimits,
+           config: OvertakeConfig) -> PassState:
+    """The next ``PassState`` (module docstring)."""
+    cfg = config
+    state = track_leader(state, view, t_s, limits)
+    phase = state.phase
+
+    def to(new: str, **kw) -> PassState:
+        return replace(state, phase=new, since_s=t_s, **kw)
+
+    if phase == "following":
+        followed = state.leader_since_s is not None and t_s - state.leader_since_s >= cfg.min_follow_s
+        if followed and t_s >= state.retry_at_s and may_start(view, ref_speed_mps, limits, cfg):
+            return to("pulling_out", started_s=t_s)
+        return state
+    if phase in ("pulling_out", "passing"):
+        if leader_passed(state, view, t_s, limits, cfg):
+            return to("returning")
+        conflict = view.blocked_ahead_m < cfg.clear_ahead_m
+        if conflict and committed(state, view, t_s, limits, cfg):
+            # too far alongside to fall back: cut in as soon as the leader is clear
+            if leader_passed(state, view, t_s, limits, cfg, cfg.urgent_return_gap_m):
+                return to("returning")
+            return state
+        if conflict or t_s - state.started_s > cfg.max_pass_s:
+            return to("aborted", retry_at_s=t_s + cfg.retry_after_s, aborted=state.aborted + 1)
+        if phase == "pulling_out" and view.ego_lateral_m >= cfg.lane_offset_m - 2 * cfg.in_lane_tolerance_m:
+            return to("passing")
+        return state
+    if abs(view.ego_lateral_m) <= cfg.in_lane_tolerance_m:  # returning or aborted, back in the lane
+        return to("following", completed=state.completed + (phase == "returning"))
+    return state
+
+
+def target_speed_mps(state: PassState, ref_speed_mps: float) -> float:
+    """The speed the planner aims for in this phase: the leader's after an abort, so as to fall
+    in behind it; the reference speed otherwise."""
+    if state.phase == "aborted" and state.leader_speed_mps is not None:
+        return min(ref_speed_mps, max(state.leader_speed_mps, 0.0))
+    return ref_speed_mps
+
+
+__all__ = ["LaneView", "OvertakeConfig", "PHASES", "PassState", "decide", "lane_view",
+           "committed", "leader_passed", "may_start", "pass_duration_s", "path_offset_m", "seen_points", "target_speed_mps",
+           "track_leader"]
