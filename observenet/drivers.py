@@ -367,8 +367,7 @@ class TemporalDriver(_PredictingDriver):
         (``overtake.seen_points``, the default lidar's channel elevations); None without a scan."""
         if scan is None:
             return None
-        lidar = LidarConfig()
-        elevation = np.radians(np.linspace(lidar.min_elevation_deg, lidar.max_elevation_deg, scan.ranges_m.shape[0]))
+        elevation = LidarConfig(channels=scan.ranges_m.shape[0]).elevation_rad()
         pc = self.perception.config
         return lambda xy: overtake.seen_points(xy, scan.ranges_m, elevation, scan.mount_xyz,
                                                band_m=(pc.min_height_m, pc.max_height_m),

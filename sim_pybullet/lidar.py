@@ -106,10 +106,14 @@ class LidarConfig:
     def n_rays(self) -> int:
         return self.channels * self.azimuth_steps
 
+    def elevation_rad(self) -> np.ndarray:
+        """(channels,) the channels' elevations, lowest first."""
+        return np.deg2rad(np.linspace(self.min_elevation_deg, self.max_elevation_deg, self.channels))
+
     def directions(self) -> np.ndarray:
         """Unit ray directions in the sensor frame, (channels * azimuth_steps, 3), row-major
         over (channel, azimuth); azimuth 0 looks along +x, counter-clockwise."""
-        el = np.deg2rad(np.linspace(self.min_elevation_deg, self.max_elevation_deg, self.channels))
+        el = self.elevation_rad()
         az = np.arange(self.azimuth_steps) * (2 * np.pi / self.azimuth_steps)
         el, az = np.meshgrid(el, az, indexing="ij")
         return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
@@ -178,7 +182,7 @@ def ray_limits(config: LidarConfig, mount_xyz: np.ndarray, region: RayRegion) ->
     interval (the cones piecewise), computed in closed form.
     """
     origin = np.asarray(mount_xyz, dtype=np.float64).reshape(3)
-    el0 = np.deg2rad(np.linspace(config.min_elevation_deg, config.max_elevation_deg, config.channels))
+    el0 = config.elevation_rad()
     az0 = np.arange(config.azimuth_steps) * (2 * np.pi / config.azimuth_steps)
     m = math.radians(region.margin_deg)
     offsets = (-m, 0.0, m) if m > 0 else (0.0,)
