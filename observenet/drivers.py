@@ -183,12 +183,10 @@ class _ClosedLoopDriver:
         diag = out[1]
         if diag.pass_phase:
             v = diag.pass_view
-            ticks = self.stats.ticks
-            ticks["pass_phase"].append(overtake.PHASES.index(diag.pass_phase))
-            ticks["pass_free_ahead_m"].append(float("nan") if v is None else v.free_ahead_m)
-            ticks["pass_blocked_ahead_m"].append(float("nan") if v is None else v.blocked_ahead_m)
-            ticks["pass_leader_gap_m"].append(float("nan") if v is None else _nan_if_none(v.leader_gap_m))
-            ticks["pass_leader_speed_mps"].append(float("nan") if v is None else _nan_if_none(v.leader_speed_mps))
+            seen = ((float("nan"),) * 4 if v is None else
+                    (v.free_ahead_m, v.blocked_ahead_m, _nan_if_none(v.leader_gap_m), _nan_if_none(v.leader_speed_mps)))
+            for key, value in zip(PASS_SERIES, (overtake.PHASES.index(diag.pass_phase),) + seen):
+                self.stats.ticks[key].append(value)
         return out
 
     def _tick(self, obs) -> tuple[Command, TickDiagnostics]:
