@@ -114,22 +114,38 @@ class Polyline:
         y = np.interp(sc, self.s, self.points[:, 1]) + extra * np.sin(h)
         return x, y, h
 
+    def _closest(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For points xy (B, 2) (the polyline has a segment): each one's closest segment i (B,),
+        the fraction t (B,) along it and the closest point (B, 2), over all segments at once."""
+        a = self.points[:-1]
+        ab = self.segments
+        t = np.clip(np.einsum("bij,ij->bi", xy[:, None, :] - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
+        closest = a + t[..., None] * ab  # (B, M, 2)
+        d2 = np.sum((closest - xy[:, None, :]) ** 2, axis=2)
+        i = np.argmin(d2, axis=1)
+        rows = np.arange(len(xy))
+        return i, t[rows, i], closest[rows, i]
+
     def project(self, xy: np.ndarray) -> Projection:
         """Closest point to ``xy`` (2,), searched over all segments at once."""
         xy = np.asarray(xy, dtype=float).reshape(2)
         if len(self.segments) == 0:  # one point: no direction, no side
             return Projection(0.0, float(np.hypot(*(xy - self.points[0]))), 0.0, 0.0)
-        a = self.points[:-1]
-        ab = self.segments
-        t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
-        closest = a + t[:, None] * ab
-        d2 = np.sum((closest - xy) ** 2, axis=1)
-        i = int(np.argmin(d2))
-        s = self.s[i] + t[i] * (self.s[i + 1] - self.s[i])
+        i, t, closest = (x[0] for x in self._closest(xy[None]))
+        s = self.s[i] + t * (self.s[i + 1] - self.s[i])
         h = self.heading[i]
-        rel = xy - closest[i]
+        rel = xy - closest
         lateral = -np.sin(h) * rel[0] + np.cos(h) * rel[1]
         return Projection(float(s), float(lateral), float(h), float(np.interp(s, self.s, self.curvature)))
+
+    def arc_lengths(self, xy: np.ndarray) -> np.ndarray:
+        """Arc length (B,) of the closest point to each of xy (B, 2): ``project(p).s_m`` for
+        every point in one pass."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if len(self.segments) == 0:
+            return np.zeros(len(xy))
+        i, t, _ = self._closest(xy)
+        return self.s[i] + t * (self.s[i + 1] - self.s[i])
 
     def signed_distances(self, xy: np.ndarray) -> np.ndarray:
         """Signed distance of many points (T, 2) to the polyline, positive left, (T,)."""

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from observenet.dynamics import VehicleLimits, ackermann_step, arc_rollout, ramp, rollout
 from observenet.perception.grid import GridSpec, rasterise_footprints
-from observenet.planning.dwa import (DWAConfig, DWAPlanner, ReferencePath, footprint_discs, frame_weights,
+from observenet.planning.dwa import (DWAConfig, DWAPlanner, ReferencePath, StatePrior, footprint_discs, frame_weights,
                                      obstacle_distance_field)
 from observenet.planning.ekf import AckermannEKF, EKFConfig
 from observenet.planning.profile import ProfileConfig, SpeedProfiler
@@ -671,6 +671,43 @@ def test_temporal_planner_never_crashes_and_stays_in_limits(seed, density, v0, d
     assert np.all(np.isfinite(res.desired.states))
     assert np.all((res.frames[:, 2] >= -1e-9) & (res.frames[:, 2] <= max(v0, LIM.max_speed_mps) + 1e-9))
     check_dynamics(res.desired)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2 ** 31 - 1), density=st.floats(0.0, 0.2), n_starts=st.integers(1, 5),
+       check=st.sampled_from([None, 1.5]), fallback=st.sampled_from(["brake", "latest"]))
+def test_a_batch_of_starts_plans_exactly_as_one_call_per_start(seed, density, n_starts, check, fallback):
+    # Starts spread over the road (some on the shoulder, near a kerb: the kerb moves out for
+    # them), speeds and steering of every kind, two paths (the temporal planner's shifted
+    # ones), and a grid, prior and time of a chained step: every array of every result is equal.
+    rng = np.random.default_rng(seed)
+    fields = np.stack([_PLANNER.distance_field(random_grid(seed + i, density, True)) for i in range(3)])
+    ts = np.array([0.0, 0.5, 1.0])
+    paths = [ReferencePath(straight_path(), 2.0), ReferencePath(straight_path(), 2.0).offset(3.5)]
+    starts = np.column_stack([rng.uniform(-2, 10, n_starts), rng.uniform(-5, 8, n_starts),
+                              rng.uniform(0, 15, n_starts), rng.uniform(-0.6, 0.6, n_starts)])
+    deltas = rng.uniform(-0.5, 0.5, n_starts)
+    on = [paths[i] for i in rng.integers(0, 2, n_starts)]
+    prior = StatePrior(np.array([0.5, 1.0, 1.5]), np.array([[5.0, 0.0], [10.0, 0.5], [15.0, 1.0]]), 0.5)
+    kw = dict(t0_s=0.5, target_speed_mps=9.0, prior=prior, fallback=fallback, check_time_s=check)
+    batch = _PLANNER.plan_batch(starts, fields, ts, on, delta_rad=deltas, **kw)
+    for start, delta, path, got in zip(starts, deltas, on, batch):
+        want = _PLANNER.plan_in_time(start, fields, ts, path, delta_rad=delta, **kw)
+        assert got.fallback == want.fallback and got.best_index == want.best_index
+        for name in ("samples", "candidates", "candidate_delta", "costs", "feasible", "clearance_m"):
+            assert np.array_equal(getattr(got, name), getattr(want, name)), name
+        assert all(np.array_equal(got.cost_terms[k], want.cost_terms[k]) for k in want.cost_terms)
+        assert np.array_equal(got.trajectory.states, want.trajectory.states)
+
+
+def test_arc_lengths_are_the_projections_arc_lengths():
+    rng = np.random.default_rng(3)
+    line = ReferencePath(np.cumsum(rng.normal(size=(30, 2)) * 4.0, axis=0), 2.0)
+    pts = rng.normal(size=(50, 2)) * 30.0
+    assert np.array_equal(line.arc_lengths(pts), [line.project(p).s_m for p in pts])
+    grouped = line.distance_grouped(pts.reshape(10, 5, 2), [4, 6], [0.0, 30.0], [40.0, 90.0], signed=True)
+    assert np.array_equal(grouped[:4], line.distance(pts[:20].reshape(4, 5, 2), 0.0, 40.0, signed=True))
+    assert np.array_equal(grouped[4:], line.distance(pts[20:].reshape(6, 5, 2), 30.0, 90.0, signed=True))
 
 
 @settings(max_examples=25, deadline=None)

@@ -295,9 +295,12 @@ class ReferencePath(Polyline):
         spacing = self.length_m / max(len(self.segments), 1)
         return ReferencePath(self.points + lateral_m * normal, spacing)
 
-    def _distances(self, p: np.ndarray, lo: int, hi: int, signed: bool) -> np.ndarray:
+    def _distances(self, p: np.ndarray, lo: int, hi: int, signed: bool,
+                   point_lo: np.ndarray | None = None, point_hi: np.ndarray | None = None) -> np.ndarray:
         """Distances (N,) of points p (N, 2) to the segments between path points lo .. hi - 1,
-        in float32 (see ``distance``); signed: negative on the right.
+        in float32 (see ``distance``); signed: negative on the right. ``point_lo``, ``point_hi``
+        (N,): each point's own narrower range within it (the other segments are left out of its
+        minimum).
 
         Every segment against every point in (M, N) arrays, points on the inner axis: numpy
         runs the elementwise steps along rows of N (~700 points per DWA call) instead of
@@ -322,12 +325,23 @@ class ReferencePath(Polyline):
         dx *= dx
         dy *= dy
         dx += dy  # squared distances
+        if point_lo is not None:
+            rows = np.arange(lo, hi - 1)[:, None]
+            dx[(rows < point_lo[None, :]) | (rows >= point_hi[None, :] - 1)] = np.inf
         if signed:
             j = np.argmin(dx, axis=0)
             cols = np.arange(len(p))
             d = np.sqrt(dx[j, cols]).astype(np.float64)
             return np.where(side[j, cols] < 0, -d, d)
         return np.sqrt(dx.min(axis=0)).astype(np.float64)
+
+    def _window(self, s_lo_m: float, s_hi_m: float) -> tuple[int, int]:
+        """The range [lo, hi) of path points whose segments cover arc lengths [s_lo, s_hi]; all
+        of them when that range holds no segment."""
+        n = len(self.s)
+        lo = max(0, int(np.searchsorted(self.s, s_lo_m, side="right")) - 1)
+        hi = min(n, int(np.searchsorted(self.s, s_hi_m, side="left")) + 1)
+        return (0, n) if hi - lo < 2 else (lo, hi)
 
     def distance(self, xy: np.ndarray, s_lo_m: float = -np.inf, s_hi_m: float = np.inf, *,
                  signed: bool = False) -> np.ndarray:
@@ -336,12 +350,22 @@ class ReferencePath(Polyline):
         the cost saturates anyway). Returns (...), computed in float32 (~1e-5 m).
         signed: negative on the right of the path's direction (a one-point path has no side)."""
         p = np.asarray(xy, dtype=np.float64)
-        n = len(self.s)
-        lo = max(0, int(np.searchsorted(self.s, s_lo_m, side="right")) - 1)
-        hi = min(n, int(np.searchsorted(self.s, s_hi_m, side="left")) + 1)
-        if hi - lo < 2:  # the window misses the path: use the whole of it
-            lo, hi = 0, n
+        lo, hi = self._window(s_lo_m, s_hi_m)
         return self._distances(p.reshape(-1, 2), lo, hi, signed).reshape(p.shape[:-1])
+
+    def distance_grouped(self, xy: np.ndarray, counts, s_lo_m, s_hi_m, *, signed: bool = False) -> np.ndarray:
+        """``distance`` for consecutive groups of rows, each against its own arc-length window,
+        in one pass: xy (N, P, 2), the first counts[0] rows in [s_lo_m[0], s_hi_m[0]], and so
+        on. Returns (N, P), equal to one ``distance`` call per group."""
+        p = np.asarray(xy, dtype=np.float64)
+        windows = [self._window(a, b) for a, b in zip(s_lo_m, s_hi_m)]
+        lo, hi = min(w[0] for w in windows), max(w[1] for w in windows)
+        point_lo = point_hi = None
+        if any(w != (lo, hi) for w in windows):
+            per_point = math.prod(p.shape[1:-1])
+            point_lo = np.repeat([w[0] for w in windows], np.asarray(counts) * per_point)
+            point_hi = np.repeat([w[1] for w in windows], np.asarray(counts) * per_point)
+        return self._distances(p.reshape(-1, 2), lo, hi, signed, point_lo, point_hi).reshape(p.shape[:-1])
 
 
 @dataclass(frozen=True)
@@ -416,10 +440,29 @@ class DWAPlanner:
           ``late_contact_cost``. For a caller that plans a continuation from the candidate's state at
           or before that time (the temporal planner's chained steps).
         """
+        return self.plan_batch([state], obstacle_distance, frame_times_s, [path_xy], delta_rad=[delta_rad],
+                               t0_s=t0_s, target_speed_mps=target_speed_mps, prior=prior, fallback=fallback,
+                               check_time_s=check_time_s)[0]
+
+    def plan_batch(self, states, obstacle_distance: np.ndarray, frame_times_s, paths, *, delta_rad,
+                   t0_s: float = 0.0, target_speed_mps: float | None = None, prior: StatePrior | None = None,
+                   fallback: str = "brake", check_time_s: float | None = None) -> list[DWAResult]:
+        """``plan_in_time`` from B starts at once: ``states[b]`` with steering ``delta_rad[b]`` on
+        ``paths[b]``, all against the same fields at the same time with the same options.
+
+        Returns the B results that B ``plan_in_time`` calls return, candidate for candidate: the
+        candidates of all starts go through every step together (a call on ~100 candidates is
+        mostly numpy's per-operation overhead), and only the path lookups and the choice run per
+        start. The temporal planner steps its alternative chains this way.
+        """
         if fallback not in ("brake", "latest"):
             raise ValueError(f"fallback must be 'brake' or 'latest', got {fallback!r}")
         cfg, lim = self.config, self.limits
-        start = self._start(state)
+        n_b = len(states)
+        if n_b == 0 or len(paths) != n_b or len(delta_rad) != n_b:
+            raise ValueError(f"plan_batch needs as many paths and steering angles as states (>= 1), got "
+                             f"{n_b} states, {len(paths)} paths, {len(delta_rad)} steering angles")
+        starts = np.stack([self._start(s) for s in states])  # (B, 4)
         fields = np.asarray(obstacle_distance, dtype=np.float32)
         if fields.ndim == 2:
             fields = fields[None]
@@ -430,29 +473,38 @@ class DWAPlanner:
                              f"{fields.shape} and {ft.shape}")
         if (ft[1:] <= ft[:-1]).any() or not np.isfinite(ft).all():
             raise ValueError("frame_times_s must be finite and strictly increasing")
-        path = path_xy if isinstance(path_xy, ReferencePath) else ReferencePath(path_xy, cfg.path_spacing_m)
+        paths = [p if isinstance(p, ReferencePath) else ReferencePath(p, cfg.path_spacing_m) for p in paths]
         # Scalar clamps in plain Python (np.clip on a scalar costs ~5 us); NaN steering -> 0,
         # +-inf -> the limit, as np.clip(np.nan_to_num(.)) would.
-        delta0 = float(delta_rad)
-        delta0 = 0.0 if math.isnan(delta0) else min(max(delta0, -lim.max_steer_rad), lim.max_steer_rad)
+        delta0 = [0.0 if math.isnan(float(d)) else min(max(float(d), -lim.max_steer_rad), lim.max_steer_rad)
+                  for d in delta_rad]
         v_pref = float(cfg.target_speed_mps if target_speed_mps is None else target_speed_mps)
         v_pref = min(max(v_pref, lim.min_speed_mps), lim.max_speed_mps)
 
-        samples = self._window(start[2], delta0, v_pref)
-        samples = np.concatenate([samples, [[lim.min_speed_mps, delta0]]])  # the fallback, last
-        states, deltas = self._simulate(start, delta0, samples)
-        clear_t = self._clearance(states, fields, ft, t0_s)  # (S, T)
+        # Each start's window, its fallback sample last; candidates of all starts in one array.
+        per_start = [np.concatenate([self._window(starts[b, 2], delta0[b], v_pref), [[lim.min_speed_mps, delta0[b]]]])
+                     for b in range(n_b)]
+        counts = np.array([len(x) for x in per_start])
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        samples = np.concatenate(per_start) if n_b > 1 else per_start[0]
+        group = np.repeat(np.arange(n_b), counts)
+        z0 = starts[0] if n_b == 1 else starts[group]
+        d0 = np.asarray(delta0)[group]  # (S,)
+        states_, deltas = self._simulate(z0, d0, samples)
+        clear_t = self._clearance(states_, fields, ft, t0_s)  # (S, T)
         min_clear = clear_t.min(axis=1)
-        margin = self.feasible_margin(start, fields, ft, t0_s)
+        margins = self.feasible_margin(starts, fields, ft, t0_s)  # (B,)
+        margin = margins[group]
         if check_time_s is None:
             feasible = min_clear >= margin
         else:
             n_check = min(max(int(round(check_time_s / cfg.dt_s)), 1), clear_t.shape[1])
             feasible = clear_t[:, :n_check].min(axis=1) >= margin
-        terms, lateral = self._cost_terms(start, delta0, samples, states, path, v_pref, min_clear, t0_s, prior)
+        terms, lateral = self._cost_terms(starts, counts, d0, samples, states_, paths, v_pref, min_clear,
+                                          t0_s, prior)
         late = min_clear < margin  # meets an obstacle (only used with check_time_s)
         if cfg.road_right_m is not None or cfg.road_left_m is not None:
-            off = self._off_road(path, start, lateral)  # (S, checked steps), like a contact
+            off = self._off_road(paths, starts, group, lateral)  # (S, checked steps), like a contact
             if check_time_s is None:
                 feasible = feasible & ~off.any(axis=1)
             else:
@@ -465,14 +517,20 @@ class DWAPlanner:
         total = sum(weights[k] * terms[k] for k in terms)
         if check_time_s is not None:
             total = total + cfg.late_contact_cost * late
+        return [self._choose(slice(bounds[b], bounds[b + 1]), t0_s, fallback, samples, states_, deltas, terms,
+                             total, feasible, clear_t, min_clear, margins[b]) for b in range(n_b)]
 
+    def _choose(self, rows: slice, t0_s: float, fallback: str, samples, states, deltas, terms, total, feasible,
+                clear_t, min_clear, margin: float) -> DWAResult:
+        """One start's result from its candidates ``rows`` of the batch (the last is its fallback)."""
+        samples, states, deltas, total = samples[rows], states[rows], deltas[rows], total[rows]
         n = len(samples) - 1  # the real samples; the last row is the fallback
-        feasible_s = feasible[:n]
+        feasible_s = feasible[rows][:n]
         costs = np.where(feasible_s, total[:n], np.inf)
         is_fallback = not feasible_s.any()
         best = int(np.argmin(costs)) if not is_fallback else n
         if is_fallback and fallback == "latest":
-            first_hit = np.argmax(clear_t < margin, axis=1)  # (S,) step index
+            first_hit = np.argmax(clear_t[rows] < margin, axis=1)  # (S,) step index
             # Within one step of the latest contact, the slowest at its contact (head-on, the
             # contact time hardly depends on the ego's choice, its speed does), then the cheapest.
             near = np.flatnonzero(first_hit >= first_hit.max() - 1)
@@ -482,8 +540,8 @@ class DWAPlanner:
         return DWAResult(trajectory=traj, v_target_mps=float(samples[best, 0]),
                          delta_target_rad=float(samples[best, 1]), samples=samples[:n],
                          candidates=states[:n], candidate_delta=deltas[:n], costs=costs,
-                         cost_terms={k: v[:n] for k, v in terms.items()}, feasible=feasible_s,
-                         n_feasible=int(feasible_s.sum()), clearance_m=min_clear[:n],
+                         cost_terms={k: v[rows][:n] for k, v in terms.items()}, feasible=feasible_s,
+                         n_feasible=int(feasible_s.sum()), clearance_m=min_clear[rows][:n],
                          fallback=bool(is_fallback), best_index=best if best < n else -1)
 
     # -- steps ----------------------------------------------------------------------------------
@@ -528,14 +586,16 @@ class DWAPlanner:
         out[:, 1] = (lo[:, None] + (hi - lo)[:, None] * frac[None, :]).reshape(-1)
         return out
 
-    def _simulate(self, start: np.ndarray, delta0: float, samples: np.ndarray):
-        """Roll out every sample: (S, T + 1, 4) states and (S, T + 1) steering."""
+    def _simulate(self, start: np.ndarray, delta0, samples: np.ndarray):
+        """Roll out every sample: (S, T + 1, 4) states and (S, T + 1) steering. start: (4,),
+        or (S, 4) one per sample; delta0: the steering at the start, a float or (S,)."""
         lim, t = self.limits, self._t_rel
-        v, dist = ramp(start[2], samples[:, 0], t, lim.max_accel_mps2, lim.max_decel_mps2)
+        v, dist = ramp(start[..., 2], samples[:, 0], t, lim.max_accel_mps2, lim.max_decel_mps2)
         # Steering at the step boundaries and at mid-step, in one go. Its rate limit is the same
         # both ways, so ``ramp`` reduces to clamping the change to +- rate * t (no integral
         # needed): 3 array operations instead of ~12.
         reach = self._steer_reach
+        delta0 = np.asarray(delta0, dtype=np.float64)[..., None]
         both = np.maximum(samples[:, 1, None] - delta0, -reach)
         np.minimum(both, reach, out=both)
         both += delta0
@@ -549,21 +609,27 @@ class DWAPlanner:
         1..T (the start state cannot be changed)."""
         return self._clearance(states, fields, ft, t0_s).min(axis=1)
 
-    def feasible_margin(self, start: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> float:
+    def feasible_margin(self, start: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float):
         """The clearance a candidate from ``start`` must keep: ``collision_margin_m``, or from a
-        start already inside it, the start's clearance less ``escape_tolerance_m``."""
+        start already inside it, the start's clearance less ``escape_tolerance_m``. start (4,):
+        a float; (B, 4): (B,) margins."""
         cfg = self.config
         start_clear = self._start_clearance(start, fields, ft, t0_s)
-        if start_clear < cfg.collision_margin_m:  # already too close: feasible is "no closer"
-            return start_clear - cfg.escape_tolerance_m
-        return cfg.collision_margin_m
+        margin = np.where(start_clear < cfg.collision_margin_m,  # already too close: "no closer"
+                          start_clear - cfg.escape_tolerance_m, cfg.collision_margin_m)
+        return float(margin) if margin.ndim == 0 else margin
 
-    def _start_clearance(self, start: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> float:
-        """Smallest disc clearance of the start pose, against the field at t0_s."""
+    def _start_clearance(self, start: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float):
+        """Smallest disc clearance of the start pose (4,) (a float) or poses (B, 4) ((B,)),
+        against the field at t0_s."""
+        s = np.asarray(start, dtype=np.float64)
+        poses = s.reshape(-1, 4)
         i0, i1, w = frame_weights(ft, np.array([t0_s]))
-        heading = np.array([math.cos(start[3]), math.sin(start[3])])
-        xy = start[:2] + self.disc_offsets_m[:, None] * heading  # (D, 2)
-        return float(sample_fields(fields, self.grid_spec, xy[None, None], i0, i1, w).min()) - self.disc_radius_m
+        heading = np.array([[math.cos(p), math.sin(p)] for p in poses[:, 3]])  # (B, 2)
+        xy = poses[:, None, :2] + self.disc_offsets_m[None, :, None] * heading[:, None, :]  # (B, D, 2)
+        d = sample_fields(fields, self.grid_spec, xy[:, None], i0, i1, w)  # (B, 1, D)
+        clear = d.reshape(len(poses), -1).min(axis=1) - self.disc_radius_m
+        return float(clear[0]) if s.ndim == 1 else clear
 
     def _clearance(self, states: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> np.ndarray:
         """(S, T) smallest disc clearance at each of steps 1..T.
@@ -591,51 +657,78 @@ class DWAPlanner:
         d = sample_fields_px(fields, u, v, i0, i1, w)  # (D, S, T)
         return np.minimum.reduce(d, axis=0) - self.disc_radius_m
 
-    def _off_road(self, path: ReferencePath, start: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    def _off_road(self, paths: list[ReferencePath], starts: np.ndarray, group: np.ndarray,
+                  lateral: np.ndarray) -> np.ndarray:
         """(S, steps) True where the body is beyond a kerb at a path-cost step (``lateral``: the
-        signed offsets there). A start within reach of a kerb or beyond it moves that kerb out
+        signed offsets there; candidate i starts at ``starts[group[i]]`` on ``paths[group[i]]``).
+        A start within reach of a kerb or beyond it moves that kerb out
         to the start, less ``escape_tolerance_m`` and less the excursion a forward turn back
         needs, ``R_min (1 - cos psi)`` for a heading ``psi`` outward from the path's direction:
         with only the tolerance, a car stopped on the shoulder heading outward has nothing
         feasible but standing still (every way back first moves the body a little further out)."""
         cfg, lim = self.config, self.limits
         hw = 0.5 * lim.width_m
-        lat0 = float(path.distance(start[None, :2], signed=True)[0])
-        out_right, out_left = cfg.escape_tolerance_m, cfg.escape_tolerance_m
         r_min = lim.wheelbase_m / math.tan(lim.max_steer_rad)
-        # The excursion is at most r_min: further inside the road it cannot move a kerb, and
-        # the heading is not needed (most calls).
-        near = ((cfg.road_right_m is not None and lat0 - hw - out_right - r_min < -cfg.road_right_m)
-                or (cfg.road_left_m is not None and lat0 + hw + out_left + r_min > cfg.road_left_m))
-        if near and len(path.s) > 1:
-            s0 = path.project(start[:2]).s_m
-            tangent = path.point_at(s0 + 1.0) - path.point_at(s0 - 1.0)
-            rel = float(wrap_angle(start[3] - math.atan2(tangent[1], tangent[0])))
-            out_right += r_min * (1.0 - math.cos(min(max(-rel, 0.0), math.pi / 2)))
-            out_left += r_min * (1.0 - math.cos(min(max(rel, 0.0), math.pi / 2)))
+        lat = np.empty(len(starts))  # each start's signed offset from its path
+        for path in {id(p): p for p in paths}.values():
+            mine = [b for b, p in enumerate(paths) if p is path]
+            lat[mine] = path.distance(starts[mine, :2], signed=True)
+        right, left = [], []  # each start's kerb lines for the body's edges
+        for path, start, lat0 in zip(paths, starts, lat.tolist()):
+            out_right, out_left = cfg.escape_tolerance_m, cfg.escape_tolerance_m
+            # The excursion is at most r_min: further inside the road it cannot move a kerb, and
+            # the heading is not needed (most calls).
+            near = ((cfg.road_right_m is not None and lat0 - hw - out_right - r_min < -cfg.road_right_m)
+                    or (cfg.road_left_m is not None and lat0 + hw + out_left + r_min > cfg.road_left_m))
+            if near and len(path.s) > 1:
+                s0 = path.project(start[:2]).s_m
+                tangent = path.point_at(s0 + 1.0) - path.point_at(s0 - 1.0)
+                rel = float(wrap_angle(start[3] - math.atan2(tangent[1], tangent[0])))
+                out_right += r_min * (1.0 - math.cos(min(max(-rel, 0.0), math.pi / 2)))
+                out_left += r_min * (1.0 - math.cos(min(max(rel, 0.0), math.pi / 2)))
+            if cfg.road_right_m is not None:
+                right.append(min(-cfg.road_right_m, lat0 - hw - out_right))
+            if cfg.road_left_m is not None:
+                left.append(max(cfg.road_left_m, lat0 + hw + out_left))
         off = np.zeros(lateral.shape, bool)
         if cfg.road_right_m is not None:
-            off |= lateral - hw < min(-cfg.road_right_m, lat0 - hw - out_right)
+            off |= lateral - hw < np.asarray(right)[group][:, None]
         if cfg.road_left_m is not None:
-            off |= lateral + hw > max(cfg.road_left_m, lat0 + hw + out_left)
+            off |= lateral + hw > np.asarray(left)[group][:, None]
         return off
 
-    def _cost_terms(self, start, delta0, samples, states, path: ReferencePath, v_pref, min_clear,
-                    t0_s, prior) -> dict:
+    def _cost_terms(self, starts: np.ndarray, counts: np.ndarray, delta0: np.ndarray, samples: np.ndarray,
+                    states: np.ndarray, paths: list[ReferencePath], v_pref: float, min_clear: np.ndarray,
+                    t0_s: float, prior: StatePrior | None) -> tuple[dict, np.ndarray]:
+        """Each candidate's unweighted cost terms, (S,) each, and its signed path offsets at the
+        path-cost steps (S, steps). The candidates come in groups of ``counts[b]``, from
+        ``starts[b]`` on ``paths[b]``; delta0 (S,) is each one's starting steering."""
         cfg = self.config
         n_t = states.shape[1] - 1
         idx = self._path_idx
-        s0 = path.project(start[:2]).s_m
-        reach = max(start[2], samples[:, 0].max()) * cfg.sim_time_s + 2 * cfg.path_spacing_m
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        # One pass per distinct path (the starts of a temporal step share theirs).
+        by_path = [(path, [b for b, p in enumerate(paths) if p is path]) for path in {id(p): p for p in paths}.values()]
+        s0 = np.empty(len(starts))
+        for path, mine in by_path:
+            s0[mine] = path.arc_lengths(starts[mine, :2])
+        top = np.maximum.reduceat(samples[:, 0], bounds[:-1])  # each start's fastest target
+        reach = np.maximum(starts[:, 2], top) * cfg.sim_time_s + 2 * cfg.path_spacing_m
         # The ego drives forward: the path behind the start and beyond its reach is irrelevant.
-        lateral = path.distance(states[:, idx, :2], s0 - 2 * cfg.path_spacing_m, s0 + reach, signed=True)
+        lateral = np.empty((len(samples), len(idx)))
+        goal = np.empty((len(samples), 2))
+        for path, mine in by_path:
+            rows = np.concatenate([np.arange(bounds[b], bounds[b + 1]) for b in mine]) if len(mine) < len(paths) \
+                else slice(None)
+            lateral[rows] = path.distance_grouped(states[rows][:, idx, :2], counts[mine], s0[mine] - 2 * cfg.path_spacing_m,
+                                                  s0[mine] + reach[mine], signed=True)
+            goal[rows] = np.repeat(path.point_at(s0[mine] + cfg.lookahead_m).reshape(-1, 2), counts[mine], axis=0)
         d_path = np.abs(lateral)
-        goal = path.point_at(s0 + cfg.lookahead_m)
         end = states[:, -1, :2]
         terms = {
             # Means as sum / n (what ndarray.mean computes, without its Python-level wrapper).
             "path": np.minimum(d_path, cfg.path_cost_cap_m).sum(axis=1) / d_path.shape[1],
-            "goal": np.hypot(end[:, 0] - goal[0], end[:, 1] - goal[1]),
+            "goal": np.hypot(end[:, 0] - goal[:, 0], end[:, 1] - goal[:, 1]),
             "speed": np.abs(states[:, :, 2] - v_pref).sum(axis=1) / states.shape[1],
             "obstacle": np.minimum(np.maximum(
                 1.0 - (min_clear - cfg.collision_margin_m) / cfg.clearance_scale_m, 0.0), 1.0),

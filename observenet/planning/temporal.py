@@ -286,20 +286,21 @@ class TemporalPlanner:
         # Eq. 7: step k from the state step k-1 reached, at time (k-1) dt_f.
         n_steps = max(n_pred, 1)
 
-        def plan_step(k: int, z: np.ndarray, delta: float, path: ReferencePath = path) -> DWAResult:
+        def plan_steps(k: int, zs: np.ndarray, deltas: np.ndarray, paths: list) -> list[DWAResult]:
             prior = None
             if zhat is not None and cfg.prior_weight_per_m > 0:  # ẑ^{<t+k..t+K>}
                 prior = StatePrior(prior_t[k:], zhat[k:, :2], cfg.prior_weight_per_m)
-            return dwa.plan_in_time(z, fields, times, path, delta_rad=delta, t0_s=k * dt_f,
-                                    target_speed_mps=target_speed_mps, prior=prior,
-                                    fallback=cfg.fallback,
-                                    check_time_s=None if k == n_steps - 1 else cfg.step_check_s)
+            return dwa.plan_batch(zs, fields, times, paths, delta_rad=deltas, t0_s=k * dt_f,
+                                  target_speed_mps=target_speed_mps, prior=prior, fallback=cfg.fallback,
+                                  check_time_s=None if k == n_steps - 1 else cfg.step_check_s)
 
-        chain = self._chain(plan_step, n_steps, start, float(delta_rad), dt_f)
+        chain = self._chains(plan_steps, n_steps, start, float(delta_rad), dt_f, [path])[0]
         tried = 0
         if cfg.alternatives and chain[0] > 0 and not chain[1][0].fallback:
-            for first in self._alternative_firsts(chain[1][0], start[2], float(delta_rad)):
-                alt = self._chain(plan_step, n_steps, start, float(delta_rad), dt_f, first=first)
+            firsts = self._alternative_firsts(chain[1][0], start[2], float(delta_rad))
+            # All alternatives step together; the first to leave no step blocked ends the search.
+            for alt in self._chains(plan_steps, n_steps, start, float(delta_rad), dt_f, [path] * len(firsts),
+                                    firsts=firsts):
                 tried += 1
                 if alt[:1] + alt[-1:] < chain[:1] + chain[-1:]:  # (blocked steps, cost)
                     chain = alt
@@ -317,10 +318,10 @@ class TemporalPlanner:
         cornered = (chain[0] > 0 and not chain[1][0].fallback
                     and not self._stop_is_clear(start, float(delta_rad), fields, times, n_steps * dt_f))
         if cfg.offset_alternatives_m and (slow or cornered):
-            for off in cfg.offset_alternatives_m:
-                shifted = path.offset(off)
-                alt = self._chain(lambda k, z, d: plan_step(k, z, d, shifted), n_steps, start,
-                                  float(delta_rad), dt_f)
+            offsets = cfg.offset_alternatives_m
+            shifted = self._chains(plan_steps, n_steps, start, float(delta_rad), dt_f,
+                                   [path.offset(off) for off in offsets])
+            for off, alt in zip(offsets, shifted):
                 tried += 1
                 # fewer blocked steps; or, both unblocked, clearly further: costs against
                 # different paths do not compare
@@ -337,34 +338,41 @@ class TemporalPlanner:
                               steps=tuple(steps), n_fallback=n_fallback,
                               frame_times_s=times, alternatives_tried=tried, path_offset_m=offset)
 
-    def _chain(self, plan_step, n_steps: int, z: np.ndarray, delta: float, dt_f: float,
-               first: DWAResult | None = None):
-        """Chain ``n_steps`` DWA steps, each followed for one frame (``first`` replaces step 1's
-        own choice). Returns (blocked steps, step results, segment states, segment steering,
-        segment times, (K, 4) frame states, (K,) frame steering, summed cost of the unblocked
-        steps)."""
+    def _chains(self, plan_steps, n_steps: int, z: np.ndarray, delta: float, dt_f: float, paths: list,
+                firsts: list[DWAResult] | None = None) -> list[tuple]:
+        """Chain ``n_steps`` DWA steps, each followed for one frame, for B = len(paths) chains
+        from the same start in lockstep: one ``plan_steps`` call (``DWAPlanner.plan_batch``) per
+        step, chain b on ``paths[b]``; ``firsts[b]`` replaces chain b's own first step. Returns,
+        per chain, (blocked steps, step results, segment states, segment steering, segment
+        times, (K, 4) frame states, (K,) frame steering, summed cost of the unblocked steps)."""
         dt = self.dwa.config.dt_s
         t_seg_rel = np.arange(int(math.ceil(dt_f / dt - 1e-9))) * dt  # a segment's sample times
-        steps, segments, seg_delta, seg_t = [], [], [], []
-        frames, frame_delta = np.empty((n_steps, 4)), np.empty(n_steps)
-        cost = 0.0
+        n_b = len(paths)
+        if n_b == 0:
+            return []
+        zs, deltas = np.repeat(np.asarray(z, dtype=np.float64)[None], n_b, axis=0), np.full(n_b, float(delta))
+        steps, segments, seg_delta = [[] for _ in paths], [[] for _ in paths], [[] for _ in paths]
+        frames, frame_delta = np.empty((n_b, n_steps, 4)), np.empty((n_b, n_steps))
+        costs = np.zeros(n_b)
+        seg_t = []
         for k in range(n_steps):
             t0 = k * dt_f
-            res = first if (k == 0 and first is not None) else plan_step(k, z, delta)
-            steps.append(res)
-            if not res.fallback:
-                cost += float(res.costs[res.best_index])
-            # Follow the chosen candidate for one frame: its samples in [t0, t0 + dt_f) and the
-            # end state at t0 + dt_f, in one interpolation.
+            results = firsts if (k == 0 and firsts is not None) else plan_steps(k, zs, deltas, paths)
             t_seg = t0 + t_seg_rel
-            seg = res.trajectory.sample(np.append(t_seg, t0 + dt_f))
-            segments.append(seg.states[:-1])
-            seg_delta.append(seg.delta_rad[:-1])
             seg_t.append(t_seg)
-            z, delta = seg.states[-1].copy(), float(seg.delta_rad[-1])
-            frames[k], frame_delta[k] = z, delta
-        n_fallback = sum(r.fallback for r in steps)
-        return n_fallback, steps, segments, seg_delta, seg_t, frames, frame_delta, cost
+            for b, res in enumerate(results):
+                steps[b].append(res)
+                if not res.fallback:
+                    costs[b] += float(res.costs[res.best_index])
+                # Follow the chosen candidate for one frame: its samples in [t0, t0 + dt_f) and
+                # the end state at t0 + dt_f, in one interpolation.
+                seg = res.trajectory.sample(np.append(t_seg, t0 + dt_f))
+                segments[b].append(seg.states[:-1])
+                seg_delta[b].append(seg.delta_rad[:-1])
+                zs[b], deltas[b] = seg.states[-1], float(seg.delta_rad[-1])
+                frames[b, k], frame_delta[b, k] = zs[b], deltas[b]
+        return [(sum(r.fallback for r in steps[b]), steps[b], segments[b], seg_delta[b], list(seg_t), frames[b],
+                 frame_delta[b], float(costs[b])) for b in range(n_b)]
 
     def _stop_is_clear(self, start: np.ndarray, delta_rad: float, fields: np.ndarray, times: np.ndarray,
                        horizon_s: float) -> bool:
