@@ -345,9 +345,10 @@ class TemporalDriver(_PredictingDriver):
         ego_s = obs.route.project(np.array([ego.x_m, ego.y_m])).s_m
         ref = ReferencePath(path, self.dwa.config.path_spacing_m)
         with _Timer(self.stats, "overtake"):
+            pred = np.zeros((0,) + self.grid.shape, np.float32) if pred_grids is None else pred_grids
             view = overtake.lane_view(
-                ref, past_grids, past_times_s, np.zeros((0,) + self.grid.shape, np.float32) if pred_grids is None
-                else pred_grids, spec=self.grid, limits=self.limits, config=cfg.overtake,
+                ref, past_grids, past_times_s, pred, (np.arange(len(pred)) + 1) * self.predictor.frame_dt_s,
+                spec=self.grid, limits=self.limits, config=cfg.overtake,
                 seen=self._scan_coverage(obs.scan), ego_s_m=ego_s, ego_speed_mps=ego.v_mps,
                 route_left_m=obs.route.length_m - ego_s,
                 occupied_threshold=self.dwa.config.occupied_threshold,

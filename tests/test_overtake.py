@@ -33,7 +33,8 @@ def box(grid: np.ndarray, x0: float, x1: float, y0: float, y1: float) -> np.ndar
 def view_of(observed, predicted=None, *, times=(-2.0, 0.0), ego_s=100.0, route_left=500.0, path=STRAIGHT,
             seen=None):
     pred = np.zeros((0,) + SPEC.shape, np.float32) if predicted is None else np.asarray(predicted)
-    return ot.lane_view(path, np.asarray(observed), np.asarray(times), pred, spec=SPEC, limits=LIM, config=CFG,
+    return ot.lane_view(path, np.asarray(observed), np.asarray(times), pred, (np.arange(len(pred)) + 1) * 0.5,
+                        spec=SPEC, limits=LIM, config=CFG,
                         seen=seen, ego_s_m=ego_s, ego_speed_mps=4.0, route_left_m=route_left, occupied_threshold=0.5,
                         predicted_threshold=0.3)
 
@@ -85,10 +86,15 @@ def test_the_leader_its_speed_and_the_free_passing_lane():
     v2 = view_of([old, onc])
     assert v2.free_ahead_m == pytest.approx(33.0 - FRONT, abs=0.9)
     assert v2.blocked_ahead_m == pytest.approx(33.0 - REAR, abs=0.9)
-    # ... and so does a prediction of one, in any frame
+    # ... and so does a prediction of one, in a frame of the first predicted_horizon_s (1 s) ...
     pred = np.stack([empty(), box(empty(), 8.0, 12.5, 2.4, 4.6)])
     v3 = view_of([old, new], pred)
     assert v3.blocked_ahead_m == pytest.approx(8.0 - REAR, abs=0.9)
+    # ... but not in a later one, nor the leader's edge predicted one sample into the lane
+    assert view_of([old, new], np.stack([empty(), empty(), pred[1]])).blocked_ahead_m > 50.0
+    assert CFG.lane_offset_m + ot.PASSING_LANE_SAMPLES_M[0] == pytest.approx(2.6)  # the inner sample
+    askew = box(empty(), 8.0, 30.0, -1.1, 2.8)  # reaches the inner sample only
+    assert view_of([old, new], np.stack([askew])).blocked_ahead_m > 50.0
     # where the scan saw nothing of the passing lane beyond 30 m, it is not free beyond: no start
     # on what is unseen
     v4 = view_of([old, new], seen=lambda xy: xy[:, 0] < 30.0)
@@ -256,17 +262,18 @@ def road(oncoming_at: tuple[float, float] | None = None):
     return b.build(main.lane_route(0, s1_m=300.0), EGO_SPEED_MPS, episode_s=60.0)
 
 
-def drive(scenario, ticks):
-    """Closed loop with the causal oracle (what is in view, carried on at constant velocity)
-    and the pass on: (log arrays, phases per tick, driver)."""
+def drive(scenario, ticks, builder: str = "oracle_cv"):
+    """Closed loop with the pass on, by default with the causal oracle (what is in view, carried
+    on at constant velocity): (log arrays, phases per tick, driver)."""
     from observenet.data.generate import perception_ray_region
-    from observenet.drivers import oracle_driver
+    from observenet.drivers import const_vel_driver, oracle_driver
     from observenet.perception import PerceptionConfig
     from sim_pybullet.lidar import LidarConfig
     from sim_pybullet.runner import run_episode
     from observenet.control import NMPCConfig
 
-    driver = oracle_driver(causal=True, temporal=TemporalConfig(overtake=CFG), nmpc=NMPCConfig(max_solve_time_s=None))
+    build = {"oracle_cv": lambda **kw: oracle_driver(causal=True, **kw), "const_vel": const_vel_driver}[builder]
+    driver = build(temporal=TemporalConfig(overtake=CFG), nmpc=NMPCConfig(max_solve_time_s=None))
     with scenario as sc:
         log = run_episode(sc, driver, lidar_config=LidarConfig(region=perception_ray_region(PerceptionConfig())),
                           lidar_rng=np.random.default_rng(0), max_ticks=ticks)
@@ -281,8 +288,11 @@ def first(phases, name) -> int:
 
 
 @pytest.mark.slow
-def test_the_ego_passes_a_slow_leader_on_an_empty_road_and_returns_to_its_lane():
-    log, arr, phases, driver = drive(road(), 300)
+@pytest.mark.parametrize("builder", ["oracle_cv", "const_vel"])
+def test_the_ego_passes_a_slow_leader_on_an_empty_road_and_returns_to_its_lane(builder):
+    # const_vel: its extrapolation of the leader drifts into the passing lane as the ego pulls
+    # out; counted, it aborts every pass on this road
+    log, arr, phases, driver = drive(road(), 300, builder)
     assert log.collisions == 0
     order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
     assert order[:5] == ["following", "pulling_out", "passing", "returning", "following"], order

@@ -11,10 +11,12 @@ arc length from the ego's rear axle (positive ahead), a lateral offset is positi
   ego's front in the newest observed frame; its speed is how far that station moved between the
   oldest and the newest observed frame (both in the ego frame at t, where static things stay put);
 - the passing lane (``lane_offset_m`` left of the route): a station is *blocked* where it is
-  occupied in the newest observed frame or in any predicted frame, and *hidden* where a car
-  could be there unseen: outside the grid, or where no lidar ray of this scan ran through the
-  cars' height band (``seen_points``: beyond the 50 m range, in the side wedges the perception
-  drops, or in the shadow of a car; two adjacent lateral samples hidden: a car's width).
+  occupied in the newest observed frame, or a car's width of it (two adjacent lateral samples)
+  in a predicted frame of the first ``predicted_horizon_s`` (one predicted sample is the
+  leader's edge extrapolated askew, not a car), and *hidden* where a car could be there
+  unseen: outside the grid, or where no lidar ray of this scan ran through the cars' height
+  band (``seen_points``: beyond the 50 m range, in the side wedges the perception drops, or in
+  the shadow of a car; again two adjacent lateral samples).
 
 ``decide`` runs the phases (``PHASES``)::
 
@@ -99,6 +101,10 @@ class OvertakeConfig:
     urgent_return_gap_m: float = 1.0  # the return gap when a car comes in the passing lane
     lane_change_s: float = 2.5  # each of the two lane changes, in pass_duration_s
     in_lane_tolerance_m: float = 0.5
+    # The predicted frames the passing lane is judged on: an oncoming car the lidar shows at 50 m
+    # is within clear_ahead_m in them; later ones carry the predictor's drift (constant velocity
+    # moves the leader's cells sideways when the pull-out shows its flank).
+    predicted_horizon_s: float = 1.0
     unseen_speed_mps: float | None = None
 
     def __post_init__(self) -> None:
@@ -108,7 +114,7 @@ class OvertakeConfig:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number > 0, got {value!r}")
         for name in ("min_speed_gain_mps", "return_gap_m", "retry_after_s", "min_follow_s", "settle_speed_mps",
-                     "urgent_return_gap_m"):
+                     "urgent_return_gap_m", "predicted_horizon_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number >= 0, got {value!r}")
@@ -226,21 +232,23 @@ def seen_points(points_xy: np.ndarray, ranges_m: np.ndarray, elevation_rad: np.n
     return covered & kept
 
 
-def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predicted: np.ndarray, *,
-              spec: GridSpec, limits: VehicleLimits, config: OvertakeConfig,
+def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predicted: np.ndarray,
+              predicted_times_s, *, spec: GridSpec, limits: VehicleLimits, config: OvertakeConfig,
               seen: Callable[[np.ndarray], np.ndarray] | None, ego_s_m: float, ego_speed_mps: float,
               route_left_m: float, occupied_threshold: float, predicted_threshold: float) -> LaneView:
     """The ``LaneView`` of one tick.
 
     path: the route in the ego frame at t. observed: (P, H, W) the memory's grids, oldest first,
     in the ego frame at t, at ``observed_times_s`` (P,); predicted: (K, H, W) the predictor's
-    grids (K = 0 allowed), occupied above ``predicted_threshold`` (the observed ones above
+    grids (K = 0 allowed) at ``predicted_times_s`` (K,) after t, occupied above
+    ``predicted_threshold`` (the observed ones above
     ``occupied_threshold``). seen: points (N, 2) -> (N,) whether the current scan would have
     shown a car there (``seen_points``); None: every point of the grid. ego_s_m,
     ego_speed_mps, route_left_m: see ``LaneView``."""
     cfg = config
     obs = np.asarray(observed)
     pred = np.asarray(predicted).reshape((-1,) + spec.shape)
+    pred = pred[np.asarray(predicted_times_s, np.float64).reshape(-1) <= cfg.predicted_horizon_s + 1e-9]
     t_obs = np.asarray(observed_times_s, np.float64).reshape(-1)
     origin = np.zeros(2)
     s0 = path.project(origin).s_m
@@ -265,7 +273,6 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
     occ_new = occupied(obs[-1:], occupied_threshold)[0]
     occ_old = occupied(obs[:1], occupied_threshold)[0]
     occ_pred = occupied(pred, predicted_threshold).any(axis=0) if len(pred) else np.zeros_like(occ_new)
-    blocked = occ_new | occ_pred
 
     # The leader: its rear now, and where it was in the oldest frame (within the distance the
     # fastest car covers over the memory, behind it).
@@ -283,11 +290,14 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
             if near.any():
                 speed = (r_new - float(stations[np.argmax(near)])) / dt
 
-    blocked_pass = blocked[:, n_own:].any(axis=1)
+    def car_wide(mask: np.ndarray) -> np.ndarray:  # (S, L) -> (S,): two adjacent lateral samples
+        return (mask[:, 1:] & mask[:, :-1]).any(axis=1)
+
+    blocked_pass = occ_new[:, n_own:].any(axis=1) | car_wide(occ_pred[:, n_own:])
     hid = ~inside.reshape(n_s, -1)[:, n_own:]
     if seen is not None:
         hid |= ~np.asarray(seen(pass_pts.reshape(-1, 2)), bool).reshape(n_s, -1)
-    hidden_pass = (hid[:, 1:] & hid[:, :-1]).any(axis=1)
+    hidden_pass = car_wide(hid)
     cap = float(stations[-1])
 
     def first_from(mask: np.ndarray, r_from: float) -> float:
