@@ -211,11 +211,10 @@ def test_datamodule_rejects_bad_values(kwargs, match):
 
 @pytest.mark.parametrize("override, match", [
     ("n_samples=0", "n_samples=0"),
-    # each a separate CLI start (~8 s of imports): one in the default suite
-    pytest.param("scenarios=[nope]", "nope.*valid: overtake", marks=pytest.mark.slow),
-    pytest.param("grid.resolution_m=0", r"grid\.resolution_m=0: must be > 0 m", marks=pytest.mark.slow),
-    pytest.param("workers=0", "workers=0", marks=pytest.mark.slow),
-    pytest.param("n_samples=abc", "n_samples", marks=pytest.mark.slow),
+    ("scenarios=[nope]", "nope.*valid: overtake"),
+    ("grid.resolution_m=0", r"grid\.resolution_m=0: must be > 0 m"),
+    ("workers=0", "workers=0"),
+    ("n_samples=abc", "n_samples"),
 ])
 def test_generate_cli_bad_input(override, match, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "observenet.data.generate", override, f"out_dir={tmp_path}"],
@@ -234,7 +233,7 @@ def test_inspect_cli(dataset, tmp_path):
     assert out.stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("scenario, seed", [("multi_vehicle", 0), pytest.param("overtake", 1, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("scenario, seed", [("multi_vehicle", 0), ("overtake", 1)])
 def test_ray_culling_changes_no_grid(scenario, seed):
     """The culled lidar of the generation (noise 0) casts about half the rays, its kept rays
     report bit-identical hits, no skipped ray's hit passes the perception filters, and the
