@@ -148,8 +148,9 @@ def test_the_command_line_writes_the_table_and_rejects_bad_input(tmp_path):
     r = run_cli("scenario=overtake", "drivers=[dwa]", "seeds=1", "max_ticks=10", f"out_dir={tmp_path}")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| overtake" in (tmp_path / "results.md").read_text()
-    r = run_cli("drivers=[observenet]", f"out_dir={tmp_path / 'b'}")
-    assert r.returncode == 2 and "ckpt=None" in r.stderr and "checkpoint" in r.stderr
+    # without ckpt ObserveNet drives the default shipped model; an unknown name lists the shipped ones
+    r = run_cli("drivers=[observenet]", "ckpt=no_such_model", f"out_dir={tmp_path / 'b'}")
+    assert r.returncode == 2 and "no shipped model named 'no_such_model'" in r.stderr and "h5s" in r.stderr
     r = run_cli("seeds=abc", f"out_dir={tmp_path / 'c'}")
     assert r.returncode != 0 and "seeds" in r.stderr
 

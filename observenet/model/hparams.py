@@ -22,8 +22,8 @@ class ModelConfig:
     grid_loss: str = "bce"  # mse (the paper's) | bce | focal
     pos_weight: float = 1.0  # weight of occupied cells in bce / focal
     focal_gamma: float = 2.0
-    moving_weight: float = 20.0  # extra grid-loss weight of the moving-object layer's cells at 1 s
-    moving_weight_exponent: float = 0.5  # ... times (t_k / 1 s)^exponent at future step t_k
+    moving_weight: float = 14.0  # extra grid-loss weight of the moving-object layer's cells at 1 s
+    moving_weight_exponent: float = 1.0  # ... times (t_k / 1 s)^exponent at future step t_k
     state_loss_weight: float = 1.0
     lr: float = 5.0e-4  # Adam's peak lr (the paper: 3e-4, constant)
     weight_decay: float = 0.0
