@@ -451,9 +451,10 @@ class DWAPlanner:
         ``paths[b]``, all against the same fields at the same time with the same options.
 
         Returns the B results that B ``plan_in_time`` calls return, candidate for candidate: the
-        candidates of all starts go through every step together (a call on ~100 candidates is
-        mostly numpy's per-operation overhead), and only the path lookups and the choice run per
-        start. The temporal planner steps its alternative chains this way.
+        candidates of all starts go through every step together (a call on ~100 candidates spends
+        about half its time on numpy's per-operation overhead, paid once per batch), one path
+        lookup runs per distinct path, and the choice per start. The temporal planner steps its
+        alternative chains this way.
         """
         if fallback not in ("brake", "latest"):
             raise ValueError(f"fallback must be 'brake' or 'latest', got {fallback!r}")
@@ -474,6 +475,9 @@ class DWAPlanner:
         if (ft[1:] <= ft[:-1]).any() or not np.isfinite(ft).all():
             raise ValueError("frame_times_s must be finite and strictly increasing")
         paths = [p if isinstance(p, ReferencePath) else ReferencePath(p, cfg.path_spacing_m) for p in paths]
+        # the starts on each distinct path (the starts of a temporal step share theirs)
+        by_path = [(path, [b for b, p in enumerate(paths) if p is path])
+                   for path in {id(p): p for p in paths}.values()]
         # Scalar clamps in plain Python (np.clip on a scalar costs ~5 us); NaN steering -> 0,
         # +-inf -> the limit, as np.clip(np.nan_to_num(.)) would.
         delta0 = [0.0 if math.isnan(float(d)) else min(max(float(d), -lim.max_steer_rad), lim.max_steer_rad)
@@ -500,11 +504,11 @@ class DWAPlanner:
         else:
             n_check = min(max(int(round(check_time_s / cfg.dt_s)), 1), clear_t.shape[1])
             feasible = clear_t[:, :n_check].min(axis=1) >= margin
-        terms, lateral = self._cost_terms(starts, counts, d0, samples, states_, paths, v_pref, min_clear,
+        terms, lateral = self._cost_terms(starts, counts, d0, samples, states_, by_path, v_pref, min_clear,
                                           t0_s, prior)
         late = min_clear < margin  # meets an obstacle (only used with check_time_s)
         if cfg.road_right_m is not None or cfg.road_left_m is not None:
-            off = self._off_road(paths, starts, group, lateral)  # (S, checked steps), like a contact
+            off = self._off_road(paths, by_path, starts, group, lateral)  # (S, checked steps), like a contact
             if check_time_s is None:
                 feasible = feasible & ~off.any(axis=1)
             else:
@@ -657,10 +661,11 @@ class DWAPlanner:
         d = sample_fields_px(fields, u, v, i0, i1, w)  # (D, S, T)
         return np.minimum.reduce(d, axis=0) - self.disc_radius_m
 
-    def _off_road(self, paths: list[ReferencePath], starts: np.ndarray, group: np.ndarray,
+    def _off_road(self, paths: list[ReferencePath], by_path: list, starts: np.ndarray, group: np.ndarray,
                   lateral: np.ndarray) -> np.ndarray:
         """(S, steps) True where the body is beyond a kerb at a path-cost step (``lateral``: the
-        signed offsets there; candidate i starts at ``starts[group[i]]`` on ``paths[group[i]]``).
+        signed offsets there; candidate i starts at ``starts[group[i]]`` on ``paths[group[i]]``;
+        ``by_path``: each distinct path with the indices of its starts).
         A start within reach of a kerb or beyond it moves that kerb out
         to the start, less ``escape_tolerance_m`` and less the excursion a forward turn back
         needs, ``R_min (1 - cos psi)`` for a heading ``psi`` outward from the path's direction:
@@ -670,8 +675,7 @@ class DWAPlanner:
         hw = 0.5 * lim.width_m
         r_min = lim.wheelbase_m / math.tan(lim.max_steer_rad)
         lat = np.empty(len(starts))  # each start's signed offset from its path
-        for path in {id(p): p for p in paths}.values():
-            mine = [b for b, p in enumerate(paths) if p is path]
+        for path, mine in by_path:
             lat[mine] = path.distance(starts[mine, :2], signed=True)
         right, left = [], []  # each start's kerb lines for the body's edges
         for path, start, lat0 in zip(paths, starts, lat.tolist()):
@@ -698,17 +702,16 @@ class DWAPlanner:
         return off
 
     def _cost_terms(self, starts: np.ndarray, counts: np.ndarray, delta0: np.ndarray, samples: np.ndarray,
-                    states: np.ndarray, paths: list[ReferencePath], v_pref: float, min_clear: np.ndarray,
+                    states: np.ndarray, by_path: list, v_pref: float, min_clear: np.ndarray,
                     t0_s: float, prior: StatePrior | None) -> tuple[dict, np.ndarray]:
         """Each candidate's unweighted cost terms, (S,) each, and its signed path offsets at the
         path-cost steps (S, steps). The candidates come in groups of ``counts[b]``, from
-        ``starts[b]`` on ``paths[b]``; delta0 (S,) is each one's starting steering."""
+        ``starts[b]``; ``by_path``: each distinct path with the indices of its starts; delta0
+        (S,) is each one's starting steering."""
         cfg = self.config
         n_t = states.shape[1] - 1
         idx = self._path_idx
         bounds = np.concatenate([[0], np.cumsum(counts)])
-        # One pass per distinct path (the starts of a temporal step share theirs).
-        by_path = [(path, [b for b, p in enumerate(paths) if p is path]) for path in {id(p): p for p in paths}.values()]
         s0 = np.empty(len(starts))
         for path, mine in by_path:
             s0[mine] = path.arc_lengths(starts[mine, :2])
@@ -718,10 +721,11 @@ class DWAPlanner:
         lateral = np.empty((len(samples), len(idx)))
         goal = np.empty((len(samples), 2))
         for path, mine in by_path:
-            rows = np.concatenate([np.arange(bounds[b], bounds[b + 1]) for b in mine]) if len(mine) < len(paths) \
+            rows = np.concatenate([np.arange(bounds[b], bounds[b + 1]) for b in mine]) if len(by_path) > 1 \
                 else slice(None)
-            lateral[rows] = path.distance_grouped(states[rows][:, idx, :2], counts[mine], s0[mine] - 2 * cfg.path_spacing_m,
-                                                  s0[mine] + reach[mine], signed=True)
+            lateral[rows] = path.distance_grouped(states[rows][:, idx, :2], counts[mine],
+                                                  s0[mine] - 2 * cfg.path_spacing_m, s0[mine] + reach[mine],
+                                                  signed=True)
             goal[rows] = np.repeat(path.point_at(s0[mine] + cfg.lookahead_m).reshape(-1, 2), counts[mine], axis=0)
         d_path = np.abs(lateral)
         end = states[:, -1, :2]
