@@ -206,11 +206,13 @@ class _ClosedLoopDriver:
             self.stats.counters["nmpc_fallbacks"] += 1
         return result.command
 
-    def plain_dwa(self, obs, grid: np.ndarray, path: np.ndarray) -> tuple[Trajectory, np.ndarray]:
-        """DWA on ``grid``: (the chosen trajectory, the (S, T+1, 4) candidates)."""
+    def plain_dwa(self, obs, grid: np.ndarray, path: np.ndarray,
+                  left_kerb_m: float | None = None) -> tuple[Trajectory, np.ndarray]:
+        """DWA on ``grid`` (``left_kerb_m``: ``DWAPlanner.plan``'s): (the chosen trajectory, the
+        (S, T+1, 4) candidates)."""
         with _Timer(self.stats, "dwa"):
             res = self.dwa.plan(obs.ego.v_mps, grid, path, delta_rad=obs.steering_rad,
-                                target_speed_mps=obs.ref_speed_mps)
+                                target_speed_mps=obs.ref_speed_mps, left_kerb_m=left_kerb_m)
         if res.fallback:
             self.stats.counters["planner_fallbacks"] += 1
         return res.trajectory, res.candidates
@@ -282,7 +284,7 @@ class _PredictingDriver(_ClosedLoopDriver):
         memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
         if memory is None:  # history not full yet: plain DWA
             self.stats.counters["warmup_ticks"] += 1
-            plan, candidates = self.plain_dwa(obs, grid, path)
+            plan, candidates = self.plain_dwa(obs, grid, path, self._left_kerb_m())
             return self.track(obs, plan), TickDiagnostics(grid, path, candidates, plan, None, "warmup",
                                                           pass_phase=self._idle_pass_phase())
         with _Timer(self.stats, "predict"):
@@ -294,6 +296,10 @@ class _PredictingDriver(_ClosedLoopDriver):
     def _idle_pass_phase(self) -> str:
         """The pass phase of a warm-up tick ("" for a driver without the pass decision)."""
         return ""
+
+    def _left_kerb_m(self) -> float | None:
+        """The pass decision's left kerb for this tick (``overtake.left_kerb_m``); None without one."""
+        return None
 
     def _plan(self, obs, memory: AugmentedMemory, path: np.ndarray, prediction: Prediction
               ) -> tuple[Trajectory, np.ndarray | None, str, overtake.LaneView | None]:
@@ -336,6 +342,10 @@ class TemporalDriver(_PredictingDriver):
 
     def _idle_pass_phase(self) -> str:
         return self.pass_state.phase if self.temporal.config.overtake.enabled else ""
+
+    def _left_kerb_m(self) -> float | None:
+        cfg = self.temporal.config.overtake
+        return overtake.left_kerb_m(self.pass_state, cfg) if cfg.enabled else None
 
     def _decide_pass(self, obs, path: np.ndarray, past_grids: np.ndarray, past_times_s: np.ndarray,
                      pred_grids) -> tuple[ReferencePath | np.ndarray, float, overtake.LaneView]:
@@ -391,7 +401,7 @@ class TemporalDriver(_PredictingDriver):
             res = self.temporal.plan(pred_grids, reference, frame_dt_s, state=start, delta_rad=obs.steering_rad,
                                      past_grids=past_grids, past_states=past_states,
                                      past_times_s=times - obs.t_s, predicted_states=pred_states,
-                                     target_speed_mps=target_speed)
+                                     target_speed_mps=target_speed, left_kerb_m=self._left_kerb_m())
         self.stats.counters["planner_fallbacks"] += int(res.n_fallback)
         candidates = res.steps[0].candidates if res.steps else None
         desired = res.desired

@@ -376,7 +376,7 @@ def test_evaluate_cli_exits_2_on_a_bad_value_without_episodes(tmp_path):
 
 @pytest.mark.parametrize("args,msg", [
     (["shard_index=2", "num_shards=2"], "shard_index=2: must be an integer in [0, num_shards=2)"),
-    (["num_shards=0"], "num_shards=0: must be an integer >= 1"),
+    pytest.param(["num_shards=0"], "num_shards=0: must be an integer >= 1", marks=pytest.mark.slow),
 ], ids=["shard_index=2", "num_shards=0"])
 def test_generate_cli_exits_2_on_a_bad_fan_out(args, msg, tmp_path):
     out = tmp_path / "ds"

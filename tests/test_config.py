@@ -97,6 +97,7 @@ def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=60)
 
 
+@pytest.mark.slow
 def test_cli_unknown_scenario_exits_non_zero_listing_choices(tmp_path):
     res = _cli(["scenario=nope"], tmp_path)
     out = res.stdout + res.stderr

@@ -56,6 +56,7 @@ def test_dataset_meta_and_counts(dataset):
     assert moving.sum() > 0, "the other car's hits are labelled as moving"
 
 
+@pytest.mark.slow
 def test_generation_is_deterministic_and_resumable(dataset, tmp_path):
     again = tmp_path / "again"
     generate(SPEC, again, workers=2, progress=False)  # a process pool gives the same bytes
@@ -131,6 +132,7 @@ def test_windows_stay_inside_episodes_in_the_anchor_frame(dataset):
         assert e.start <= t - 2 * stride and t + k * stride < e.start + e.length
 
 
+@pytest.mark.slow
 def test_precomputed_windows_equal_the_computed_ones_and_resume(dataset, monkeypatch, tmp_path):
     from observenet.data.windows import WindowSpec, build_windows, window_cache_dir
 
@@ -210,11 +212,11 @@ def test_datamodule_rejects_bad_values(kwargs, match):
 
 
 @pytest.mark.parametrize("override, match", [
-    ("n_samples=0", "n_samples=0"),
+    pytest.param("n_samples=0", "n_samples=0", marks=pytest.mark.slow),
     ("scenarios=[nope]", "nope.*valid: overtake"),
-    ("grid.resolution_m=0", r"grid\.resolution_m=0: must be > 0 m"),
-    ("workers=0", "workers=0"),
-    ("n_samples=abc", "n_samples"),
+    pytest.param("grid.resolution_m=0", r"grid\.resolution_m=0: must be > 0 m", marks=pytest.mark.slow),
+    pytest.param("workers=0", "workers=0", marks=pytest.mark.slow),
+    pytest.param("n_samples=abc", "n_samples", marks=pytest.mark.slow),
 ])
 def test_generate_cli_bad_input(override, match, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "observenet.data.generate", override, f"out_dir={tmp_path}"],
@@ -224,6 +226,7 @@ def test_generate_cli_bad_input(override, match, tmp_path):
     assert re.search(match, proc.stderr), proc.stderr
 
 
+@pytest.mark.slow
 def test_inspect_cli(dataset, tmp_path):
     out = tmp_path / "m.png"
     proc = subprocess.run([sys.executable, "-m", "observenet.data.inspect", str(dataset), "--out", str(out)],
@@ -233,7 +236,7 @@ def test_inspect_cli(dataset, tmp_path):
     assert out.stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("scenario, seed", [("multi_vehicle", 0), ("overtake", 1)])
+@pytest.mark.parametrize("scenario, seed", [("multi_vehicle", 0), pytest.param("overtake", 1, marks=pytest.mark.slow)])
 def test_ray_culling_changes_no_grid(scenario, seed):
     """The culled lidar of the generation (noise 0) casts about half the rays, its kept rays
     report bit-identical hits, no skipped ray's hit passes the perception filters, and the

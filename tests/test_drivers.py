@@ -110,7 +110,8 @@ def test_observenet_driver_runs_the_whole_pipeline_with_an_untrained_network():
     assert_commands_within_limits(a, driver)
 
 
-@pytest.mark.parametrize("flow, backend", [(None, "torch"), ("dis", "torch"), (None, "onnxruntime")])
+@pytest.mark.parametrize("flow, backend", [(None, "torch"), ("dis", "torch"),
+                                           pytest.param(None, "onnxruntime", marks=pytest.mark.slow)])
 def test_observenet_driver_passes_its_prior_flow_and_backend_to_predict(flow, backend):
     module = ObserveNetModule(horizon_s=2.0)
     calls, real = [], module.predict

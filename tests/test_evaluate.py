@@ -54,6 +54,7 @@ def test_two_episode_evaluation_writes_every_report_file(tmp_path):
     assert evaluate(spec, progress=False)["rows"] == []
 
 
+@pytest.mark.slow
 def test_an_interrupted_evaluation_runs_only_the_missing_episodes(tmp_path):
     spec = EvalSpec(scenarios=("overtake",), drivers=("dwa",), seeds=1, out_dir=str(tmp_path), max_ticks=10)
     evaluate(spec, progress=False)
@@ -91,6 +92,7 @@ def test_a_failing_episode_is_recorded_and_the_rest_runs(tmp_path, monkeypatch):
     assert "reference" in (tmp_path / "results.md").read_text()
 
 
+@pytest.mark.slow
 def test_the_same_seed_gives_the_same_metrics(tmp_path):
     def once(d):
         evaluate(EvalSpec(scenarios=("side_cutoff_left",), drivers=("dwa",), seeds=1, out_dir=str(d),
@@ -155,6 +157,7 @@ def test_the_command_line_writes_the_table_and_rejects_bad_input(tmp_path):
     assert r.returncode != 0 and "seeds" in r.stderr
 
 
+@pytest.mark.slow
 def test_training_ends_with_the_closed_loop_table(tiny_dataset, tmp_path):
     result = train(tiny_cfg(tiny_dataset, tmp_path, "trainer.max_epochs=1", "trainer.limit_train_batches=2",
                             "trainer.limit_val_batches=1", "run_test=false", "closed_loop.enabled=true",

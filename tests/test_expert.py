@@ -40,12 +40,14 @@ def test_completes_without_collision(name, seed):
     assert log.end_reason == "route_completed", (log.end_reason, log.completion)
 
 
+@pytest.mark.slow
 def test_rear_passby_widens_the_gap():
     # The reference driver lets the passer by at ~0.4 m (test_scenarios); the expert makes room.
     for seed in (0, 1):
         assert _episode("rear_passby", seed).min_gap_m > 0.8
 
 
+@pytest.mark.slow
 def test_commands_within_vehicle_limits():
     p = VehicleParams()
     for name, seed in CASES:

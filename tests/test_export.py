@@ -57,7 +57,8 @@ def test_export_form_is_the_forward_rearranged(variant):
         torch.testing.assert_close(got[1], states, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("variant", ["default", "gru", "next_state_only"])
+@pytest.mark.parametrize("variant", ["default", pytest.param("gru", marks=pytest.mark.slow),
+                                     pytest.param("next_state_only", marks=pytest.mark.slow)])
 def test_onnx_runtime_forward_is_the_forward(variant):
     net = perturbed_net(variant)
     args = inputs(net)

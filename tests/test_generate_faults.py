@@ -91,15 +91,31 @@ def _group_gone(pgid: int, timeout_s: float = 5.0) -> bool:
     return False
 
 
+def _wait_for_pool(proc: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    """Returns once ``proc`` has pool workers (or has ended, or ``timeout_s`` passed)."""
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        if len(_live_members(proc.pid)) > 1:
+            return
+        time.sleep(0.05)
+
+
 def _kill_and_resume(out: Path, ref: Path, *, workers: int, kills: int, seed: int,
                      window_s: tuple[float, float], main_only: bool = False) -> list[int]:
+    """Runs the CLI ``kills`` times, each killed after a seeded delay drawn from ``window_s``
+    (``main_only``: the delay counts from the moment its pool workers run, so that the kill
+    lands inside a running pool however long the start takes on a loaded host), then once to
+    the end; returns the complete shard count after each kill."""
     rng = np.random.default_rng(seed)
     progress, pool_hit = [], []
     for _ in range(kills):
         proc = subprocess.Popen(_cli(out, workers), start_new_session=True,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        delay_s = float(rng.uniform(*window_s))
+        if main_only:
+            _wait_for_pool(proc)
         try:
-            proc.wait(timeout=float(rng.uniform(*window_s)))
+            proc.wait(timeout=delay_s)
         except subprocess.TimeoutExpired:
             if main_only:  # only the main process: its pool workers must die with it
                 pool_hit.append(len(_live_members(proc.pid)) > 1)
@@ -122,7 +138,7 @@ def _kill_and_resume(out: Path, ref: Path, *, workers: int, kills: int, seed: in
     assert not [p.name for p in out.iterdir() if p.is_dir() and not SHARD_DIR.fullmatch(p.name)], \
         "a .partial or .stale shard directory was left behind"
     if main_only:
-        assert any(pool_hit), "no kill hit a running pool: widen the window"
+        assert any(pool_hit), "no kill hit a running pool"
     return progress
 
 
@@ -141,7 +157,7 @@ def test_sigkill_with_a_process_pool(reference, tmp_path):
     workers must not outlive it (they would go on writing shards the re-run writes too)."""
     out = tmp_path / "ds"
     _kill_and_resume(out / "group", reference, workers=2, kills=6, seed=2, window_s=(1.5, 5.0))
-    _kill_and_resume(out / "main", reference, workers=2, kills=6, seed=3, window_s=(1.5, 5.0), main_only=True)
+    _kill_and_resume(out / "main", reference, workers=2, kills=6, seed=3, window_s=(0.0, 3.0), main_only=True)
 
 
 def test_kill_between_the_renames_of_a_rebuild(reference, tmp_path):

@@ -229,6 +229,15 @@ def test_overtake_settings_are_checked_and_named():
         temporal_config({"overtake": {"slow_ratio": 1.5}})
     with pytest.raises(ValueError, match="unseen_speed_mps"):
         ot.OvertakeConfig(unseen_speed_mps=-1.0)
+    with pytest.raises(ValueError, match="lane_keep_overhang_m"):
+        ot.OvertakeConfig(lane_keep_overhang_m=math.nan)
+
+
+def test_the_lane_keeping_kerb_holds_outside_the_two_phases_that_use_the_passing_lane():
+    keep = replace(CFG, lane_keep_overhang_m=0.25)
+    kerbs = {p: ot.left_kerb_m(ot.PassState(phase=p), keep) for p in ot.PHASES}
+    assert kerbs == {"following": 2.0, "pulling_out": None, "passing": None, "returning": 2.0, "aborted": 2.0}
+    assert all(ot.left_kerb_m(ot.PassState(phase=p), CFG) is None for p in ot.PHASES)  # off by default
 
 
 # -- closed loop: the roads of the issue --------------------------------------------------------
@@ -239,11 +248,11 @@ ONCOMING_SPEED_MPS = 10.0
 LEADER_GAP_M = 20.0
 
 
-def road(oncoming_at: tuple[float, float] | None = None):
+def road(oncoming_at: tuple[float, float] | None = None, leader_from_mps: float = EGO_SPEED_MPS):
     """A straight two-lane road without scenery: the ego at 10 m/s and a leader 20 m ahead that
-    slows from 10 to 4 m/s at 1 m/s^2, so that the ego settles behind it (a leader met at 6 m/s
-    closing speed is swerved around by the planner's own shifted paths, pass decision or not);
-    with ``oncoming_at=(t_s, x_m)`` an oncoming car at 10 m/s that is at road station x_m at t_s."""
+    slows from ``leader_from_mps`` to 4 m/s at 1 m/s^2, so that the ego settles behind it (the
+    start rule wants the ego following, not closing in at speed); with ``oncoming_at=(t_s,
+    x_m)`` an oncoming car at 10 m/s that is at road station x_m at t_s."""
     from sim_pybullet.layout import Road
     from sim_pybullet.scenarios.base import EGO_START_S_M, ScenarioBuilder
     from sim_pybullet.scenarios.encounters import oncoming
@@ -253,7 +262,7 @@ def road(oncoming_at: tuple[float, float] | None = None):
     main = Road("main", (0.0, 0.0), 0.0, 420.0)
     b.layout.roads.append(main)
     b.add_agent("lead", main.lane_route(0, s0_m=EGO_START_S_M + LEADER_GAP_M),
-                SpeedProfile.ramp(EGO_SPEED_MPS, LEADER_SPEED_MPS, 1.0))
+                SpeedProfile.ramp(leader_from_mps, LEADER_SPEED_MPS, 1.0))
     if oncoming_at is not None:
         t_a, x_a = oncoming_at
         k = ONCOMING_SPEED_MPS / EGO_SPEED_MPS  # its position: meet + 5 + v (t_meet - t)
@@ -262,7 +271,7 @@ def road(oncoming_at: tuple[float, float] | None = None):
     return b.build(main.lane_route(0, s1_m=300.0), EGO_SPEED_MPS, episode_s=60.0)
 
 
-def drive(scenario, ticks, builder: str = "oracle_cv"):
+def drive(scenario, ticks, builder: str = "oracle_cv", cfg: ot.OvertakeConfig = CFG):
     """Closed loop with the pass on, by default with the causal oracle (what is in view, carried
     on at constant velocity): (log arrays, phases per tick, driver)."""
     from observenet.data.generate import perception_ray_region
@@ -273,7 +282,7 @@ def drive(scenario, ticks, builder: str = "oracle_cv"):
     from observenet.control import NMPCConfig
 
     build = {"oracle_cv": lambda **kw: oracle_driver(causal=True, **kw), "const_vel": const_vel_driver}[builder]
-    driver = build(temporal=TemporalConfig(overtake=CFG), nmpc=NMPCConfig(max_solve_time_s=None))
+    driver = build(temporal=TemporalConfig(overtake=cfg), nmpc=NMPCConfig(max_solve_time_s=None))
     with scenario as sc:
         log = run_episode(sc, driver, lidar_config=LidarConfig(region=perception_ray_region(PerceptionConfig())),
                           lidar_rng=np.random.default_rng(0), max_ticks=ticks)
@@ -304,6 +313,24 @@ def test_the_ego_passes_a_slow_leader_on_an_empty_road_and_returns_to_its_lane(b
     assert abs(arr["ego"][back, 1] - (-1.75)) < 0.6
     if builder == "oracle_cv":  # ... and still at the end (const_vel's planner drifts 0.7 m right later)
         assert abs(ego[1] - (-1.75)) < 0.6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("builder", ["oracle_cv", "const_vel"])
+def test_closing_in_on_a_slow_leader_the_ego_keeps_to_its_lane_until_the_pass_starts(builder):
+    # a 4 m/s leader met at 6 m/s closing speed: the planner alone swerves around it into the
+    # passing lane (the warm-up's plain DWA and the shifted paths); with lane_keep_overhang_m
+    # the body's left edge stays within it of the centre line until pulling_out (without: 1.06-
+    # 1.17 m beyond it)
+    cfg = replace(CFG, lane_keep_overhang_m=0.0)
+    log, arr, phases, _ = drive(road(leader_from_mps=LEADER_SPEED_MPS), 120, builder, cfg)
+    assert log.collisions == 0
+    until = first(phases, "pulling_out") if "pulling_out" in phases else len(phases)
+    assert until > 40  # followed for a while: meaningful
+    left_edge = arr["ego"][:until, 1] - (-1.75) + 0.5 * LIM.width_m  # from the route (lane 0's centre)
+    assert left_edge.max() <= 1.75 + cfg.lane_keep_overhang_m + 0.15  # NMPC tracking error
+    gap = arr["agents"][:until, 0, 0] - arr["ego"][:until, 0]
+    assert gap.min() > LIM.length_m  # it slowed down behind the leader instead
 
 
 @pytest.mark.slow

@@ -218,6 +218,24 @@ def test_dwa_rejects_exactly_the_candidates_whose_body_crosses_a_kerb():
     assert DWAPlanner(NO_ROAD).plan(10.0, np.zeros(SPEC.shape, np.uint8), straight_path()).feasible.all()
 
 
+def test_a_closer_left_kerb_rejects_the_candidates_whose_body_crosses_it():
+    # A car parked 20 m ahead in the lane: the DWA swerves left around it; with a left kerb
+    # 2.25 m from the path (0.5 m past a 3.5 m lane's centre line) no feasible candidate's
+    # body crosses it, and the far swerve is gone. A kerb beyond road_left_m changes nothing.
+    planner = DWAPlanner()
+    grid = rasterise_footprints(box(20.0, 0.0, 0.0)[None], (0, 0, 0), SPEC)
+    free = planner.plan(10.0, grid, straight_path())
+    kept = planner.plan(10.0, grid, straight_path(), left_kerb_m=2.25)
+    y = lambda res: res.candidates[res.feasible][:, planner._path_idx, 1]  # noqa: E731
+    hw = LIM.width_m / 2
+    assert (y(free) + hw).max() > 2.25 + 0.5 and (y(kept) + hw).max() <= 2.25 + 1e-9
+    assert kept.trajectory.states[:, 1].max() + hw <= 2.25 + 1e-9
+    assert not kept.fallback and kept.feasible.sum() < free.feasible.sum()
+    wide = planner.plan(10.0, grid, straight_path(), left_kerb_m=9.0)
+    np.testing.assert_array_equal(wide.feasible, free.feasible)
+    assert wide.best_index == free.best_index
+
+
 def test_dwa_beyond_the_kerb_may_drive_back_but_not_further_out():
     # The ego already 4 m right of the path (its body beyond the 3.25 m kerb): not a fallback,
     # and no candidate ends further right than the start.
@@ -675,8 +693,9 @@ def test_temporal_planner_never_crashes_and_stays_in_limits(seed, density, v0, d
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2 ** 31 - 1), density=st.floats(0.0, 0.2), n_starts=st.integers(1, 5),
-       check=st.sampled_from([None, 1.5]), fallback=st.sampled_from(["brake", "latest"]))
-def test_a_batch_of_starts_plans_exactly_as_one_call_per_start(seed, density, n_starts, check, fallback):
+       check=st.sampled_from([None, 1.5]), fallback=st.sampled_from(["brake", "latest"]),
+       kerbs=st.booleans())
+def test_a_batch_of_starts_plans_exactly_as_one_call_per_start(seed, density, n_starts, check, fallback, kerbs):
     # Starts spread over the road (some on the shoulder, near a kerb: the kerb moves out for
     # them), speeds and steering of every kind, two paths (the temporal planner's shifted
     # ones), and a grid, prior and time of a chained step: every array of every result is equal.
@@ -690,9 +709,11 @@ def test_a_batch_of_starts_plans_exactly_as_one_call_per_start(seed, density, n_
     on = [paths[i] for i in rng.integers(0, 2, n_starts)]
     prior = StatePrior(np.array([0.5, 1.0, 1.5]), np.array([[5.0, 0.0], [10.0, 0.5], [15.0, 1.0]]), 0.5)
     kw = dict(t0_s=0.5, target_speed_mps=9.0, prior=prior, fallback=fallback, check_time_s=check)
-    batch = _PLANNER.plan_batch(starts, fields, ts, on, delta_rad=deltas, **kw)
-    for start, delta, path, got in zip(starts, deltas, on, batch):
-        want = _PLANNER.plan_in_time(start, fields, ts, path, delta_rad=delta, **kw)
+    lefts = rng.uniform(0.5, 8.0, n_starts) if kerbs else [None] * n_starts  # some beyond road_left_m
+    batch = _PLANNER.plan_batch(starts, fields, ts, on, delta_rad=deltas, **kw,
+                                left_kerb_m=lefts if kerbs else None)
+    for start, delta, path, left, got in zip(starts, deltas, on, lefts, batch):
+        want = _PLANNER.plan_in_time(start, fields, ts, path, delta_rad=delta, **kw, left_kerb_m=left)
         assert got.fallback == want.fallback and got.best_index == want.best_index
         for name in ("samples", "candidates", "candidate_delta", "costs", "feasible", "clearance_m"):
             assert np.array_equal(getattr(got, name), getattr(want, name)), name

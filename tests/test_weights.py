@@ -228,6 +228,7 @@ def test_precision_auto_takes_bf16_only_where_the_cpu_has_it(monkeypatch):
     assert precision.training_precision("16-mixed", "gpu") == "16-mixed"
 
 
+@pytest.mark.slow
 def test_evaluate_without_ckpt_drives_the_default_shipped_model(tmp_path):
     """`python -m observenet.evaluate drivers=[observenet]` needs no checkpoint: it says which shipped
     model it uses and drives a short episode with it."""

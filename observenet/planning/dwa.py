@@ -406,7 +406,7 @@ class DWAPlanner:
         return obstacle_distance_field(grid, self.grid_spec, thr)
 
     def plan(self, state, grid: np.ndarray, path_xy, *, delta_rad: float = 0.0,
-             target_speed_mps: float | None = None) -> DWAResult:
+             target_speed_mps: float | None = None, left_kerb_m: float | None = None) -> DWAResult:
         """Plan on one grid.
 
         state: the current speed v (m/s), the ego then starting at the grid frame's origin
@@ -414,15 +414,17 @@ class DWAPlanner:
         grid: (H, W) occupancy ({0, 1} or probabilities) in the frame of ``grid_spec``.
         path_xy: (M, 2) reference polyline in the grid frame (or a ``ReferencePath``).
         delta_rad: the current steering angle; target_speed_mps: overrides the config's.
+        left_kerb_m: a left kerb (m left of the path) closer than ``road_left_m``, for this call:
+          the pass decision's lane keeping (``planning.overtake``); None: ``road_left_m``.
         """
         field_ = self.distance_field(grid)[None]
         return self.plan_in_time(state, field_, np.zeros(1), path_xy, delta_rad=delta_rad,
-                                 target_speed_mps=target_speed_mps)
+                                 target_speed_mps=target_speed_mps, left_kerb_m=left_kerb_m)
 
     def plan_in_time(self, state, obstacle_distance: np.ndarray, frame_times_s, path_xy, *,
                      delta_rad: float = 0.0, t0_s: float = 0.0, target_speed_mps: float | None = None,
                      prior: StatePrior | None = None, fallback: str = "brake",
-                     check_time_s: float | None = None) -> DWAResult:
+                     check_time_s: float | None = None, left_kerb_m: float | None = None) -> DWAResult:
         """Plan against a time-varying obstacle field (space-time checking).
 
         obstacle_distance: (F, H, W) distance fields (m, ``obstacle_distance_field``) at
@@ -442,11 +444,13 @@ class DWAPlanner:
         """
         return self.plan_batch([state], obstacle_distance, frame_times_s, [path_xy], delta_rad=[delta_rad],
                                t0_s=t0_s, target_speed_mps=target_speed_mps, prior=prior, fallback=fallback,
-                               check_time_s=check_time_s)[0]
+                               check_time_s=check_time_s,
+                               left_kerb_m=None if left_kerb_m is None else [left_kerb_m])[0]
 
     def plan_batch(self, states, obstacle_distance: np.ndarray, frame_times_s, paths, *, delta_rad,
                    t0_s: float = 0.0, target_speed_mps: float | None = None, prior: StatePrior | None = None,
-                   fallback: str = "brake", check_time_s: float | None = None) -> list[DWAResult]:
+                   fallback: str = "brake", check_time_s: float | None = None,
+                   left_kerb_m=None) -> list[DWAResult]:
         """``plan_in_time`` from B starts at once: ``states[b]`` with steering ``delta_rad[b]`` on
         ``paths[b]``, all against the same fields at the same time with the same options.
 
@@ -454,12 +458,18 @@ class DWAPlanner:
         candidates of all starts go through every step together (a call on ~100 candidates spends
         about half its time on numpy's per-operation overhead, paid once per batch), one path
         lookup runs per distinct path, and the choice per start. The temporal planner steps its
-        alternative chains this way.
+        alternative chains this way. left_kerb_m: None, or (B,) each start's left kerb (m left of
+        its path; ``plan``).
         """
         if fallback not in ("brake", "latest"):
             raise ValueError(f"fallback must be 'brake' or 'latest', got {fallback!r}")
         cfg, lim = self.config, self.limits
         n_b = len(states)
+        lefts = [cfg.road_left_m] * n_b
+        if left_kerb_m is not None:
+            if len(left_kerb_m) != n_b or not all(math.isfinite(float(k)) for k in left_kerb_m):
+                raise ValueError(f"left_kerb_m must be {n_b} finite offsets (m), got {left_kerb_m!r}")
+            lefts = [float(k) if cfg.road_left_m is None else min(float(k), cfg.road_left_m) for k in left_kerb_m]
         if n_b == 0 or len(paths) != n_b or len(delta_rad) != n_b:
             raise ValueError(f"plan_batch needs as many paths and steering angles as states (>= 1), got "
                              f"{n_b} states, {len(paths)} paths, {len(delta_rad)} steering angles")
@@ -507,8 +517,8 @@ class DWAPlanner:
         terms, lateral = self._cost_terms(starts, counts, d0, samples, states_, by_path, v_pref, min_clear,
                                           t0_s, prior)
         late = min_clear < margin  # meets an obstacle (only used with check_time_s)
-        if cfg.road_right_m is not None or cfg.road_left_m is not None:
-            off = self._off_road(paths, by_path, starts, group, lateral)  # (S, checked steps), like a contact
+        if cfg.road_right_m is not None or any(k is not None for k in lefts):
+            off = self._off_road(paths, by_path, starts, group, lateral, lefts)  # (S, checked steps), like a contact
             if check_time_s is None:
                 feasible = feasible & ~off.any(axis=1)
             else:
@@ -662,10 +672,11 @@ class DWAPlanner:
         return np.minimum.reduce(d, axis=0) - self.disc_radius_m
 
     def _off_road(self, paths: list[ReferencePath], by_path: list, starts: np.ndarray, group: np.ndarray,
-                  lateral: np.ndarray) -> np.ndarray:
+                  lateral: np.ndarray, lefts: list[float | None]) -> np.ndarray:
         """(S, steps) True where the body is beyond a kerb at a path-cost step (``lateral``: the
         signed offsets there; candidate i starts at ``starts[group[i]]`` on ``paths[group[i]]``;
-        ``by_path``: each distinct path with the indices of its starts).
+        ``by_path``: each distinct path with the indices of its starts; ``lefts``: each start's
+        left kerb, None for none).
         A start within reach of a kerb or beyond it moves that kerb out
         to the start, less ``escape_tolerance_m`` and less the excursion a forward turn back
         needs, ``R_min (1 - cos psi)`` for a heading ``psi`` outward from the path's direction:
@@ -678,12 +689,12 @@ class DWAPlanner:
         for path, mine in by_path:
             lat[mine] = path.distance(starts[mine, :2], signed=True)
         right, left = [], []  # each start's kerb lines for the body's edges
-        for path, start, lat0 in zip(paths, starts, lat.tolist()):
+        for path, start, lat0, kerb_left in zip(paths, starts, lat.tolist(), lefts):
             out_right, out_left = cfg.escape_tolerance_m, cfg.escape_tolerance_m
             # The excursion is at most r_min: further inside the road it cannot move a kerb, and
             # the heading is not needed (most calls).
             near = ((cfg.road_right_m is not None and lat0 - hw - out_right - r_min < -cfg.road_right_m)
-                    or (cfg.road_left_m is not None and lat0 + hw + out_left + r_min > cfg.road_left_m))
+                    or (kerb_left is not None and lat0 + hw + out_left + r_min > kerb_left))
             if near and len(path.s) > 1:
                 s0 = path.project(start[:2]).s_m
                 tangent = path.point_at(s0 + 1.0) - path.point_at(s0 - 1.0)
@@ -692,12 +703,11 @@ class DWAPlanner:
                 out_left += r_min * (1.0 - math.cos(min(max(rel, 0.0), math.pi / 2)))
             if cfg.road_right_m is not None:
                 right.append(min(-cfg.road_right_m, lat0 - hw - out_right))
-            if cfg.road_left_m is not None:
-                left.append(max(cfg.road_left_m, lat0 + hw + out_left))
+            left.append(math.inf if kerb_left is None else max(kerb_left, lat0 + hw + out_left))
         off = np.zeros(lateral.shape, bool)
         if cfg.road_right_m is not None:
             off |= lateral - hw < np.asarray(right)[group][:, None]
-        if cfg.road_left_m is not None:
+        if any(k is not None for k in lefts):
             off |= lateral + hw > np.asarray(left)[group][:, None]
         return off
 

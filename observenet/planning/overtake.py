@@ -53,7 +53,12 @@ The assumption about what the sensor cannot see (``unseen_speed_mps``):
   that is the price of driving on the worst case with this sensor.
 
 The ego's phase is the planner's reference: the route shifted ``lane_offset_m`` left while
-pulling out and passing, the route otherwise.
+pulling out and passing, the route otherwise. With ``lane_keep_overhang_m`` set, the passing
+lane is not the planner's to use outside those two phases (``left_kerb_m``): the body's left
+edge stays within that much of the centre line, so that a dodge around the leader does not
+become a pass the decision never started. Off by default: behind the leader the ego then sees
+less of the passing lane (the leader's shadow), and the pass may never start
+(docs/experiments/2026-12-20-pass-decision.md).
 """
 
 from __future__ import annotations
@@ -106,6 +111,9 @@ class OvertakeConfig:
     # moves the leader's cells sideways when the pull-out shows its flank).
     predicted_horizon_s: float = 1.0
     unseen_speed_mps: float | None = None
+    # Outside pulling_out and passing, how far the body's left edge may cross the centre line
+    # (m; None: up to the DWA's left kerb). A 2.32 m car centred in the other 3.5 m lane leaves 0.59.
+    lane_keep_overhang_m: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("lane_offset_m", "trigger_gap_m", "clear_ahead_m", "clear_behind_m", "max_pass_s",
@@ -123,6 +131,10 @@ class OvertakeConfig:
         if self.unseen_speed_mps is not None and not (math.isfinite(self.unseen_speed_mps)
                                                       and self.unseen_speed_mps >= 0):
             raise ValueError(f"OvertakeConfig.unseen_speed_mps must be null or >= 0 m/s, got {self.unseen_speed_mps!r}")
+        if self.lane_keep_overhang_m is not None and not (
+                isinstance(self.lane_keep_overhang_m, (int, float)) and math.isfinite(self.lane_keep_overhang_m)):
+            raise ValueError(f"OvertakeConfig.lane_keep_overhang_m must be null or a finite offset (m), "
+                             f"got {self.lane_keep_overhang_m!r}")
 
 
 @dataclass(frozen=True)
@@ -182,6 +194,15 @@ def path_offset_m(state: PassState, config: OvertakeConfig) -> float:
     """Lateral shift of the reference the phase follows: the passing lane while pulling out and
     passing, the route (0) otherwise."""
     return config.lane_offset_m if state.phase in ("pulling_out", "passing") else 0.0
+
+
+def left_kerb_m(state: PassState, config: OvertakeConfig) -> float | None:
+    """The left kerb (m left of the route) the planner keeps the body within in this phase:
+    ``lane_keep_overhang_m`` beyond the centre line outside pulling_out and passing; None (the
+    DWA's own) while it uses the passing lane."""
+    if state.phase in ("pulling_out", "passing") or config.lane_keep_overhang_m is None:
+        return None
+    return 0.5 * config.lane_offset_m + config.lane_keep_overhang_m
 
 
 def _raster(path: ReferencePath, s0_m: float, stations_m: np.ndarray, laterals_m) -> np.ndarray:
@@ -441,5 +462,5 @@ def target_speed_mps(state: PassState, ref_speed_mps: float) -> float:
 
 
 __all__ = ["LaneView", "OvertakeConfig", "PHASES", "PassState", "decide", "lane_view",
-           "committed", "leader_passed", "may_start", "pass_duration_s", "path_offset_m", "seen_points", "target_speed_mps",
+           "committed", "leader_passed", "left_kerb_m", "may_start", "pass_duration_s", "path_offset_m", "seen_points", "target_speed_mps",
            "track_leader"]

@@ -196,7 +196,7 @@ class TemporalPlanner:
              state=None, delta_rad: float | None = None, past_grids: np.ndarray | None = None,
              past_states: np.ndarray | None = None, past_times_s=None,
              predicted_states: np.ndarray | None = None,
-             target_speed_mps: float | None = None) -> TemporalResult:
+             target_speed_mps: float | None = None, left_kerb_m: float | None = None) -> TemporalResult:
         """Plan z_d^{<t+1 .. t+K>}.
 
         predicted_grids: (K, H, W) Î^{<t+k>} (probabilities) at ``k * frame_dt_s``, k = 1..K
@@ -210,6 +210,9 @@ class TemporalPlanner:
         past_states: (P, 4) the states at those frames, ego frame at t.
         past_times_s: (P,) their times (s, <= 0); default ``-(P-1-i) * frame_dt_s``.
         predicted_states: (K, 4) ẑ^{<t+k>} in the ego frame at t (NaN rows are ignored).
+        left_kerb_m: a left kerb (m left of ``path_xy``) closer than the DWA's ``road_left_m``:
+          the pass decision's lane keeping (``planning.overtake``); the shifted paths a body on
+          them would cross it from are not tried.
         """
         dwa, cfg = self.dwa, self.config
         spec, lim = dwa.grid_spec, dwa.limits
@@ -286,13 +289,19 @@ class TemporalPlanner:
         # Eq. 7: step k from the state step k-1 reached, at time (k-1) dt_f.
         n_steps = max(n_pred, 1)
 
+        offsets = tuple(off for off in cfg.offset_alternatives_m
+                        if left_kerb_m is None or off + 0.5 * lim.width_m < left_kerb_m)
+        path_offset = {id(path): 0.0}  # each chain's path -> its shift (m, left)
+
         def plan_steps(k: int, zs: np.ndarray, deltas: np.ndarray, paths: list) -> list[DWAResult]:
             prior = None
             if zhat is not None and cfg.prior_weight_per_m > 0:  # ẑ^{<t+k..t+K>}
                 prior = StatePrior(prior_t[k:], zhat[k:, :2], cfg.prior_weight_per_m)
+            kerbs = None if left_kerb_m is None else [left_kerb_m - path_offset[id(p)] for p in paths]
             return dwa.plan_batch(zs, fields, times, paths, delta_rad=deltas, t0_s=k * dt_f,
                                   target_speed_mps=target_speed_mps, prior=prior, fallback=cfg.fallback,
-                                  check_time_s=None if k == n_steps - 1 else cfg.step_check_s)
+                                  check_time_s=None if k == n_steps - 1 else cfg.step_check_s,
+                                  left_kerb_m=kerbs)
 
         chain = self._chains(plan_steps, n_steps, start, float(delta_rad), dt_f, [path])[0]
         tried = 0
@@ -317,10 +326,10 @@ class TemporalPlanner:
                 and progress(chain) < cfg.offset_slow_fraction * v_goal * n_steps * dt_f)
         cornered = (chain[0] > 0 and not chain[1][0].fallback
                     and not self._stop_is_clear(start, float(delta_rad), fields, times, n_steps * dt_f))
-        if cfg.offset_alternatives_m and (slow or cornered):
-            offsets = cfg.offset_alternatives_m
-            shifted = self._chains(plan_steps, n_steps, start, float(delta_rad), dt_f,
-                                   [path.offset(off) for off in offsets])
+        if offsets and (slow or cornered):
+            shifted_paths = [path.offset(off) for off in offsets]
+            path_offset.update((id(p), off) for p, off in zip(shifted_paths, offsets))
+            shifted = self._chains(plan_steps, n_steps, start, float(delta_rad), dt_f, shifted_paths)
             for off, alt in zip(offsets, shifted):
                 tried += 1
                 # fewer blocked steps; or, both unblocked, clearly further: costs against
