@@ -43,13 +43,14 @@ def dataset_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
-    """The ``data=tiny`` dataset (about 20 s to generate), once per test session."""
+    """The ``data=tiny`` dataset (about 20 s to generate on one core), once per test session;
+    two workers write the same bytes as one (``test_generate_faults.py``)."""
     from observenet.data.generate import generate
     from observenet.training import _generation_spec
 
     c = as_dict(compose_train(["data=tiny"]))
     root = tmp_path_factory.mktemp("tinyds")
-    generate(_generation_spec(c["data"]), root, workers=1, progress=False)
+    generate(_generation_spec(c["data"]), root, workers=2, progress=False)
     return root
 
 

@@ -236,7 +236,8 @@ def test_inspect_cli(dataset, tmp_path):
     assert out.stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("scenario, seed", [("multi_vehicle", 0), pytest.param("overtake", 1, marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, seed", [("multi_vehicle", 0), ("overtake", 1)])
 def test_ray_culling_changes_no_grid(scenario, seed):
     """The culled lidar of the generation (noise 0) casts about half the rays, its kept rays
     report bit-identical hits, no skipped ray's hit passes the perception filters, and the

@@ -57,6 +57,7 @@ def assert_commands_within_limits(arrays, driver):
     assert np.all(np.abs(delta_cmd) <= lim.max_steer_rad + 1e-9)
 
 
+@pytest.mark.slow
 def test_dwa_driver_follows_an_empty_road():
     driver = DWADriver(**UNTIMED)
     log, a, ticks = drive(empty_road(episode_s=10.0), driver, 100)

@@ -130,6 +130,7 @@ def test_bad_settings_fail_before_any_episode_naming_the_key(tmp_path, kw, key):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_checking_an_evaluation_without_learned_drivers_does_not_import_torch():
     # a DWA / oracle evaluation's start-up check (predict_precision included) stays torch-free
     code = ("import sys; from observenet.eval.closed_loop import EvalSpec; "

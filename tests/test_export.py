@@ -74,6 +74,7 @@ def test_onnx_runtime_forward_is_the_forward(variant):
         OnnxForward(net, threads=0)
 
 
+@pytest.mark.slow
 def test_predict_with_onnxruntime_is_predict_with_torch_and_follows_the_weights():
     torch.manual_seed(0)
     module = ObserveNetModule(**SMALL, horizon_s=2.0)

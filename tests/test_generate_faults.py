@@ -160,6 +160,7 @@ def test_sigkill_with_a_process_pool(reference, tmp_path):
     _kill_and_resume(out / "main", reference, workers=2, kills=6, seed=3, window_s=(0.0, 3.0), main_only=True)
 
 
+@pytest.mark.slow
 def test_kill_between_the_renames_of_a_rebuild(reference, tmp_path):
     """The two windows inside ``write_shard`` that random kills rarely hit, set up by hand: a
     half-written ``.partial`` and a rebuild stopped after the old shard was moved aside."""

@@ -168,7 +168,11 @@ def test_a_car_in_the_passing_lane_aborts_the_pass_and_holds_the_next_one_off():
     # the leader where lane_view() sees it (118.55 m) at 10.5 s
     s = ot.PassState(phase="pulling_out", since_s=10.0, started_s=10.0, leader_s_m=100.0 + FRONT + 15.0 - 2.0,
                      leader_speed_mps=4.0, leader_t_s=10.0, leader_since_s=5.0)
-    s = ot.decide(s, lane_view(ego_lateral_m=1.5, blocked_ahead_m=30.0), 10.5, 10.0, LIM, CFG)
+    car = lane_view(ego_lateral_m=1.5, blocked_ahead_m=30.0)
+    confirm = replace(CFG, conflict_confirm_s=0.1)  # with it, one blocked frame is not enough
+    assert ot.decide(s, car, 10.4, 10.0, LIM, confirm).phase == "pulling_out"
+    assert ot.decide(ot.decide(s, car, 10.4, 10.0, LIM, confirm), car, 10.5, 10.0, LIM, confirm).phase == "aborted"
+    s = ot.decide(s, car, 10.5, 10.0, LIM, CFG)
     assert (s.phase, s.aborted, s.retry_at_s) == ("aborted", 1, 10.5 + CFG.retry_after_s)
     assert ot.target_speed_mps(s, 10.0) == pytest.approx(4.0)  # falls in behind the leader
     assert ot.path_offset_m(s, CFG) == 0.0
@@ -179,8 +183,13 @@ def test_a_car_in_the_passing_lane_aborts_the_pass_and_holds_the_next_one_off():
     s = ot.decide(s, lane_view(), 11.6, 10.0, LIM, CFG)
     assert s.phase == "pulling_out"
     # a pass that takes too long is given up
+    assert s.conflict_since_s is None  # the new pass forgets the last one's car
     s = ot.decide(s, lane_view(ego_lateral_m=3.4), 12.0, 10.0, LIM, CFG)
     assert s.phase == "passing"
+    # a blocked frame between free ones is no conflict
+    flicker = run_phases([(12.1, lane_view(ego_lateral_m=3.4, blocked_ahead_m=30.0)), (12.2, lane_view(ego_lateral_m=3.4)),
+                          (12.3, lane_view(ego_lateral_m=3.4, blocked_ahead_m=30.0))], state=s, cfg=confirm)
+    assert [x.phase for x in flicker] == ["passing"] * 3 and flicker[-1].conflict_since_s == 12.3
     s = ot.decide(s, lane_view(ego_lateral_m=3.4, leader_gap_m=None), 11.6 + CFG.max_pass_s + 0.1, 10.0, LIM, CFG)
     assert (s.phase, s.aborted) == ("aborted", 2)
 
@@ -300,12 +309,17 @@ def first(phases, name) -> int:
 @pytest.mark.parametrize("builder", ["oracle_cv", "const_vel"])
 def test_the_ego_passes_a_slow_leader_on_an_empty_road_and_returns_to_its_lane(builder):
     # const_vel: its extrapolation of the leader drifts into the passing lane as the ego pulls
-    # out; counted, it aborts every pass on this road
+    # out; counted at every frame it aborts every pass on this road (docs/experiments). Pulling
+    # out at the leader's speed, falling back is sooner than cutting in, so a phantom left
+    # there aborts the pass: 2 of them (8.8 s, 14.9 s) before the third pass completes
     log, arr, phases, driver = drive(road(), 300, builder)
     assert log.collisions == 0
     order = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
-    assert order[:5] == ["following", "pulling_out", "passing", "returning", "following"], order
-    assert driver.stats.counters["passes_completed"] >= 1 and driver.stats.counters["passes_aborted"] == 0
+    aborts = driver.stats.counters["passes_aborted"]
+    assert aborts == order.count("aborted") and aborts <= (0 if builder == "oracle_cv" else 2)
+    last = len(order) - 1 - order[::-1].index("pulling_out")  # the pass that completed
+    assert order[last:last + 4] == ["pulling_out", "passing", "returning", "following"], order
+    assert order[0] == "following" and driver.stats.counters["passes_completed"] >= 1
     ego, lead = arr["ego"][-1], arr["agents"][-1, 0]
     assert ego[0] > lead[0] + LIM.length_m  # ahead of the leader
     # back in its lane (the road's lane 0), the body inside it, when the pass ends ...
@@ -395,20 +409,22 @@ def test_the_pass_report_lists_phase_changes_and_when_oncoming_cars_came_in_rang
 
 
 def test_alongside_the_leader_a_car_ahead_makes_the_ego_cut_in_not_fall_back():
-    # the leader's rear 2 m behind the ego's front; the ego 6 m/s faster would lose 7 m braking
+    # the leader's rear 2 m behind the ego's front, the ego 6 m/s faster: cutting in ahead
+    # (8 m to gain: 1.06 s at 3 m/s^2) is sooner than falling back (3 m to lose from +6 m/s at
+    # 3 m/s^2: 4.45 s), so the car ahead sends it back to the route at once
     s = ot.PassState(phase="passing", started_s=0.0, leader_s_m=100.0 + FRONT - 2.0, leader_speed_mps=4.0,
                      leader_t_s=1.0, leader_since_s=0.0)
     alongside = lane_view(ego_lateral_m=3.5, ego_speed_mps=10.0, leader_gap_m=None, blocked_ahead_m=30.0)
     assert ot.committed(s, alongside, 1.0, LIM, CFG)
-    assert ot.decide(s, alongside, 1.0, 10.0, LIM, CFG).phase == "passing"
-    # 3 s later the ego's rear is 1.5 m clear of the leader's front (carried on at 4 m/s), short
-    # of return_gap_m
-    t = 4.0
-    leader_front = s.leader_at(t) + LIM.length_m
-    later = replace(alongside, ego_s_m=leader_front + 1.5 - REAR)
-    got = ot.decide(s, later, t, 10.0, LIM, CFG)
-    assert got.phase == "returning"
-    assert not ot.leader_passed(s, later, t, LIM, CFG)  # without the car ahead it would pass on
+    got = ot.decide(s, alongside, 1.0, 10.0, LIM, CFG)
+    assert got.phase == "returning" and ot.path_offset_m(got, CFG) == 0.0
+    assert ot.target_speed_mps(got, 10.0) == 10.0  # at the reference speed, not the leader's
+    assert ot.decide(s, replace(alongside, blocked_ahead_m=57.0), 1.0, 10.0, LIM, CFG).phase == "passing"
+    # the same place at the leader's speed: falling back (3 m from standstill relative: 1.41 s)
+    # is sooner than gaining 8 m (2.31 s), so it aborts
+    slow = replace(alongside, ego_speed_mps=4.0)
+    assert not ot.committed(s, slow, 1.0, LIM, CFG)
+    assert ot.decide(s, slow, 1.0, 10.0, LIM, CFG).phase == "aborted"
     # far behind the leader, the same car ahead aborts the pass
     behind = replace(alongside, ego_s_m=80.0)
     assert not ot.committed(s, behind, 1.0, LIM, CFG)

@@ -33,10 +33,11 @@ arc length from the ego's rear axle (positive ahead), a lateral offset is positi
   pass; no abort in the last ``retry_after_s``;
 - abort: anything blocked in the passing lane within ``clear_ahead_m`` ahead of the ego's rear
   (an oncoming car once it is seen, or where the predictor puts it), or a pass longer than
-  ``max_pass_s``, while the ego can still fall back (``committed``: its front is behind the
-  leader's rear by more than what braking at ``abort_decel_mps2`` to the leader's speed takes);
-  the ego heads back to its lane at the leader's speed and falls in behind it. Committed, it
-  cuts in ahead of the leader once ``urgent_return_gap_m`` clear of it;
+  ``max_pass_s``, unless cutting in ahead of the leader is sooner than falling back behind it
+  (``committed``: both at constant relative acceleration, ahead at the car's full acceleration,
+  behind braking at ``abort_decel_mps2``); the ego heads back to its lane at the leader's speed
+  and falls in behind it. Committed, it returns at once: the route is its reference and the
+  planner cuts in ahead of the leader where it finds room;
 - return: the leader (tracked along the route at its measured speed while it is beside or
   behind the ego) ``return_gap_m`` behind the ego's rear, and the ego's lane free from there to
   ``return_gap_m`` ahead of its front.
@@ -103,9 +104,12 @@ class OvertakeConfig:
     min_follow_s: float = 1.5  # the leader seen ahead this long (a car crossing the lane is not one)
     settle_speed_mps: float = 1.5  # a pass starts from following: at most this much faster than the leader
     abort_decel_mps2: float = 3.0  # the braking an abort may ask for to fall back behind the leader
-    urgent_return_gap_m: float = 1.0  # the return gap when a car comes in the passing lane
+    urgent_return_gap_m: float = 1.0  # the gap a cut-in ahead of the leader needs (``committed``)
     lane_change_s: float = 2.5  # each of the two lane changes, in pass_duration_s
     in_lane_tolerance_m: float = 0.5
+    # How long the passing lane must stay blocked without a break before the pass gives way (s):
+    # 0.1 filters const_vel's one-frame phantoms but, over 20 overtakes, costs it 4 collisions.
+    conflict_confirm_s: float = 0.0
     # The predicted frames the passing lane is judged on: an oncoming car the lidar shows at 50 m
     # is within clear_ahead_m in them; later ones carry the predictor's drift (constant velocity
     # moves the leader's cells sideways when the pull-out shows its flank).
@@ -122,7 +126,7 @@ class OvertakeConfig:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number > 0, got {value!r}")
         for name in ("min_speed_gain_mps", "return_gap_m", "retry_after_s", "min_follow_s", "settle_speed_mps",
-                     "urgent_return_gap_m", "predicted_horizon_s"):
+                     "urgent_return_gap_m", "predicted_horizon_s", "conflict_confirm_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number >= 0, got {value!r}")
@@ -170,7 +174,9 @@ class PassState:
     last pass began to pull out; retry_at_s: no pass starts before. The leader: its rear along
     the route (``LaneView.ego_s_m``'s arc length) when last seen ahead (leader_s_m, None: none
     tracked), its speed (leader_speed_mps), the time (leader_t_s), and since when it has been seen
-    ahead without a break (leader_since_s). completed, aborted: the episode's passes so far."""
+    ahead without a break (leader_since_s). conflict_since_s: since when the passing lane has been
+    blocked without a break during this pass (None: not blocked). completed, aborted: the
+    episode's passes so far."""
 
     phase: str = "following"
     since_s: float = 0.0
@@ -180,6 +186,7 @@ class PassState:
     leader_speed_mps: float | None = None
     leader_t_s: float = 0.0
     leader_since_s: float | None = None
+    conflict_since_s: float | None = None
     completed: int = 0
     aborted: int = 0
 
@@ -408,15 +415,23 @@ def track_leader(state: PassState, view: LaneView, t_s: float, limits: VehicleLi
 
 
 def committed(state: PassState, view: LaneView, t_s: float, limits: VehicleLimits, config: OvertakeConfig) -> bool:
-    """Whether the ego is too far alongside the leader to fall back behind it: its front beyond
-    the leader's rear less the distance it loses on the leader braking at ``abort_decel_mps2``
-    from its speed to the leader's, plus 1 m."""
+    """Whether cutting in ahead of the leader is sooner than falling back behind it, both at
+    constant relative acceleration from the present relative speed w: ahead, the ego's rear
+    ``urgent_return_gap_m`` past the leader's front, accelerating at ``limits.max_accel_mps2``;
+    behind, its front 1 m short of the leader's rear, braking at ``abort_decel_mps2``."""
     leader_rear = state.leader_at(t_s)
     if leader_rear is None:
         return False
-    closing = max(view.ego_speed_mps - (state.leader_speed_mps or 0.0), 0.0)
-    fall_back = closing ** 2 / (2 * config.abort_decel_mps2) + 1.0
-    return view.ego_s_m + limits.centre_offset_m + limits.length_m / 2 > leader_rear - fall_back
+    w = view.ego_speed_mps - (state.leader_speed_mps or 0.0)
+    a, b = limits.max_accel_mps2, config.abort_decel_mps2
+    front = view.ego_s_m + limits.centre_offset_m + limits.length_m / 2
+    to_ahead = leader_rear + limits.length_m + config.urgent_return_gap_m - (front - limits.length_m)
+    to_behind = front - (leader_rear - 1.0)  # how far it must drop back
+    t_ahead = 0.0 if to_ahead <= 0 else (-w + math.sqrt(w * w + 2 * a * to_ahead)) / a
+    # w t - b t^2 / 2 = -to_behind: the later root; none (the ego never gets that far) -> 0
+    disc = w * w + 2 * b * to_behind
+    t_behind = 0.0 if disc < 0 or (to_behind <= 0 and w <= 0) else (w + math.sqrt(disc)) / b
+    return t_ahead < t_behind
 
 
 def decide(state: PassState, view: LaneView, t_s: float, ref_speed_mps: float, limits: VehicleLimits,
@@ -432,17 +447,19 @@ def decide(state: PassState, view: LaneView, t_s: float, ref_speed_mps: float, l
     if phase == "following":
         followed = state.leader_since_s is not None and t_s - state.leader_since_s >= cfg.min_follow_s
         if followed and t_s >= state.retry_at_s and may_start(view, ref_speed_mps, limits, cfg):
-            return to("pulling_out", started_s=t_s)
+            return to("pulling_out", started_s=t_s, conflict_since_s=None)
         return state
     if phase in ("pulling_out", "passing"):
         if leader_passed(state, view, t_s, limits, cfg):
             return to("returning")
-        conflict = view.blocked_ahead_m < cfg.clear_ahead_m
+        blocked = view.blocked_ahead_m < cfg.clear_ahead_m
+        since = (state.conflict_since_s if state.conflict_since_s is not None else t_s) if blocked else None
+        state = replace(state, conflict_since_s=since)
+        conflict = blocked and t_s - since >= cfg.conflict_confirm_s - 1e-9
         if conflict and committed(state, view, t_s, limits, cfg):
-            # too far alongside to fall back: cut in as soon as the leader is clear
-            if leader_passed(state, view, t_s, limits, cfg, cfg.urgent_return_gap_m):
-                return to("returning")
-            return state
+            # ahead is sooner than behind: the route at the reference speed, so that the planner
+            # cuts in as soon as the leader is clear (the passing lane would hold it there)
+            return to("returning")
         if conflict or t_s - state.started_s > cfg.max_pass_s:
             return to("aborted", retry_at_s=t_s + cfg.retry_after_s, aborted=state.aborted + 1)
         if phase == "pulling_out" and view.ego_lateral_m >= cfg.lane_offset_m - 2 * cfg.in_lane_tolerance_m:
