@@ -379,10 +379,10 @@ def may_start(view: LaneView, ref_speed_mps: float, limits: VehicleLimits, confi
 
 
 def leader_passed(state: PassState, view: LaneView, t_s: float, limits: VehicleLimits,
-                  config: OvertakeConfig, gap_m: float | None = None) -> bool:
-    """Whether the tracked leader's front is ``gap_m`` (default ``return_gap_m``) behind the
-    ego's rear and the ego's lane is free from there to ``gap_m`` ahead of its front."""
-    gap = config.return_gap_m if gap_m is None else gap_m
+                  config: OvertakeConfig) -> bool:
+    """Whether the tracked leader's front is ``return_gap_m`` behind the ego's rear and the
+    ego's lane is free from there to ``return_gap_m`` ahead of its front."""
+    gap = config.return_gap_m
     leader_rear = state.leader_at(t_s)
     if leader_rear is None:
         return False
@@ -452,10 +452,12 @@ def decide(state: PassState, view: LaneView, t_s: float, ref_speed_mps: float, l
     if phase in ("pulling_out", "passing"):
         if leader_passed(state, view, t_s, limits, cfg):
             return to("returning")
-        blocked = view.blocked_ahead_m < cfg.clear_ahead_m
-        since = (state.conflict_since_s if state.conflict_since_s is not None else t_s) if blocked else None
-        state = replace(state, conflict_since_s=since)
-        conflict = blocked and t_s - since >= cfg.conflict_confirm_s - 1e-9
+        if view.blocked_ahead_m >= cfg.clear_ahead_m:
+            state = replace(state, conflict_since_s=None)
+        elif state.conflict_since_s is None:
+            state = replace(state, conflict_since_s=t_s)
+        since = state.conflict_since_s
+        conflict = since is not None and t_s - since >= cfg.conflict_confirm_s - 1e-9
         if conflict and committed(state, view, t_s, limits, cfg):
             # ahead is sooner than behind: the route at the reference speed, so that the planner
             # cuts in as soon as the leader is clear (the passing lane would hold it there)
@@ -478,6 +480,6 @@ def target_speed_mps(state: PassState, ref_speed_mps: float) -> float:
     return ref_speed_mps
 
 
-__all__ = ["LaneView", "OvertakeConfig", "PHASES", "PassState", "decide", "lane_view",
-           "committed", "leader_passed", "left_kerb_m", "may_start", "pass_duration_s", "path_offset_m", "seen_points", "target_speed_mps",
-           "track_leader"]
+__all__ = ["LaneView", "OvertakeConfig", "PHASES", "PassState", "committed", "decide", "lane_view",
+           "leader_passed", "left_kerb_m", "may_start", "pass_duration_s", "path_offset_m", "seen_points",
+           "target_speed_mps", "track_leader"]
