@@ -11,7 +11,7 @@ import sys
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-import sim_pybullet.config  # noqa: F401 - registers the first_not_none resolver of the run dir
+from sim_pybullet.config import default_out_dir, exit_on_config_error  # also registers the run dir's resolver
 
 from . import config  # noqa: F401 - registers evaluate_schema
 from .eval.closed_loop import EvalConfigError, EvalSpec, evaluate, scenario_list, with_default_model
@@ -31,16 +31,10 @@ def spec_from_config(cfg) -> EvalSpec:
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
-    if cfg.out_dir is None:
-        from hydra.core.hydra_config import HydraConfig
-
-        cfg.out_dir = HydraConfig.get().runtime.output_dir
-    try:
+    default_out_dir(cfg)
+    with exit_on_config_error("evaluation", EvalConfigError):
         spec = with_default_model(spec_from_config(cfg), log=lambda msg: print(msg, file=sys.stderr))
         spec.check()
-    except EvalConfigError as exc:  # a bad value: the message, no traceback
-        print(f"Error in the evaluation config: {exc}", file=sys.stderr)
-        sys.exit(2)
     evaluate(spec)
 
 

@@ -204,20 +204,19 @@ def _const_vel(module, options: DriverOptions):
                             **_temporal(options), **_back_end(options))
 
 
-@register("oracle_cv", takes_model_spec=True,
-          summary="the temporal planner on the traffic in view now (true bodies) carried on at constant velocity")
-def _oracle_cv(module, options: DriverOptions):
-    from .drivers import oracle_driver
-    return oracle_driver(causal=True, **_weightless_frames(module, options), name="oracle_cv",
-                         **_temporal(options), **_back_end(options))
+def _oracle(causal: bool) -> Factory:
+    """The temporal planner on ``GroundTruthFuture(causal=)``: ``oracle_cv`` or ``oracle``."""
+    def build(module, options: DriverOptions):
+        from .drivers import oracle_driver
+        return oracle_driver(causal=causal, **_weightless_frames(module, options),
+                             name="oracle_cv" if causal else "oracle", **_temporal(options), **_back_end(options))
+    return build
 
 
-@register("oracle", takes_model_spec=True,
-          summary="the temporal planner on the scripted traffic's true future grids (an upper bound)")
-def _oracle(module, options: DriverOptions):
-    from .drivers import oracle_driver
-    return oracle_driver(causal=False, **_weightless_frames(module, options), name="oracle",
-                         **_temporal(options), **_back_end(options))
+register("oracle_cv", takes_model_spec=True, summary="the temporal planner on the traffic in view now (true "
+         "bodies) carried on at constant velocity")(_oracle(causal=True))
+register("oracle", takes_model_spec=True, summary="the temporal planner on the scripted traffic's true future "
+         "grids (an upper bound)")(_oracle(causal=False))
 
 
 @register("reference", summary="tracks the reference route at the reference speed, blind to the traffic")

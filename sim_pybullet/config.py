@@ -14,7 +14,9 @@ project's supported install. A plain wheel install would not ship ``conf/``.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import sys
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Optional
@@ -26,6 +28,25 @@ from .scenarios import SCENARIOS
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 ALL_SCENARIOS = "all"  # the ``scenario`` option that runs every scenario in SCENARIOS
+
+
+def default_out_dir(cfg: DictConfig) -> None:
+    """Sets ``cfg.out_dir`` to Hydra's run directory where the command line leaves it unset."""
+    if cfg.out_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        cfg.out_dir = HydraConfig.get().runtime.output_dir
+
+
+@contextmanager
+def exit_on_config_error(what: str, *errors: type[Exception]) -> Iterator[None]:
+    """A command's bad value: ``Error in the {what} config: ...`` on stderr and exit status 2,
+    with no traceback."""
+    try:
+        yield
+    except errors as exc:
+        print(f"Error in the {what} config: {exc}", file=sys.stderr)
+        sys.exit(2)
 
 
 class ConfigError(ValueError):

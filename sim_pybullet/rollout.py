@@ -30,7 +30,8 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from . import scenarios
-from .config import ConfigError, RolloutConfig, scenario_names, to_config, validate
+from .config import (ConfigError, RolloutConfig, default_out_dir, exit_on_config_error, scenario_names, to_config,
+                     validate)
 from .runner import Driver, EpisodeLog, ReferenceDriver, run_episode
 
 # Driver name -> factory; one fresh driver per episode. Later drivers register here.
@@ -212,15 +213,9 @@ def _summary(rows: list[dict[str, Any]], path: Path) -> None:
 # relative to this file, which holds for the editable install from a clone.
 @hydra.main(version_base="1.3", config_path="../conf", config_name="rollout")
 def main(cfg: DictConfig) -> None:
-    if cfg.out_dir is None:
-        from hydra.core.hydra_config import HydraConfig
-
-        cfg.out_dir = HydraConfig.get().runtime.output_dir
-    try:
+    default_out_dir(cfg)
+    with exit_on_config_error("rollout", ConfigError):
         rollout(cfg)
-    except ConfigError as exc:  # a bad value: the message, no traceback
-        print(f"Error in the rollout config: {exc}", file=sys.stderr)
-        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -71,3 +71,26 @@ def turning_memory(cells: int = 32):
     for i in range(25):  # 2.5 s at the 10 Hz tick: 5 frames kept
         memory.push(0.1 * i, (rng.random((cells, cells)) < 0.05).astype(np.uint8), [1.0 * i, 0.2 * i, 10.0, 0.02 * i])
     return memory, np.stack([np.linspace(0, 50, 20), np.zeros(20)], 1)
+
+
+@pytest.fixture
+def small_module():
+    """A fresh ObserveNetModule of 32 x 32 cells (0.8 m) and a 2 s horizon (K = 4), seeded 0."""
+    import torch
+
+    from observenet.model import ObserveNetModule
+
+    torch.manual_seed(0)
+    return ObserveNetModule(grid_size_m=25.6, grid_resolution_m=0.8, horizon_s=2.0)
+
+
+def assert_same_outputs(trained, loaded, past_grids, route, past_states):
+    """Two modules, put in eval mode, give identical grids and states on the same inputs."""
+    import torch
+
+    trained.eval()
+    loaded.eval()
+    with torch.no_grad():
+        a, sa = trained(past_grids, route, past_states)
+        c, sc = loaded(past_grids, route, past_states)
+    assert torch.equal(a, c) and torch.equal(sa, sc)

@@ -217,16 +217,21 @@ def test_stack_aligns_on_tick_index():
     assert np.allclose(mean, [2.0, 2.0, 3.0]) and np.allclose(std, [1.0, 0.0, 0.0]) and list(cnt) == [2, 1, 1]
 
 
+def _straight_layout(name, seed):
+    """A stand-in for the scenario's layout: one straight 160 m road, and a 150 m route on it."""
+    from sim_pybullet.layout import Layout, Road
+    lay = Layout()
+    lay.roads.append(Road("main", (0.0, 0.0), 0.0, 160.0))
+    return lay, np.array([[0.0, 0.0], [150.0, 0.0]])
+
+
 def test_trajectories_fake_layout(tmp_path, monkeypatch):
     _write_eval_dir(tmp_path)
     calls = []
 
     def fake_layout(name, seed):
         calls.append((name, seed))
-        from sim_pybullet.layout import Layout, Road
-        lay = Layout()
-        lay.roads.append(Road("main", (0.0, 0.0), 0.0, 160.0))
-        return lay, np.array([[0.0, 0.0], [150.0, 0.0]])
+        return _straight_layout(name, seed)
 
     monkeypatch.setattr(report_trajectories, "_load_layout", fake_layout)
     p = report.plot_trajectories(tmp_path, "overtake")
@@ -245,13 +250,7 @@ def test_trajectories_draw_the_layout_with_sim_pybullet_draw_scene(tmp_path, mon
         drawn.append(len(route_xy))
         return real(ax, layout, route_xy)
 
-    def fake_layout(name, seed):
-        from sim_pybullet.layout import Layout, Road
-        lay = Layout()
-        lay.roads.append(Road("main", (0.0, 0.0), 0.0, 160.0))
-        return lay, np.array([[0.0, 0.0], [150.0, 0.0]])
-
-    monkeypatch.setattr(report_trajectories, "_load_layout", fake_layout)
+    monkeypatch.setattr(report_trajectories, "_load_layout", _straight_layout)
     monkeypatch.setattr(sim_plot, "draw_scene", spy)
     _png_ok(report.plot_trajectories(tmp_path, "overtake"))
     assert drawn == [301]  # the route of the series files, drawn once with the layout

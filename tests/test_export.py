@@ -75,9 +75,8 @@ def test_onnx_runtime_forward_is_the_forward(variant):
 
 
 @pytest.mark.slow
-def test_predict_with_onnxruntime_is_predict_with_torch_and_follows_the_weights():
-    torch.manual_seed(0)
-    module = ObserveNetModule(**SMALL, horizon_s=2.0)
+def test_predict_with_onnxruntime_is_predict_with_torch_and_follows_the_weights(small_module):
+    module = small_module
     memory, route = turning_memory()
     grids, states = module.predict(memory, route)
     fast_grids, fast_states = module.predict(memory, route, backend="onnxruntime")

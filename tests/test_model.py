@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from torch.nn import functional as F
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
 from observenet.data.dataset import to_frame
 from observenet.memory import AugmentedMemory
@@ -16,7 +16,7 @@ from observenet.model import CheckpointMismatch, ObserveNet, ObserveNetConfig, O
 from observenet.model.metrics import StepAccumulator, constant_velocity, copy_last
 from observenet.perception import GridSpec, rasterise_route
 
-from conftest import turning_memory
+from conftest import assert_same_outputs, turning_memory
 
 SMALL = dict(grid_size_m=25.6, grid_resolution_m=0.8)  # 32 x 32 cells: fast
 
@@ -194,15 +194,9 @@ def test_non_finite_loss_stops_with_a_clear_message():
         module.training_step(b, 0)
 
 
-class _Windows(Dataset):
-    def __init__(self, n=8, k=4):
-        self.items = [{key: v[0] for key, v in batch(b=1, k=k, seed=i).items()} for i in range(n)]
-
-    def __len__(self):
-        return len(self.items)
-
-    def __getitem__(self, i):
-        return self.items[i]
+def _windows(n=8, k=4):
+    """n single windows, a list: a map-style dataset for the DataLoader."""
+    return [{key: v[0] for key, v in batch(b=1, k=k, seed=i).items()} for i in range(n)]
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +206,7 @@ def checkpoint(tmp_path_factory):
     module = ObserveNetModule(**SMALL, horizon_s=2.0, grid_loss="bce")
     trainer = L.Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, default_root_dir=str(d))
-    trainer.fit(module, DataLoader(_Windows(), batch_size=4))
+    trainer.fit(module, DataLoader(_windows(), batch_size=4))
     path = d / "model.ckpt"
     trainer.save_checkpoint(path)
     return path, module
@@ -223,12 +217,7 @@ def test_checkpoint_round_trip_without_hydra(checkpoint):
     loaded = ObserveNetModule.load_from_checkpoint(str(path), map_location="cpu")
     assert loaded.hparams.horizon_s == 2.0 and loaded.k == 4
     b = batch(k=4, seed=3)
-    trained.eval()
-    loaded.eval()
-    with torch.no_grad():
-        a, sa = trained(b["past_grids"], b["route"], b["past_states"])
-        c, sc = loaded(b["past_grids"], b["route"], b["past_states"])
-    assert torch.equal(a, c) and torch.equal(sa, sc)
+    assert_same_outputs(trained, loaded, b["past_grids"], b["route"], b["past_states"])
 
 
 def test_checkpoint_of_another_horizon_or_grid_fails_with_the_reason(checkpoint, tmp_path):
@@ -262,9 +251,8 @@ def test_predict_from_the_augmented_memory(checkpoint):
     assert states.shape == (4, 4)
 
 
-def test_predict_is_the_network_on_the_memory_in_the_newest_frame():
-    torch.manual_seed(0)
-    module = ObserveNetModule(**SMALL, horizon_s=2.0)
+def test_predict_is_the_network_on_the_memory_in_the_newest_frame(small_module):
+    module = small_module
     memory, route = turning_memory()
     grids, states = module.predict(memory, route)
     _, states_w, _ = memory.frames()

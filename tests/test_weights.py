@@ -15,7 +15,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from conftest import turning_memory
+from conftest import assert_same_outputs, turning_memory
 from observenet import weights
 from observenet.model import ObserveNetModule
 from observenet.model.system import read_checkpoint_hparams
@@ -60,23 +60,19 @@ def test_a_shipped_model_predicts_the_documented_shapes(name):
     assert np.all((grids >= 0) & (grids <= 1)) and np.isfinite(states).all()
 
 
-class _Windows(torch.utils.data.Dataset):
-    def __init__(self, n=8, k=4, cells=32):
-        g = torch.Generator().manual_seed(0)
-        self.items = []
-        for _ in range(n):
-            past = (torch.rand(5, cells, cells, generator=g) < 0.05).float()
-            self.items.append({"past_grids": past, "route": torch.zeros(cells, cells),
-                               "past_states": torch.randn(5, 4, generator=g),
-                               "future_grids": past[-1:].expand(k, cells, cells).clone(),
-                               "future_states": torch.randn(k, 4, generator=g),
-                               "future_moving": torch.zeros(k, cells, cells)})
-
-    def __len__(self):
-        return len(self.items)
-
-    def __getitem__(self, i):
-        return self.items[i]
+def _windows(n=8, k=4, cells=32):
+    """n single windows whose targets are the newest frame, a list: a map-style dataset for the
+    DataLoader."""
+    g = torch.Generator().manual_seed(0)
+    items = []
+    for _ in range(n):
+        past = (torch.rand(5, cells, cells, generator=g) < 0.05).float()
+        items.append({"past_grids": past, "route": torch.zeros(cells, cells),
+                      "past_states": torch.randn(5, 4, generator=g),
+                      "future_grids": past[-1:].expand(k, cells, cells).clone(),
+                      "future_states": torch.randn(k, 4, generator=g),
+                      "future_moving": torch.zeros(k, cells, cells)})
+    return items
 
 
 @pytest.fixture
@@ -97,7 +93,7 @@ def run(tmp_path_factory):
     module = ObserveNetModule(**SMALL, motion_prior=False)
     trainer = L.Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, default_root_dir=str(run_dir))
-    trainer.fit(module, DataLoader(_Windows(), batch_size=4))
+    trainer.fit(module, DataLoader(_windows(), batch_size=4))
     (run_dir / "checkpoints").mkdir()
     ckpt = run_dir / "checkpoints" / "model.ckpt"
     trainer.save_checkpoint(ckpt)
@@ -120,13 +116,9 @@ def test_export_then_load_round_trips_to_identical_logits(run, tmp_weights):
     assert weights.shipped() == ["tiny2s"]
     loaded = ObserveNetModule.load("tiny2s")
     assert loaded.hparams.horizon_s == 2.0 and read_checkpoint_hparams("tiny2s")["horizon_s"] == 2.0
-    b = _Windows(n=2).items
+    b = _windows(n=2)
     x = {k: torch.stack([it[k] for it in b]) for k in b[0]}
-    trained.eval()
-    with torch.no_grad():
-        a, sa = trained(x["past_grids"], x["route"], x["past_states"])
-        c, sc = loaded(x["past_grids"], x["route"], x["past_states"])
-    assert torch.equal(a, c) and torch.equal(sa, sc)
+    assert_same_outputs(trained, loaded, x["past_grids"], x["route"], x["past_states"])
     assert "tiny2s" in list_table() and "2 s" in list_table()
 
 

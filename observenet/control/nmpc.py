@@ -1,15 +1,9 @@
 """Constrained nonlinear MPC on the kinematic Ackermann model (paper, eq. 2).
 
-Model (state ``z = [x, y, v, phi]``, inputs ``u = [a, delta]``, wheelbase ``L``)::
-
-    x'   = v cos(phi)
-    y'   = v sin(phi)
-    v'   = a
-    phi' = v tan(delta) / L
-
-(the paper's eq. 2 writes the model as one explicit-Euler step with a ``1`` in the speed row;
-the speed changes with the commanded acceleration here, so the controller can plan a speed
-profile). The model is discretised with one RK4 step per MPC step (``dt_s``, 0.1 s = the control
+The model is ``observenet.dynamics``' (state ``z = [x, y, v, phi]``, inputs ``u = [a, delta]``,
+wheelbase ``L``), written again in CasADi symbols for the solver: the paper's eq. 2 writes it as
+one explicit-Euler step with a ``1`` in the speed row; the speed changes with the commanded
+acceleration here, so the controller can plan a speed profile. The model is discretised with one RK4 step per MPC step (``dt_s``, 0.1 s = the control
 tick) over ``horizon_steps`` (20) steps, and solved by direct multiple shooting with IPOPT.
 
 Optimal control problem, ``k = 0..N-1`` for inputs and ``k = 1..N`` for states::
@@ -459,12 +453,8 @@ class NMPC:
         self._store_warm_start(states, inputs,
                                np.asarray(sol["lam_x"]).reshape(-1),
                                np.asarray(sol["lam_g"]).reshape(-1))
-        a0, d0 = float(inputs[0, 0]), float(inputs[0, 1])
-        self._applied_accel = a0
-        command = self._make_command(z0[2], a0, d0)
-        return NMPCResult(command=command, status=status, fallback=None, solve_ms=solve_ms,
-                          predicted_states=_frozen(states), inputs=_frozen(inputs),
-                          iterations=iterations, cost=float(sol["f"]))
+        return self._apply(z0[2], states, inputs, status=status, fallback=None, solve_ms=solve_ms,
+                           iterations=iterations, cost=float(sol["f"]))
 
     def objective(self, state: EgoState | np.ndarray, reference: Any, inputs: np.ndarray,
                   current_delta_rad: float = 0.0, applied_accel_mps2: float = 0.0,
@@ -546,12 +536,16 @@ class NMPC:
         states, inputs = self._rollout(z_safe, inputs)
         # Warm start from the fallback plan; the multipliers of the failed solve are not used.
         self._store_warm_start(states, inputs, None, None)
+        return self._apply(z_safe[2], states, inputs, status=status, fallback=kind, solve_ms=solve_ms,
+                           iterations=iterations)
+
+    def _apply(self, v_mps: float, states: np.ndarray, inputs: np.ndarray, **result: Any) -> NMPCResult:
+        """The plan's first input as the command (remembered as the applied acceleration), and
+        the result around it; ``result``: NMPCResult's other fields."""
         a0, d0 = float(inputs[0, 0]), float(inputs[0, 1])
         self._applied_accel = a0
-        command = self._make_command(z_safe[2], a0, d0)
-        return NMPCResult(command=command, status=status, fallback=kind, solve_ms=solve_ms,
-                          predicted_states=_frozen(states), inputs=_frozen(inputs),
-                          iterations=iterations)
+        return NMPCResult(command=self._make_command(v_mps, a0, d0), predicted_states=_frozen(states),
+                          inputs=_frozen(inputs), **result)
 
     def _store_warm_start(self, states: np.ndarray, inputs: np.ndarray,
                           lam_x: np.ndarray | None, lam_g: np.ndarray | None) -> None:

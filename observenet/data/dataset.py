@@ -26,20 +26,24 @@ WORKER_MMAP_THRESHOLD_BYTES = 8 << 20  # glibc malloc in the processes that read
 WORKER_TRIM_THRESHOLD_BYTES = 256 << 20
 
 
+def _whole_multiple(value: float, unit: float, error: str) -> int:
+    """``value / unit``, which must be a whole number >= 1 (to 1e-6); ValueError(error) if not."""
+    ratio = value / unit
+    if value <= 0 or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
+        raise ValueError(error)
+    return int(round(ratio))
+
+
 def frame_stride(frame_dt_s: float, tick_dt_s: float = TICK_DT_S) -> int:
     """Ticks per predictor frame; ``frame_dt_s`` must be a positive multiple of the tick."""
-    ratio = frame_dt_s / tick_dt_s
-    if frame_dt_s <= 0 or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
-        raise ValueError(f"frame_dt_s={frame_dt_s} must be a positive multiple of the {tick_dt_s} s control tick")
-    return int(round(ratio))
+    return _whole_multiple(frame_dt_s, tick_dt_s,
+                           f"frame_dt_s={frame_dt_s} must be a positive multiple of the {tick_dt_s} s control tick")
 
 
 def horizon_frames(horizon_s: float, frame_dt_s: float) -> int:
     """K = horizon_s / frame_dt_s, which must be a positive integer."""
-    k = horizon_s / frame_dt_s
-    if horizon_s <= 0 or round(k) < 1 or abs(k - round(k)) > 1e-6:
-        raise ValueError(f"horizon_s={horizon_s} must be a positive multiple of frame_dt_s={frame_dt_s}")
-    return int(round(k))
+    return _whole_multiple(horizon_s, frame_dt_s,
+                           f"horizon_s={horizon_s} must be a positive multiple of frame_dt_s={frame_dt_s}")
 
 
 def to_frame(states: np.ndarray, pose: np.ndarray) -> np.ndarray:

@@ -40,6 +40,8 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from sim_pybullet.config import exit_on_config_error
+
 from ..config import GenerateConfig, check_grid, check_keys  # importing registers the schemas
 from ..errors import is_int, is_number, need
 from .expert import ExpertDriver
@@ -444,11 +446,8 @@ def _main(cfg) -> dict[str, Any]:
 # conf/ sits at the repository root (see sim_pybullet.config.CONF_DIR): editable install.
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="generate")
 def main(cfg: DictConfig) -> None:
-    try:
+    with exit_on_config_error("generate", ValueError, DatasetError):
         _main(cfg)
-    except (ValueError, DatasetError) as exc:
-        print(f"Error in the generate config: {exc}", file=sys.stderr)
-        sys.exit(2)
 
 
 if __name__ == "__main__":
