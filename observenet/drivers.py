@@ -59,7 +59,7 @@ from .memory import AugmentedMemory
 from .perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego, world_to_ego
 from .planning import DWAConfig, DWAPlanner, EKFConfig, AckermannEKF, ReferencePath, TemporalConfig, TemporalPlanner, Trajectory
 from .planning import overtake
-from .predictors import ConstantVelocity, GroundTruthFuture, NetworkPredictor, Prediction, Predictor
+from .predictors import ConstantVelocity, GroundTruthFuture, NetworkPredictor, Prediction, Predictor, Union
 
 if TYPE_CHECKING:
     from .planning.profile import ProfileConfig
@@ -448,6 +448,23 @@ def observenet_driver(module, *, kalman: bool = True, next_state_only: bool = Fa
     return TemporalDriver(predictor, name=name or ("observenet" if kalman else "no_kalman"), kalman=kalman, **kwargs)
 
 
+def union_driver(module, *, flow: str | None = None, predict_precision: str = "32",
+                 predict_prior_flow: str | None = None, predict_backend: str = "torch",
+                 torch_threads: int | None = 1, name: str = "observenet_union", **kwargs) -> TemporalDriver:
+    """ObserveNet Control on ``Union(NetworkPredictor(module), ConstantVelocity(...))``: the
+    network's grids with the constant-velocity prior's as a floor (cell-wise maximum), on the
+    network's history, frames and grid, EKF on the network's states. ``flow``: the prior's
+    optical flow (None: the one the network was trained with)."""
+    net = NetworkPredictor(module, precision=predict_precision, prior_flow=predict_prior_flow,
+                           backend=predict_backend, torch_threads=torch_threads)
+    if flow is None:
+        flow = predict_prior_flow or (str(module.net_config.prior_flow) if hasattr(module, "net_config")
+                                      else "farneback")
+    prior = ConstantVelocity(tau_i=net.tau_i, frame_dt_s=net.frame_dt_s, horizon_s=net.horizon_s, grid=net.grid,
+                             flow=flow)
+    return TemporalDriver(Union(net, prior, name=name), name=name, kalman=True, **kwargs)
+
+
 def const_vel_driver(*, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
                      grid: GridSpec = GridSpec(), flow: str = "farneback", **kwargs) -> TemporalDriver:
     """The temporal planner on constant-velocity predictions: ObserveNet Control with the
@@ -470,9 +487,44 @@ def oracle_driver(*, causal: bool = False, tau_i: int = 5, frame_dt_s: float = 0
     return TemporalDriver(predictor, **kwargs)
 
 
+class DriverWrapper:
+    """A ``Driver`` around another that drives exactly as it does: the name, the lidar need,
+    ``reset`` and every other attribute (``stats``, ``limits``, ``grid``, ...) are the wrapped
+    driver's. A subclass overrides ``act_with_diagnostics`` to look at each tick (the video
+    films it, the trace keeps its predictions)."""
+
+    def __init__(self, driver):
+        self.driver = driver
+
+    @property
+    def name(self) -> str:
+        return self.driver.name
+
+    @property
+    def needs_lidar(self) -> bool:
+        return self.driver.needs_lidar
+
+    def reset(self, scenario) -> None:
+        self.driver.reset(scenario)
+
+    def act(self, obs) -> Command:
+        return self.act_with_diagnostics(obs)[0]
+
+    def act_with_diagnostics(self, obs) -> tuple[Command, TickDiagnostics]:
+        act = getattr(self.driver, "act_with_diagnostics", None)
+        return act(obs) if act is not None else (self.driver.act(obs), TickDiagnostics())
+
+    def __getattr__(self, name):
+        d = self.__dict__.get("driver")
+        if d is None or name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(d, name)
+
+
 # the names ``observenet.bench`` and the README call the builders by
 ObserveNetDriver = observenet_driver
 OracleDriver = oracle_driver
 
-__all__ = ["DWADriver", "DriverStats", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "TemporalDriver",
-           "TickDiagnostics", "const_vel_driver", "observenet_driver", "oracle_driver", "path_in_ego_frame"]
+__all__ = ["DWADriver", "DriverStats", "DriverWrapper", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "TemporalDriver",
+           "TickDiagnostics", "const_vel_driver", "observenet_driver", "oracle_driver", "path_in_ego_frame",
+           "union_driver"]

@@ -7,6 +7,9 @@ future grids, and future ego states when it has them.
                         ``t + frame_dt_s`` to ``t + k frame_dt_s = t + horizon_s``), the ``grid``
   NetworkPredictor      the trained ObserveNet (``ObserveNetModule.predict``)
   ConstantVelocity      every occupied cell of the newest grid moved on by its optical flow
+  Union                 the cell-wise maximum of two predictors' grids (the network's and the
+                        constant-velocity prior's): the classic motion stays a floor under the
+                        learned one; the states are the first predictor's
   GroundTruthFuture     the oracle: the scripted traffic's true future (``causal=False``), or
                         the traffic in view now carried on at constant velocity (``causal=True``,
                         the ``oracle_cv`` driver)
@@ -135,6 +138,35 @@ class ConstantVelocity(_Frames):
                           None)
 
 
+def _facts(p: Predictor) -> tuple:
+    return p.tau_i, p.frame_dt_s, p.k, p.grid
+
+
+class Union(_Frames):
+    """The cell-wise maximum of ``first``'s and ``second``'s grids, on the same frames; the
+    states are ``first``'s. With the network first and ``ConstantVelocity`` second, every cell
+    that either occupies is occupied with the higher probability of the two, so that what the
+    network forgets of a car the flow still carries (the earning-its-place issue's union lever)."""
+
+    def __init__(self, first: Predictor, second: Predictor, *, name: str = "union"):
+        a, b = _facts(first), _facts(second)
+        if a != b:
+            raise ValueError(f"Union: {first.name} and {second.name} must share tau_i, frame_dt_s, k and grid, "
+                             f"got {a} and {b}")
+        super().__init__(*a)
+        self.first, self.second, self.name = first, second, name
+
+    def reset(self, scenario: Any) -> None:
+        self.first.reset(scenario)
+        self.second.reset(scenario)
+
+    def predict(self, memory, route_xy_world) -> Prediction:
+        a = self.first.predict(memory, route_xy_world)
+        b = self.second.predict(memory, route_xy_world)
+        grids = b.grids if a.grids is None else a.grids if b.grids is None else np.maximum(a.grids, b.grids)
+        return Prediction(grids, a.states)
+
+
 class GroundTruthFuture(_Frames):
     """The oracle: future grids rendered from the traffic's scripted future (footprints at their
     planned positions), no states. ``causal=True`` (``oracle_cv``): only the agents whose body is
@@ -178,4 +210,5 @@ class GroundTruthFuture(_Frames):
         return Prediction(out, None)
 
 
-__all__ = ["ConstantVelocity", "GroundTruthFuture", "NetworkPredictor", "Prediction", "Predictor", "frames_for"]
+__all__ = ["ConstantVelocity", "GroundTruthFuture", "NetworkPredictor", "Prediction", "Predictor", "Union",
+           "frames_for"]

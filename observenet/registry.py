@@ -187,6 +187,13 @@ def _no_kalman(module, options: DriverOptions):
     return observenet_driver(module, kalman=False, **_network(options), **_temporal(options), **_back_end(options))
 
 
+@register("observenet_union", needs_model=True, plans_on_network_grids=True,
+          summary="ObserveNet Control on the cell-wise maximum of the network's and the constant-velocity grids")
+def _observenet_union(module, options: DriverOptions):
+    from .drivers import union_driver
+    return union_driver(module, **_network(options), **_temporal(options), **_back_end(options))
+
+
 @register("next_state_only", needs_model=True, ablation="next_state_only",
           summary="the network's predicted next state as the NMPC's reference (a next-state-only network)")
 def _next_state_only(module, options: DriverOptions):

@@ -203,3 +203,46 @@ def test_causal_oracle_sees_only_the_traffic_in_view_and_carries_it_on_straight(
     rows4, cols4 = np.nonzero(grids[4])
     shift = np.array([rows4.mean() - rows0.mean(), cols4.mean() - cols0.mean()])
     assert 3.0 < np.hypot(*shift) * causal.grid.resolution_m < 4 * 12.0 * 0.5 + 1.0  # 4 frames at <= 12 m/s
+
+
+def test_the_plan_keeps_clear_of_a_car_the_network_predicts_in_the_ego_path():
+    """A recorded window (tests/data/record_window.py): overtake seed 0, the slow leader ahead.
+    Replayed into a fresh ObserveNet Control on the shipped h5s, the network predicts the leader
+    where the ego's body would be 2 s ahead at its present speed, and the chosen plan's body
+    covers no cell above the planner's threshold in any predicted frame it reaches."""
+    from pathlib import Path
+
+    from observenet.eval.closed_loop import make_driver
+    from observenet.model import ObserveNetModule
+    from observenet.perception import rasterise_footprints
+    from sim_pybullet.route import Route
+    from sim_pybullet.runner import Observation
+    from sim_pybullet.state import EgoState
+    from sim_pybullet.vehicle import VehicleParams
+
+    rec = np.load(Path(__file__).parent / "data" / "window_overtake_seed0.npz")
+    grids = np.unpackbits(rec["grids"], axis=-1, count=int(rec["cells"]))
+    driver = make_driver("observenet", ObserveNetModule.load("h5s"))
+    feed = iter(grids)
+    driver.perceive = lambda obs: next(feed)  # the recorded grids in place of the lidar
+    route = Route(rec["route_xy"])
+    for t, (x, y, v, phi), steer in zip(rec["t_s"], rec["states"], rec["steering_rad"]):
+        obs = Observation(float(t), EgoState(x, y, v, phi), float(steer), route, float(rec["ref_speed_mps"]), None)
+        _, diag = driver.act_with_diagnostics(obs)
+    assert diag.phase == "temporal" and diag.prediction is not None
+    threshold = driver.temporal.config.predicted_occupied_threshold
+
+    def covered(x_m, y_m, phi_rad, k):
+        """The highest probability of predicted frame k inside the body at (x, y, phi)."""
+        body = rasterise_footprints(VehicleParams().footprint(x_m, y_m, phi_rad)[None], np.zeros(3), driver.grid) > 0
+        return float(diag.prediction.grids[k][body].max())
+
+    v0 = float(rec["states"][-1, 2])
+    assert covered(2.0 * v0, 0.0, 0.0, 3) > threshold  # the leader, predicted where the ego would be
+    # the plan's body at every predicted frame it reaches covers no cell above the threshold
+    frame_dt = driver.predictor.frame_dt_s
+    reached = [k for k in range(driver.predictor.k) if (k + 1) * frame_dt <= diag.plan.t_s[-1] + 1e-9]
+    assert len(reached) >= 4
+    for k in reached:
+        z = diag.plan.states[np.searchsorted(diag.plan.t_s, (k + 1) * frame_dt - 1e-9)]
+        assert covered(z[0], z[1], z[3], k) <= threshold, k

@@ -282,7 +282,25 @@ def test_write_report_catches_plot_failures(tmp_path, monkeypatch):
     _png_ok(out["figures"]["overtake"]["fig8"])
     _png_ok(out["figures"]["overtake"]["trajectories"])
     assert "fig8_opposite" in out["errors"]  # no series: reported, not raised
+    _png_ok(out["outcomes"])
     _png_ok(out["figures"]["opposite"]["trajectories"])  # route-less, trace-less, still drawn
+
+
+def test_outcomes_count_collided_timed_out_and_completed_per_scenario_and_driver(tmp_path):
+    from observenet.eval.report_outcomes import outcome, outcome_counts, plot_outcomes
+
+    timeout = _row("overtake", 3, "dwa", 0, 0.1, 0.01, 0.001, 0.001, 60.0, 1.0, 2.0, 0, 4.0)
+    timeout["end_reason"] = "timeout"
+    hit_late = _row("opposite", 1, "dwa", 1, 0.1, 0.01, 0.001, 0.001, 100.0, 0.0, 0.1, 0, 4.0)
+    hit_late["end_reason"] = "route_completed"  # touched, then completed: a collision all the same
+    _write_eval_dir(tmp_path, extra_rows=[timeout, hit_late, _error_row("overtake", 4, "dwa", "boom")])
+    rows = report.read_episodes(tmp_path)
+    assert [outcome(r) for r in rows[-3:-1]] == ["timed_out", "collided"]
+    counts = outcome_counts(rows)
+    assert counts[("overtake", "dwa")] == {"collided": 2, "timed_out": 1, "completed": 1}  # the error left out
+    assert counts[("overtake", "observenet")] == {"collided": 0, "timed_out": 0, "completed": 3}
+    assert counts[("opposite", "dwa")] == {"collided": 1, "timed_out": 0, "completed": 1}
+    _png_ok(plot_outcomes(tmp_path))
 
 
 def test_report_keeps_its_public_names():

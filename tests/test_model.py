@@ -363,3 +363,33 @@ def test_space_to_depth_is_pixel_unshuffle_and_depth_to_space_its_inverse(shape)
     assert torch.equal(y, F.pixel_unshuffle(x, 4))
     assert torch.equal(depth_to_space(y, 4), x)
     assert torch.equal(depth_to_space(y, 4), F.pixel_shuffle(y, 4))
+
+
+def test_reliability_bins_probabilities_per_step_and_domain_and_counts_the_cars_kept():
+    from observenet.model.calibration import Reliability
+
+    # one window, 2 steps, 4 x 4 cells: a 2 x 2 moving car, a 1 x 2 wall, the rest free
+    target = torch.zeros(1, 2, 4, 4)
+    moving = torch.zeros(1, 2, 4, 4)
+    target[:, :, :2, :2] = moving[:, :, :2, :2] = 1
+    target[:, :, 3, 2:] = 1
+    prob = torch.full((1, 2, 4, 4), 0.05)
+    prob[:, 0, :2, :2] = 0.65  # step 1: the car at 0.65
+    prob[:, 1, :2, :2] = 0.25  # step 2: the car fades to 0.25, below the planner's 0.3
+    prob[:, :, 3, 2:] = 0.95
+    rel = Reliability(k=2, bins=10, threshold=0.3)
+    rel.update(prob, target, moving)
+    out = rel.compute()
+    dyn, sta = out["dynamic"], out["static"]
+    # dynamic domain: the car and the 10 free cells (the wall is the static scene's)
+    assert sum(dyn["cells"][0]) == 14 and dyn["cells"][0][0] == 10 and dyn["cells"][0][6] == 4
+    assert dyn["freq"][0][6] == 1.0 and dyn["freq"][0][0] == 0.0 and dyn["mean_p"][0][6] == pytest.approx(0.65)
+    # ECE: the free cells miss by 0.05 (10 of 14 cells), the car by 0.35 at step 1 and 0.75 at step 2
+    assert dyn["ece"][0] == pytest.approx((10 * 0.05 + 4 * 0.35) / 14)
+    assert dyn["ece"][1] == pytest.approx((10 * 0.05 + 4 * 0.75) / 14)
+    # open: the dynamic cells 3 or more rows from the wall (row 0): two car cells, two free ones
+    op = out["open"]
+    assert sum(op["cells"][0]) == 4 and op["cells"][0][6] == 2 and op["cells"][0][0] == 2 and op["freq"][0][6] == 1.0
+    # static domain: the wall (at 0.95, occupied) and the 10 free cells
+    assert sum(sta["cells"][0]) == 12 and sta["freq"][0][9] == 1.0
+    assert out["car_mean_p"] == pytest.approx([0.65, 0.25]) and out["car_kept"] == [1.0, 0.0]

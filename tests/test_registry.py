@@ -12,7 +12,7 @@ from observenet.eval.closed_loop import EvalConfigError, EvalSpec
 from observenet.memory import AugmentedMemory
 from observenet.model import ObserveNetModule
 from observenet.perception import GridSpec
-from observenet.predictors import ConstantVelocity, GroundTruthFuture, NetworkPredictor, Prediction, Predictor
+from observenet.predictors import ConstantVelocity, GroundTruthFuture, NetworkPredictor, Prediction, Predictor, Union
 from sim_pybullet import scenarios
 from sim_pybullet.runner import Driver
 
@@ -37,8 +37,8 @@ def filled_memory(grid_at, state=(0.0, 0.0, 0.0, 0.0), tau_i=5, frame_dt_s=0.5, 
 # -- the registry --------------------------------------------------------------------------------
 
 def test_every_registered_name_builds_its_driver(module):
-    assert registry.names() == ("dwa", "observenet", "no_kalman", "next_state_only", "const_vel", "oracle_cv",
-                                "oracle", "reference")
+    assert registry.names() == ("dwa", "observenet", "no_kalman", "observenet_union", "next_state_only",
+                                "const_vel", "oracle_cv", "oracle", "reference")
     for name in registry.names():
         entry = registry.get(name)
         driver = registry.build(name, module if entry.needs_model else None)
@@ -49,11 +49,12 @@ def test_every_registered_name_builds_its_driver(module):
 
 
 def test_the_learned_drivers_differ_only_in_their_predictor_and_options(module):
-    drivers = {n: registry.build(n, module) for n in ("observenet", "no_kalman", "const_vel", "oracle_cv", "oracle")}
+    drivers = {n: registry.build(n, module)
+               for n in ("observenet", "no_kalman", "observenet_union", "const_vel", "oracle_cv", "oracle")}
     assert {type(d).__name__ for d in drivers.values()} == {"TemporalDriver"}
     assert {n: type(d.predictor).__name__ for n, d in drivers.items()} == {
-        "observenet": "NetworkPredictor", "no_kalman": "NetworkPredictor", "const_vel": "ConstantVelocity",
-        "oracle_cv": "GroundTruthFuture", "oracle": "GroundTruthFuture"}
+        "observenet": "NetworkPredictor", "no_kalman": "NetworkPredictor", "observenet_union": "Union",
+        "const_vel": "ConstantVelocity", "oracle_cv": "GroundTruthFuture", "oracle": "GroundTruthFuture"}
     assert drivers["observenet"].kalman and not drivers["no_kalman"].kalman
     assert drivers["oracle_cv"].predictor.causal and not drivers["oracle"].predictor.causal
     assert type(registry.build("next_state_only", module)).__name__ == "NextStateDriver"
@@ -63,7 +64,8 @@ def test_the_evaluation_and_training_read_the_registry():
     from observenet import training
 
     assert closed_loop.DRIVERS == registry.names()
-    assert closed_loop.LEARNED_DRIVERS == registry.needing_model() == ("observenet", "no_kalman", "next_state_only")
+    assert closed_loop.LEARNED_DRIVERS == registry.needing_model() == ("observenet", "no_kalman", "observenet_union",
+                                                                          "next_state_only")
     assert closed_loop.REFERENCE_DRIVERS == registry.taking_model_spec() == ("const_vel", "oracle_cv", "oracle")
     assert training.LEARNED_DRIVER == {"none": "observenet", "no_kalman": "no_kalman",
                                        "next_state_only": "next_state_only"}
@@ -79,8 +81,8 @@ def test_the_evaluation_and_training_read_the_registry():
 def test_an_unknown_name_fails_listing_the_names():
     with pytest.raises(registry.DriverError) as err:
         registry.build("lbc")
-    assert str(err.value) == ("driver='lbc' is unknown; valid drivers: dwa, observenet, no_kalman, next_state_only, "
-                              "const_vel, oracle_cv, oracle, reference")
+    assert str(err.value) == ("driver='lbc' is unknown; valid drivers: dwa, observenet, no_kalman, observenet_union, "
+                              "next_state_only, const_vel, oracle_cv, oracle, reference")
     with pytest.raises(EvalConfigError, match="valid drivers: dwa, observenet"):
         closed_loop.make_driver("lbc")
 
@@ -165,6 +167,26 @@ def test_constant_velocity_moves_a_seen_car_on_at_its_flow():
         expect = np.zeros(SPEC.shape, np.float32)
         expect[60:63, last + 2 * k:last + 5 + 2 * k] = 1
         assert np.array_equal(grids[k - 1], expect), k
+
+
+def test_the_union_is_the_cell_wise_maximum_and_keeps_the_first_predictors_states(module):
+    # a car moving 2 cells a frame: the flow carries it on; the union holds every cell of the
+    # flow's frames at least at the flow's value and the network's at least at the network's
+    net, cv = NetworkPredictor(module), ConstantVelocity(horizon_s=2.0, grid=module.grid)
+    union = Union(net, cv, name="observenet_union")
+    assert isinstance(union, Predictor) and (union.tau_i, union.frame_dt_s, union.k) == (5, 0.5, 4)
+
+    def grid_at(i):
+        grid = np.zeros(SPEC.shape, np.uint8)
+        grid[60:63, 40 + 2 * (i // 5):45 + 2 * (i // 5)] = 1
+        return grid
+
+    memory, route = filled_memory(grid_at, (0.0, 0.0, 5.0, 0.0)), np.array([[0.0, 0.0], [100.0, 0.0]])
+    got, a, b = union.predict(memory, route), net.predict(memory, route), cv.predict(memory, route)
+    assert np.array_equal(got.grids, np.maximum(a.grids, b.grids)) and np.array_equal(got.states, a.states)
+    assert (got.grids[b.grids == 1] == 1).all() and b.grids.sum() == 4 * 15  # the car, 15 cells a frame
+    with pytest.raises(ValueError, match="must share tau_i, frame_dt_s, k and grid"):
+        Union(net, ConstantVelocity(horizon_s=5.0, grid=module.grid))
 
 
 def test_constant_velocity_names_the_flows_it_takes():

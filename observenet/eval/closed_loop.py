@@ -12,7 +12,7 @@ scenario, wraps the driver (and, with ``video=True``, an ``EpisodeVideo``), runs
                                        the driver's own per-tick values (``DriverStats.ticks``:
                                        the pass decision's phase and view)
   out_dir/videos/<stem>.mp4            with video=True
-  out_dir/results.csv, results.md, fig8_<scenario>.png, trajectories_<scenario>.png  (report)
+  out_dir/results.csv, results.md, outcomes.png, fig8_<scenario>.png, trajectories_<scenario>.png  (report)
 
 An exception while building or running one episode is recorded in its row (``error``, the
 traceback in ``<stem>.error.txt``) and the evaluation goes on. Episodes run in ``workers``

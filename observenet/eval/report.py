@@ -8,6 +8,7 @@ long after the episodes ran, and a sweep of runs summarised without re-running.
     write_results(DIR)        DIR/results.csv, DIR/results.md       (Table I)
     plot_fig8(DIR, name)      DIR/fig8_<name>.png                   (Fig. 8, one scenario)
     plot_trajectories(DIR, n) DIR/trajectories_<name>.png           (top view, all seeds)
+    plot_outcomes(DIR)        DIR/outcomes.png                      (collided / timed out / completed)
     write_report(DIR)         all of the above for every scenario present
     summarise_sweep(SWEEP)    SWEEP/summary.csv, summary.md, fig10_*.png   (Fig. 10)
 
@@ -20,6 +21,7 @@ concern lives in its own module:
     report_series        the per-tick series files and the driver colours the figures share
     report_fig8          Fig. 8
     report_trajectories  the top view of a scenario's ego traces
+    report_outcomes      the bar chart of episode outcomes per scenario and driver
     report_sweep         the sweep summary and Fig. 10
 
 Statistics (report_aggregate): "mean ± std" is over the episodes (seeds) of one scenario x
@@ -36,6 +38,7 @@ from .report_aggregate import DRIVER_ORDER, EXTRA_NUMERIC, TICK_KEYS, aggregate
 from .report_csv import (BOOL_COLUMNS, FLOAT_COLUMNS, INT_COLUMNS, META_COLUMNS, STR_COLUMNS,
                          read_episodes)
 from .report_fig8 import FIG8_PANELS, plot_fig8
+from .report_outcomes import plot_outcomes
 from .report_series import DRIVER_COLOURS, series_path
 from .report_sweep import JOB_EVAL_DIR, REPLICATE_KEYS, parse_horizon, summarise_sweep
 from .report_table import fmt_mean_std, fmt_num, results_markdown, write_results
@@ -43,14 +46,19 @@ from .report_trajectories import plot_trajectories
 
 
 def write_report(dir: str | Path) -> dict[str, Any]:
-    """write_results and both plots for every scenario present. A failing plot is recorded in
-    ``errors`` (key ``<plot>_<scenario>``) and never stops the tables or the other plots.
-    Returns {"results": aggregate rows, "results_csv", "results_md", "figures": {scenario:
-    {"fig8": path, "trajectories": path}}, "errors": {name: message}}."""
+    """write_results, the outcomes chart, and both plots for every scenario present. A failing
+    plot is recorded in ``errors`` (key ``outcomes`` or ``<plot>_<scenario>``) and never stops the
+    tables or the other plots. Returns {"results": aggregate rows, "results_csv", "results_md",
+    "outcomes": path, "figures": {scenario: {"fig8": path, "trajectories": path}}, "errors":
+    {name: message}}."""
     d = Path(dir)
     agg = write_results(d)
     out: dict[str, Any] = {"results": agg, "results_csv": d / "results.csv", "results_md": d / "results.md",
-                           "figures": {}, "errors": {}}
+                           "outcomes": None, "figures": {}, "errors": {}}
+    try:
+        out["outcomes"] = plot_outcomes(d)
+    except Exception as exc:  # noqa: BLE001
+        out["errors"]["outcomes"] = f"{type(exc).__name__}: {exc}"
     for sc in dict.fromkeys(r["scenario"] for r in agg):
         figs = out["figures"].setdefault(sc, {})
         for name, fn in (("fig8", plot_fig8), ("trajectories", plot_trajectories)):
@@ -61,7 +69,7 @@ def write_report(dir: str | Path) -> dict[str, Any]:
     return out
 
 
-__all__ = ["aggregate", "fmt_mean_std", "fmt_num", "parse_horizon", "plot_fig8",
+__all__ = ["aggregate", "fmt_mean_std", "fmt_num", "parse_horizon", "plot_fig8", "plot_outcomes",
            "plot_trajectories", "read_episodes", "results_markdown", "series_path",
            "summarise_sweep", "write_report", "write_results",
            # constants, for code that reads the report's columns and layout

@@ -84,7 +84,7 @@ def _metric_columns(rows: Sequence[dict]) -> list[str]:
 
 def aggregate(rows: Sequence[dict]) -> list[dict[str, Any]]:
     """One row per (scenario, driver): scenarios in the order first seen, drivers in the order
-    dwa, observenet, no_kalman, next_state_only, const_vel, oracle_cv, oracle, then others as first seen.
+    of the registry (``DRIVER_ORDER``), then others as first seen.
 
     Columns: scenario, driver, episodes (all rows), errors (rows with an error: excluded from
     every statistic), valid, seeds; collisions (N_C summed over the valid episodes),

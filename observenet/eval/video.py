@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..drivers import TickDiagnostics
+from ..drivers import DriverWrapper, TickDiagnostics
 from ..dynamics import VehicleLimits
 from ..perception import GridSpec
 
@@ -174,7 +174,7 @@ class VideoWriterError(OSError):
     """The video file could not be opened for writing."""
 
 
-class EpisodeVideo:
+class EpisodeVideo(DriverWrapper):
     """A ``Driver`` that drives with ``driver`` and films it: one frame per ``act``.
 
     path: the .mp4 to write (its folder is created); spec: the drivers' grid (default
@@ -186,7 +186,7 @@ class EpisodeVideo:
 
     def __init__(self, driver, path, spec: GridSpec | None = None, fps: float = 10, *, scale: int = 4):
         self._writer = None
-        self.driver = driver
+        super().__init__(driver)
         self.path = Path(path)
         self.spec = spec if spec is not None else getattr(driver, "grid", GridSpec())
         self.scale = int(scale)
@@ -207,27 +207,9 @@ class EpisodeVideo:
                                    "check the path, its extension (.mp4) and OpenCV's FFMPEG support")
 
     # -- the Driver protocol ---------------------------------------------------------------------
-    @property
-    def name(self) -> str:
-        return self.driver.name
-
-    @property
-    def needs_lidar(self) -> bool:
-        return self.driver.needs_lidar
-
-    def reset(self, scenario) -> None:
-        self.driver.reset(scenario)
-
-    def act(self, observation):
-        return self.act_with_diagnostics(observation)[0]
-
     def act_with_diagnostics(self, observation):
         """The wrapped driver's tick, filmed: (its command, its diagnostics)."""
-        act = getattr(self.driver, "act_with_diagnostics", None)
-        if act is not None:
-            command, diagnostics = act(observation)
-        else:
-            command, diagnostics = self.driver.act(observation), TickDiagnostics()
+        command, diagnostics = super().act_with_diagnostics(observation)
         t0 = time.perf_counter()
         self.write(self.render(diagnostics, observation))
         self.overhead_s.append(time.perf_counter() - t0)
@@ -279,12 +261,6 @@ class EpisodeVideo:
     @property
     def stats(self):
         return self.driver.stats
-
-    def __getattr__(self, name):  # limits, grid ... of the wrapped driver
-        d = self.__dict__.get("driver")
-        if d is None or name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(d, name)
 
 
 __all__ = ["EpisodeVideo", "VideoWriterError", "frame_colours", "metres_to_pixels", "render_frame"]
