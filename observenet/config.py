@@ -46,6 +46,8 @@ class GenerateConfig(DatasetConfig):
     num_shards: int = 1
     lidar_culling: bool = True  # cast only the rays that can pass the perception filters (same grids)
     grid: Dict[str, Any] = field(default_factory=dict)  # GridSpec fields (size_m, resolution_m, ...)
+    driver: str = "expert"  # or a closed-loop driver of observenet.registry: on-policy data
+    ckpt: Optional[str] = None  # the trained model of a learned driver (a shipped name or a path)
 
 
 # -- training: python train.py -----------------------------------------------------------------

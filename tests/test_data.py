@@ -329,3 +329,40 @@ def test_a_changed_scenario_changes_the_dataset_digest(monkeypatch):
     before = only_opposite.digest()
     monkeypatch.undo()
     assert only_opposite.digest() == before
+
+
+def test_on_policy_data_names_its_driver_and_model_in_the_digest(tmp_path):
+    from dataclasses import replace
+
+    expert = GenerationSpec(("overtake",), 100, 50, 0)
+    assert "driver" not in expert.to_dict() and "ckpt" not in expert.to_dict()  # the expert's digests stay
+    cv = replace(expert, driver="const_vel")
+    assert cv.to_dict()["driver"] == "const_vel" and cv.digest() != expert.digest()
+    h5s = replace(expert, driver="observenet", ckpt="h5s")
+    copy = tmp_path / "h5s_copy.pt"
+    from observenet import weights
+    copy.write_bytes(weights.paths("h5s")[0].read_bytes())
+    before = replace(h5s, ckpt=str(copy)).digest()
+    assert before != h5s.digest()  # another name for the same weights: the name counts too
+    copy.write_bytes(copy.read_bytes()[:-4] + b"\0\0\0\0")  # other weights at the same path
+    assert replace(h5s, ckpt=str(copy)).digest() != before
+    with pytest.raises(ValueError, match="driver='nope': expert or a closed-loop driver: dwa, observenet"):
+        replace(expert, driver="nope")
+    with pytest.raises(ValueError, match="ckpt=None: driver observenet needs a trained model"):
+        replace(expert, driver="observenet")
+
+
+@pytest.mark.slow
+def test_a_closed_loop_driver_drives_the_recorded_episodes(tmp_path):
+    spec = GenerationSpec(("overtake",), n_samples=40, samples_per_shard=40, seed=3, driver="const_vel")
+    summary = generate(spec, tmp_path / "cv", workers=1, progress=False)
+    assert summary["complete"]
+    paths, refs = list_episodes(tmp_path / "cv")
+    shard = read_shard(paths[0])
+    assert sum(r.length for r in refs) == 40 and shard.arrays["grids"].shape[0] == 40
+    expert = generate(GenerationSpec(("overtake",), n_samples=40, samples_per_shard=40, seed=3), tmp_path / "ex",
+                      workers=1, progress=False)
+    assert expert["complete"]
+    # the same episode start, another driver: the ego's commands differ
+    other = read_shard(list_episodes(tmp_path / "ex")[0][0])
+    assert not np.array_equal(shard.arrays["commands"], other.arrays["commands"])

@@ -64,9 +64,16 @@ class GenerationSpec:
     # Cast only the lidar rays that can yield a point the perception filters keep (see
     # ``perception_ray_region``): the same grids at half the rays; the noise draws differ.
     lidar_culling: bool = True
+    # Who drives the recorded episodes: the privileged expert, or a closed-loop driver of
+    # ``observenet.registry`` (on-policy data: the windows the planner itself meets), with the
+    # trained model ``ckpt`` (a shipped name or a path) when it needs one.
+    driver: str = "expert"
+    ckpt: str | None = None
 
     def __post_init__(self) -> None:
         from sim_pybullet.scenarios import SCENARIOS
+
+        from .. import registry
 
         bad = [s for s in self.scenarios if s not in SCENARIOS]
         need(not bad and len(self.scenarios) > 0, "scenarios", list(self.scenarios),
@@ -77,6 +84,10 @@ class GenerationSpec:
         need(is_int(self.seed) and self.seed >= 0, "seed", self.seed, "must be >= 0")
         need(is_number(self.lidar_noise_std_m) and self.lidar_noise_std_m >= 0, "lidar_noise_std_m",
              self.lidar_noise_std_m, "must be >= 0 m")
+        need(self.driver == "expert" or self.driver in registry.names(), "driver", self.driver,
+             f"expert or a closed-loop driver: {', '.join(registry.names())}")
+        need(self.driver == "expert" or not registry.get(self.driver).needs_model or self.ckpt, "ckpt", self.ckpt,
+             f"driver {self.driver} needs a trained model (a shipped name or a checkpoint)")
 
     @property
     def n_shards(self) -> int:
@@ -88,6 +99,8 @@ class GenerationSpec:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["scenarios"] = list(self.scenarios)
+        if self.driver == "expert":  # the expert's datasets keep the digests they had before ``driver``
+            del d["driver"], d["ckpt"]
         return d
 
     def digest(self) -> str:
@@ -98,8 +111,12 @@ class GenerationSpec:
         # The scenarios' code is part of what a dataset is: a changed scenario must not reuse
         # a cache made by the old one.
         scen = {s: fingerprint(s) for s in self.scenarios}
-        blob = json.dumps({"format_version": FORMAT_VERSION, **self.to_dict(), "scenario_code": scen},
-                          sort_keys=True)
+        extra = {"scenario_code": scen}
+        if self.ckpt is not None:  # the model's weights, not only its name, make the driving
+            from .. import weights
+            path = weights.paths(self.ckpt)[0] if weights.looks_like_name(self.ckpt) else Path(self.ckpt)
+            extra["ckpt_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+        blob = json.dumps({"format_version": FORMAT_VERSION, **self.to_dict(), **extra}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
     def episode(self, shard: int, j: int) -> tuple[str, int]:
@@ -134,6 +151,19 @@ def lidar_config(spec: GenerationSpec):
 
     return LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
                        region=perception_ray_region(spec.perception) if spec.lidar_culling else None)
+
+
+def closed_loop_driver(name: str, ckpt: str | None):
+    """The registry's driver ``name``, on the model ``ckpt`` when given (one thread: a shard's
+    worker is one process of the pool)."""
+    from .. import registry
+    from ..eval.closed_loop import make_driver
+
+    module = None
+    if ckpt is not None:
+        from ..model import ObserveNetModule
+        module = ObserveNetModule.load(ckpt)
+    return make_driver(name, module) if registry.get(name).needs_model or module is not None else make_driver(name)
 
 
 class Recorder:
@@ -230,12 +260,13 @@ def _generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None)
     episodes: list[EpisodeRecord] = []
     n = route_n = 0
     timing = {"episode_s": 0.0, "perception_s": 0.0, "expert_s": 0.0, "raycast_s": 0.0, "physics_s": 0.0}
+    driver = None if spec.driver == "expert" else closed_loop_driver(spec.driver, spec.ckpt)
     j = 0
     while n < target:
         name, seed = spec.episode(index, j)
         t0 = time.perf_counter()
         with scenarios.build(name, seed) as sc:
-            rec = Recorder(ExpertDriver(np.random.default_rng([spec.seed, index, j, 1])), perception)
+            rec = Recorder(driver or ExpertDriver(np.random.default_rng([spec.seed, index, j, 1])), perception)
             # The shard's last episode stops when the shard is full: no ticks simulated in vain.
             log = run_episode(sc, rec, lidar_config=lidar_cfg, lidar_rng=np.random.default_rng([spec.seed, index, j, 2]),
                               max_ticks=target - n)
@@ -419,7 +450,8 @@ def spec_from_config(cfg) -> GenerationSpec:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"perception: {exc}") from exc
     return GenerationSpec(tuple(c["scenarios"]), c["n_samples"], c["samples_per_shard"], c["seed"],
-                          grid, perception, c["lidar_noise_std_m"], bool(c.get("lidar_culling", True)))
+                          grid, perception, c["lidar_noise_std_m"], bool(c.get("lidar_culling", True)),
+                          str(c.get("driver", "expert")), c.get("ckpt"))
 
 
 def cache_root() -> Path:

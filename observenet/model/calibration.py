@@ -3,7 +3,11 @@ future step, on moving-object cells and on static cells, beside the planner's th
 
 ``python -m observenet.model.calibration [--model h5s] [--windows 400] [--out DIR]`` runs the
 model and the constant-velocity baseline on test-split windows of the model's dataset and
-writes ``calibration.json`` and ``calibration.png`` to ``DIR``.
+writes ``calibration.json`` and ``calibration.png`` to ``DIR``. ``--data-dir D --split all``
+reads every window of another dataset instead, e.g. one that the closed-loop planner drove
+(``python -m observenet.data.generate driver=observenet ckpt=h5s``): the covariate shift.
+``calibration.json`` also holds the prediction metrics of those windows (``prediction_metrics``,
+the layout of ``prediction_metrics.json``: model, copy-last and constant velocity).
 
 Two cell domains per future step, from the dataset's moving-object layer of the target frame:
 
@@ -95,10 +99,11 @@ def measure(module, dataset, *, windows: int, threshold: float, batch_size: int 
     ``windows`` test windows drawn without replacement (seeded) from ``dataset``."""
     from tqdm import tqdm
 
-    from .metrics import constant_velocity_batch, steps_s
+    from .metrics import StepAccumulator, constant_velocity_batch, copy_last, steps_s
 
     idx = np.sort(np.random.default_rng(seed).choice(len(dataset), size=min(windows, len(dataset)), replace=False))
     acc = {"model": Reliability(module.k, threshold=threshold), "const_vel": Reliability(module.k, threshold=threshold)}
+    metrics = {name: StepAccumulator(module.k) for name in ("model", "copy_last", "const_vel")}
     module.eval()
     batches = [idx[i:i + batch_size] for i in range(0, len(idx), batch_size)]
     for chunk in tqdm(batches, desc="calibration", unit="batch", disable=not progress):
@@ -112,8 +117,12 @@ def measure(module, dataset, *, windows: int, threshold: float, batch_size: int 
         same = "motion_prior" in batch and module.net_config.prior_flow == "farneback"
         prior = batch["motion_prior"] if same else constant_velocity_batch(past, module.k, "farneback")
         acc["const_vel"].update(prior, target, moving)
-    return {"steps_s": steps_s(module.k, float(module.hparams.frame_dt_s)), "windows": int(len(idx)),
-            **{name: a.compute() for name, a in acc.items()}}
+        for name, prob in (("model", torch.sigmoid(out["_logits"])), ("copy_last", copy_last(past, module.k)),
+                           ("const_vel", prior)):
+            metrics[name].update(prob, target, moving)
+    steps = steps_s(module.k, float(module.hparams.frame_dt_s))
+    return {"steps_s": steps, "windows": int(len(idx)), **{name: a.compute() for name, a in acc.items()},
+            "prediction_metrics": {"steps_s": steps, **{name: m.compute() for name, m in metrics.items()}}}
 
 
 def plot(result: dict, path: Path, steps_shown_s=(1.0, 2.0, 3.0, 5.0)) -> Path:
@@ -166,7 +175,9 @@ def main(argv=None) -> dict:
     p.add_argument("--model", default="h5s", help="a shipped name or a Lightning checkpoint (default h5s)")
     p.add_argument("--data-dir", type=Path, default=None,
                    help="the dataset (default: $OBSERVENET_CACHE/datasets/<the model card's data digest>)")
-    p.add_argument("--windows", type=int, default=400, help="test windows (default 400)")
+    p.add_argument("--windows", type=int, default=400, help="windows drawn (default 400)")
+    p.add_argument("--split", choices=("test", "all"), default="test",
+                   help="the test split, or every window (a dataset of other episodes: on-policy data)")
     p.add_argument("--out", type=Path, default=Path("outputs/calibration"))
     a = p.parse_args(argv)
     if a.windows < 1:
@@ -180,11 +191,12 @@ def main(argv=None) -> dict:
         data_dir = cache_root() / "datasets" / weights.read_card(a.model).data_digest
     from ..data.dataset import open_splits
     hp = module.hparams
-    test = open_splits(data_dir, grid=module.grid, tau_i=int(hp.tau_i), horizon_s=float(hp.horizon_s),
+    splits = open_splits(data_dir, grid=module.grid, tau_i=int(hp.tau_i), horizon_s=float(hp.horizon_s),
                        frame_dt_s=float(hp.frame_dt_s), motion_prior=bool(module.net_config.motion_prior),
-                       prior_flow=str(module.net_config.prior_flow))["test"]
-    result = measure(module, test, windows=a.windows, threshold=TemporalConfig().predicted_occupied_threshold)
-    result.update(model_name=str(a.model), data_dir=str(data_dir))
+                       prior_flow=str(module.net_config.prior_flow), with_moving=True)
+    windows = splits["test"] if a.split == "test" else torch.utils.data.ConcatDataset(list(splits.values()))
+    result = measure(module, windows, windows=a.windows, threshold=TemporalConfig().predicted_occupied_threshold)
+    result.update(model_name=str(a.model), data_dir=str(data_dir), split=a.split)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "calibration.json").write_text(json.dumps(result, indent=1))
     print(f"calibration: {plot(result, a.out / 'calibration.png')} and {a.out / 'calibration.json'}")
@@ -193,6 +205,13 @@ def main(argv=None) -> dict:
         print(f"{name:>9}: car cells, mean p at " + ", ".join(
             f"{t:g} s {p_:.2f} ({kept:.0%} > {r['threshold']:g})"
             for t, p_, kept in zip(result["steps_s"], r["car_mean_p"], r["car_kept"]) if t in (1.0, 2.0, 3.0, 5.0)))
+    pm = result["prediction_metrics"]
+    for t in (1.0, 2.0, 3.0, 5.0):
+        if t in pm["steps_s"]:
+            j = pm["steps_s"].index(t)
+            print(f"{t:g} s: MSE {pm['model']['mse'][j]:.5f} ({pm['model']['mse'][j] / pm['copy_last']['mse'][j]:.3f} x "
+                  f"copy-last), dynamic IoU {pm['model']['dyn_iou'][j]:.3f} (copy-last "
+                  f"{pm['copy_last']['dyn_iou'][j]:.3f}, const_vel {pm['const_vel']['dyn_iou'][j]:.3f})")
     return result
 
 
