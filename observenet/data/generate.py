@@ -154,16 +154,14 @@ def lidar_config(spec: GenerationSpec):
 
 
 def closed_loop_driver(name: str, ckpt: str | None):
-    """The registry's driver ``name``, on the model ``ckpt`` when given (one thread: a shard's
-    worker is one process of the pool)."""
-    from .. import registry
+    """The registry's driver ``name``, on the model ``ckpt`` when given."""
     from ..eval.closed_loop import make_driver
 
     module = None
     if ckpt is not None:
         from ..model import ObserveNetModule
         module = ObserveNetModule.load(ckpt)
-    return make_driver(name, module) if registry.get(name).needs_model or module is not None else make_driver(name)
+    return make_driver(name, module)
 
 
 class Recorder:

@@ -12,8 +12,7 @@ issue; otherwise the episode's end. For each lead L, the panel shows the predict
 made at ``t_event - L`` for the frame L ahead (its step ``L / frame_dt_s``), in the ego frame of
 that tick, with the ego's and the other cars' true bodies at ``t_event`` drawn on it. The JSON
 gives, per lead, the highest predicted probability inside each true body (did the prediction
-put the colliding car, or the ego's own future place, where it was) and in the corridor the ego
-drove to reach it.
+put the colliding car, or the ego's own future place, where it was).
 """
 
 from __future__ import annotations
@@ -71,9 +70,10 @@ def _bodies(log, i: int) -> list[tuple[str, np.ndarray]]:
     from sim_pybullet.vehicle import VehicleParams
 
     fp = VehicleParams().footprint
-    ego = log.arrays()["ego"][i]
+    arr = log.arrays()
+    ego = arr["ego"][i]
     out = [("ego", fp(ego[0], ego[1], ego[3]))]
-    for name, a in zip(log.agent_names, log.arrays()["agents"][i]):
+    for name, a in zip(log.agent_names, arr["agents"][i]):
         out.append((name, fp(a[0], a[1], a[2])))
     return out
 
@@ -110,10 +110,10 @@ def trace(scenario: str, seed: int, driver_name: str, *, ckpt: str | None = None
               "t_event_s": round(t_event, 2), "end_reason": log.end_reason,
               "other": log.contacts[0].name if log.contacts else None, "leads": []}
     panels = []
+    times = np.array(sorted(rec.predictions))
     for lead in leads_s:
         t_pred = round(float(t_s[i_event]) - lead, 3)
         step = int(round(lead / frame_dt)) - 1
-        times = np.array(sorted(rec.predictions))
         if len(times) == 0 or step < 0 or step >= driver.predictor.k:
             continue
         t_near = float(times[np.argmin(np.abs(times - t_pred))])
