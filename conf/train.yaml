@@ -14,7 +14,7 @@ defaults:
   - logger: csv
   - horizon: 5s
   - ablation: none
-  - study: null          # a point of the ablation study grid (experiment=ablation_study sweeps it)
+  - study_point: null    # a point of the ablation study grid (experiment=ablation_study sweeps it)
   - _self_
 
 # Every value is the TrainConfig schema's (observenet/config.py); this file only composes the

@@ -148,6 +148,9 @@ class EvaluateConfig:
     predict_prior_flow: Optional[str] = None  # null: the checkpoint's motion-prior flow; dis: ~3 ms faster (docs/model.md)
     predict_backend: str = "torch"  # onnxruntime: the forward by ONNX Runtime, about half its time (float32; docs/model.md)
     temporal: Dict[str, Any] = field(default_factory=dict)  # TemporalConfig overrides (checked by EvalSpec)
+    # ablation: the paper's ablation study from the shipped models, one out_dir/<model>/ per point
+    # and out_dir/summary.md with Fig. 10; the study picks its own drivers and models
+    study: Optional[str] = None
 
 
 @dataclass
@@ -186,6 +189,8 @@ class TrainConfig:
     eval_scenarios: List[str] = field(default_factory=list)  # [] all; else the test windows of these
     run_dir: Optional[str] = None  # null: Hydra's output directory
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
+    train: bool = True  # false: no training; the closed loop of `weights` (the ablation study's evaluation-only form)
+    weights: Optional[str] = None  # train=false: the shipped name or checkpoint to drive (conf/study_point/<point>.yaml sets it)
 
 
 # -- value checks the schemas cannot express ---------------------------------------------------

@@ -7,6 +7,7 @@ Hydra stays here: ``main`` composes ``conf/evaluate.yaml`` and calls
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
@@ -15,6 +16,7 @@ from sim_pybullet.config import default_out_dir, exit_on_config_error  # also re
 
 from . import config  # noqa: F401 - registers evaluate_schema
 from .eval.closed_loop import EvalConfigError, EvalSpec, evaluate, scenario_list, with_default_model
+from .eval.study import REFERENCE_DRIVERS, STUDIES, run_study
 
 
 def spec_from_config(cfg) -> EvalSpec:
@@ -32,10 +34,28 @@ def spec_from_config(cfg) -> EvalSpec:
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     default_out_dir(cfg)
+    log = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
     with exit_on_config_error("evaluation", EvalConfigError):
-        spec = with_default_model(spec_from_config(cfg), log=lambda msg: print(msg, file=sys.stderr))
-        spec.check()
-    evaluate(spec)
+        spec = spec_from_config(cfg)
+        if cfg.study is not None:
+            points = study_points(cfg.study, cfg.ckpt)
+            replace(spec, drivers=REFERENCE_DRIVERS).check()
+        else:
+            spec = with_default_model(spec, log=log)
+            spec.check()
+    if cfg.study is not None:
+        run_study(spec, points, log=log)
+    else:
+        evaluate(spec)
+
+
+def study_points(name: str, ckpt) -> tuple:
+    """The points of the study ``name``; an unknown name, or a ``ckpt`` beside it, fails."""
+    if name not in STUDIES:
+        raise EvalConfigError(f"study={name!r}: choose from {', '.join(STUDIES)}")
+    if ckpt is not None:
+        raise EvalConfigError(f"ckpt={ckpt!r}: study={name} drives its own shipped models; drop ckpt")
+    return STUDIES[name]
 
 
 if __name__ == "__main__":

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import inspect
 import json
+import math
 import os
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -376,6 +378,8 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
     c = _container(cfg)
     check_config(c)
     run_dir = Path(run_dir or c.get("run_dir") or "outputs/train/manual")
+    if not c["train"]:
+        return evaluate_only(c, run_dir)
     d, m, t, a = c["data"], c["model"], c["trainer"], c["ablation"]
     L.seed_everything(c["seed"], workers=True, verbose=False)
     if t.get("num_threads"):
@@ -489,4 +493,30 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
             "prediction_metrics": getattr(module, "prediction_metrics", None), "timing": throughput.epochs}
 
 
-__all__ = ["ABLATIONS", "ConfigError", "RunDirCheckpoint", "check_config", "train"]
+def evaluate_only(c: dict, run_dir: Path) -> dict[str, Any]:
+    """``train=false``: the closed loop of the model ``weights`` as a training of ``c`` would run
+    it at the end of fit, into ``<run_dir>/closed_loop/final/`` (where the sweep summary reads a
+    job's results). The model's horizon and ablation must be the config's."""
+    from .eval.closed_loop import evaluate
+    from .model.system import read_checkpoint_hparams
+
+    w, a = c["weights"], c["ablation"]
+    need(bool(w), "weights", w, "train=false drives a trained model: weights=<shipped name or checkpoint> "
+         "(the ablation study's conf/study_point/<point>.yaml sets it)")
+    need(c["closed_loop"]["enabled"], "closed_loop.enabled", False, "train=false only runs the closed loop: set it true")
+    hp = read_checkpoint_hparams(w)
+    horizon_s = c["frame_dt_s"] if a["next_state_only"] else c["horizon_s"]
+    need(bool(hp.get("next_state_only")) == bool(a["next_state_only"]), "weights", w,
+         f"is {'' if hp.get('next_state_only') else 'not '}a next-state-only network, ablation={a['name']} "
+         f"{'is' if a['next_state_only'] else 'is not'}")
+    need(math.isclose(float(hp["horizon_s"]), horizon_s), "weights", w,
+         f"predicts {hp['horizon_s']:g} s ahead, the config {horizon_s:g} s (horizon=)")
+    spec = replace(_closed_loop_spec(c, out_dir=str(run_dir / "closed_loop" / "final")), ckpt=str(w))
+    t0 = time.perf_counter()
+    out = evaluate(spec, progress=c["callbacks"]["progress_bar"])
+    return {"run_dir": str(run_dir), "n_parameters": None, "best_checkpoint": None, "fit": {}, "test": {},
+            "closed_loop": out["results"], "prediction_metrics": None,
+            "timing": [{"closed_loop_wall_s": time.perf_counter() - t0}]}
+
+
+__all__ = ["ABLATIONS", "ConfigError", "RunDirCheckpoint", "check_config", "evaluate_only", "train"]

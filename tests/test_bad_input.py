@@ -197,6 +197,14 @@ TRAIN_CONFIG_ROWS = [
      "unknown key; did you mean callbacks.checkpoint.monitor?"),
 ]
 VALUE_ROWS += TRAIN_CONFIG_ROWS
+VALUE_ROWS += [  # train=false: the evaluation-only form of a training run (the ablation study's)
+    ("train", ["train=false"], "weights", None, "train=false drives a trained model: weights=<shipped name"),
+    ("train", ["train=false", "weights=h5s"], "closed_loop.enabled", False, "train=false only runs the closed loop"),
+    ("train", ["train=false", "weights=h5s", "closed_loop.enabled=true", "horizon=2s"], "weights", "h5s",
+     "predicts 5 s ahead, the config 2 s"),
+    ("train", ["train=false", "weights=h5s", "closed_loop.enabled=true", "ablation=next_state_only"], "weights", "h5s",
+     "is not a next-state-only network, ablation=next_state_only is"),
+]
 ERROR_CLASS = {"train": ConfigError, "train_config": config_mod.ConfigError, "generate": ValueError,
                "evaluate": EvalConfigError, "rollout": sim_config.ConfigError}
 
@@ -264,7 +272,7 @@ def test_the_train_checks_accept_the_defaults_the_rows_change(tmp_path, monkeypa
     ["ablation=next_state_only", f"{CK}=val/state_loss"], ["data.grid.size_m=51.2"],
     ["trainer.deterministic=warn"], ["trainer.deterministic=true"],
     *([f"+experiment={p.stem}"] for p in sorted((CONF_DIR / "experiment").glob("*.yaml"))),
-    *([f"study={p.stem}"] for p in sorted((CONF_DIR / "study").glob("*.yaml"))),
+    *([f"study_point={p.stem}"] for p in sorted((CONF_DIR / "study_point").glob("*.yaml"))),
 ], ids=lambda o: " ".join(o) or "defaults")
 def test_the_train_config_checks_accept_valid_settings(overrides):
     """The other side of TRAIN_CONFIG_ROWS: Lightning's valid values and every shipped experiment pass."""

@@ -3,6 +3,7 @@ failures, worker processes, the command line and its errors, the training callba
 two-run local multirun with its summary."""
 
 import csv
+import math
 import os
 import subprocess
 import sys
@@ -174,7 +175,7 @@ def test_training_ends_with_the_closed_loop_table(tiny_dataset, tmp_path):
 @pytest.mark.slow
 def test_a_local_multirun_writes_the_sweep_summary(tiny_dataset, tmp_path):
     sweep = tmp_path / "sweep"
-    r = subprocess.run([sys.executable, "train.py", "-m", "hydra/launcher=local", "study=h1s,h2s", "data=tiny",
+    r = subprocess.run([sys.executable, "train.py", "-m", "hydra/launcher=local", "study_point=h1s,h2s", "data=tiny",
                         f"data.data_dir={tiny_dataset}", f"hydra.sweep.dir={sweep}", "callbacks.progress_bar=false",
                         "trainer.fast_dev_run=true", "closed_loop.enabled=true", "closed_loop.scenarios=[overtake]",
                         "closed_loop.seeds=1", "closed_loop.max_ticks=20"],
@@ -198,7 +199,7 @@ def test_the_ablation_sweep_composes_with_both_launchers(launcher, target):
         cfg = compose("train", overrides=["+experiment=ablation_study", f"hydra/launcher={launcher}"],
                       return_hydra_config=True)
     assert target in cfg.hydra.launcher._target_.lower()
-    assert cfg.hydra.sweeper.params.study == "h1s,h2s,h5s,h10s,h20s,next_state_only"
+    assert cfg.hydra.sweeper.params.study_point == "h1s,h2s,h5s,h10s,h20s,next_state_only"
     assert cfg.hydra.callbacks.sweep_summary._target_ == "observenet.eval.sweep.SweepSummary"
 
 
@@ -224,3 +225,85 @@ def test_temporal_overrides_reach_every_planning_driver():
         driver = closed_loop.make_driver(name, temporal={"offset_slow_fraction": 0.7, "reach_speed_mps": None})
         assert driver.temporal.config == TemporalConfig(offset_slow_fraction=0.7, reach_speed_mps=None)
     assert closed_loop.make_driver("oracle").temporal.config == TemporalConfig()
+
+
+# -- the ablation study without training: python -m observenet.evaluate study=ablation ----------
+
+def test_the_study_points_are_the_training_sweeps_and_name_their_models():
+    import yaml
+    from hydra import compose, initialize_config_dir
+
+    from observenet.eval.study import ABLATION_STUDY
+    from sim_pybullet.config import CONF_DIR
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        sweep = compose("train", overrides=["+experiment=ablation_study"], return_hydra_config=True)
+        assert sweep.hydra.sweeper.params.study_point.split(",") == [p.weights for p in ABLATION_STUDY]
+        for p in ABLATION_STUDY:
+            cfg = compose("train", overrides=[f"study_point={p.weights}", "train=false"])
+            assert cfg.weights == p.weights and cfg.ablation.name == p.ablation
+            horizon = cfg.frame_dt_s if cfg.ablation.next_state_only else cfg.horizon_s
+            assert horizon == p.horizon_s, p
+    assert yaml.safe_load((CONF_DIR / "study_point" / "h2s.yaml").read_text())["weights"] == "h2s"
+
+
+def test_the_study_drives_each_shipped_model_once_and_dwa_once(tmp_path, monkeypatch):
+    from observenet.eval import study
+
+    monkeypatch.setattr("observenet.weights.shipped", lambda: ["h2s", "h5s"])
+    calls = []
+    base = EvalSpec(scenarios=("overtake",), seeds=3, first_seed=2, out_dir=str(tmp_path), workers=2)
+    out = study.run_study(base, evaluate=lambda spec: calls.append(spec), log=lambda msg: None)
+    assert [(Path(c.out_dir).name, c.drivers, c.ckpt) for c in calls] == [
+        ("reference", ("dwa",), None), ("h2s", ("observenet", "no_kalman"), "h2s"),
+        ("h5s", ("observenet", "no_kalman"), "h5s")]
+    assert {(c.seeds, c.first_seed, c.workers, c.scenarios) for c in calls} == {(3, 2, 2, ("overtake",))}
+    assert out["missing"] == ["h1s", "h10s", "h20s", "next_state_only"]
+    # nothing ran, so every point is listed as missing, each with its horizon and ablation
+    rows = {r["job"]: r for r in out["summary"]}
+    assert all(r["status"] == "missing" for r in rows.values()) and len(rows) == 7
+    assert (rows["h10s"]["horizon_s"], rows["next_state_only"]["horizon_s"]) == (10.0, 0.5)
+    assert rows["next_state_only"]["ablation"] == "next_state_only" and math.isnan(rows["reference"]["horizon_s"])
+
+
+def test_the_study_refuses_an_unknown_name_and_a_ckpt():
+    from observenet.evaluate import study_points
+
+    with pytest.raises(EvalConfigError, match=r"study='fig9': choose from ablation"):
+        study_points("fig9", None)
+    with pytest.raises(EvalConfigError, match=r"ckpt='h5s': study=ablation drives its own shipped models"):
+        study_points("ablation", "h5s")
+
+
+@pytest.mark.slow
+def test_the_evaluation_only_study_runs_the_two_shipped_models_and_resumes(tmp_path):
+    out = tmp_path / "study"
+    args = [sys.executable, "-m", "observenet.evaluate", "study=ablation", "scenario=overtake", "seeds=1",
+            "max_ticks=25", f"out_dir={out}"]
+    r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "models not shipped yet, listed as missing: h1s, h10s, h20s, next_state_only" in r.stderr
+    with (out / "summary.csv").open(newline="") as f:
+        rows = [x for x in csv.DictReader(f) if x["status"] == "ok"]
+    got = {(x["job"], x["driver"], x["horizon_s"]) for x in rows}
+    assert got == {("reference", "dwa", "nan"), ("h2s", "observenet", "2.0"), ("h2s", "no_kalman", "2.0"),
+                   ("h5s", "observenet", "5.0"), ("h5s", "no_kalman", "5.0")}
+    assert len(read_rows(out / "h2s")) == 2 and read_rows(out / "h5s")[0]["model"] == "h5s"
+    for name in ("fig10_ect_vs_horizon.png", "fig10_collisions_vs_horizon.png"):
+        assert (out / name).stat().st_size > 0
+    again = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and again.stderr.count("skipping 2 of 2 episodes") == 2, again.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_train_false_drives_the_study_points_model_into_the_run_dir(tmp_path):
+    from conftest import as_dict, compose_train
+
+    result = train(as_dict(compose_train([
+        "study_point=h2s", "train=false", f"run_dir={tmp_path}", "callbacks.progress_bar=false",
+        "closed_loop.enabled=true", "closed_loop.scenarios=[overtake]", "closed_loop.seeds=1",
+        "closed_loop.max_ticks=20"])))
+    assert {r["driver"] for r in result["closed_loop"]} == {"dwa", "observenet"}
+    assert result["best_checkpoint"] is None and result["fit"] == {}
+    rows = read_rows(tmp_path / "closed_loop" / "final")
+    assert {r["model"] for r in rows} == {"", "h2s"}  # dwa uses no model

@@ -17,7 +17,7 @@ from conftest import as_dict, compose_train, tiny_cfg
 
 ROOT = Path(__file__).resolve().parents[1]
 GROUPS = {g: sorted(p.stem for p in (CONF_DIR / g).glob("*.yaml"))
-          for g in ("data", "model", "trainer", "callbacks", "logger", "horizon", "ablation", "study")}
+          for g in ("data", "model", "trainer", "callbacks", "logger", "horizon", "ablation", "study_point")}
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
 
 

@@ -54,7 +54,8 @@ DRIVERS = registry.names()
 LEARNED_DRIVERS = registry.needing_model()
 REFERENCE_DRIVERS = registry.taking_model_spec()
 CSV_COLUMNS_LEAD = ("scenario", "seed", "driver")
-CSV_COLUMNS_TAIL = ("end_reason", "duration_s", "wall_s", "rss_mb", "video", "error")
+# model: the ckpt (shipped name or path) whose weights, or horizon and grid, the driver used
+CSV_COLUMNS_TAIL = ("end_reason", "duration_s", "wall_s", "rss_mb", "model", "video", "error")
 
 
 class EvalConfigError(ValueError):
@@ -237,6 +238,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         module = spec.module
         if module is None and driver_name in LEARNED_DRIVERS + REFERENCE_DRIVERS and spec.ckpt:
             module = _load_module(str(spec.ckpt))
+            row["model"] = str(spec.ckpt)
         driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
                              predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow,
                              predict_backend=spec.predict_backend, temporal=spec.temporal)

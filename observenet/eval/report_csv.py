@@ -18,11 +18,11 @@ from typing import Any, Sequence
 
 INT_COLUMNS = frozenset({"seed", "collisions", "static_collisions", "nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks"})
 BOOL_COLUMNS = frozenset({"route_completed"})
-STR_COLUMNS = frozenset({"scenario", "driver", "end_reason", "video", "error", "job", "job_dir", "status",
-                         "overrides", "ablation", "horizon", "seeds", "source"})
+STR_COLUMNS = frozenset({"scenario", "driver", "end_reason", "model", "video", "error", "job", "job_dir", "status",
+                         "overrides", "ablation", "horizon", "weights", "seeds", "source"})
 FLOAT_COLUMNS = frozenset({"e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2", "e_delta_rad", "completion_pct",
                            "min_gap_m", "min_ttc_s", "tick_ms_median", "tick_ms_p95", "duration_s", "wall_s"})
-META_COLUMNS = ("scenario", "seed", "driver", "end_reason", "video", "error")
+META_COLUMNS = ("scenario", "seed", "driver", "end_reason", "model", "video", "error")
 
 
 def _parse_generic(text: str) -> Any:

@@ -2,6 +2,8 @@
 
 Each job dir of a sweep (``SWEEP/<n>/``) holds ``.hydra/overrides.yaml`` and the closed-loop
 evaluation of its run under ``closed_loop/final/`` (results.csv, or episodes.csv to aggregate).
+A point of the evaluation-only study (``observenet/eval/study.py``) holds ``study_point.json``
+in place of the overrides and its evaluation in the dir itself.
 ``summarise_sweep`` gathers them into ``SWEEP/summary.csv`` and ``SWEEP/summary.md`` and plots
 e_ct and N_C against the prediction horizon (``fig10_ect_vs_horizon.png``,
 ``fig10_collisions_vs_horizon.png``). The SweepSummary callback (observenet/eval/sweep.py) calls
@@ -10,6 +12,7 @@ it at the end of a multirun.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from pathlib import Path
@@ -21,6 +24,7 @@ from .report_aggregate import aggregate
 from .report_csv import read_csv, read_episodes, write_csv
 from .report_series import DRIVER_COLOURS
 from .report_table import fmt_mean_std
+from .study import POINT_FILE
 
 # Where a training run (a sweep job) keeps its closed-loop evaluation: ClosedLoopEvaluation's
 # out_dir is <run_dir>/closed_loop and its end-of-fit report goes to final/.
@@ -47,6 +51,9 @@ def _read_overrides(job: Path) -> dict[str, Any]:
     import yaml  # noqa: PLC0415
 
     out: dict[str, Any] = {}
+    point = job / POINT_FILE
+    if point.exists() and not (job / ".hydra").is_dir():
+        return {str(k): str(v) for k, v in json.loads(point.read_text(encoding="utf-8")).items()}
     p = job / ".hydra" / "overrides.yaml"
     if p.exists():
         items = yaml.safe_load(p.read_text(encoding="utf-8")) or []
@@ -62,9 +69,11 @@ def _read_overrides(job: Path) -> dict[str, Any]:
             cfg = yaml.safe_load(cfg_path.read_text(encoding="utf-8")) or {}
         except Exception:  # noqa: BLE001
             cfg = {}
-        if "horizon" not in out and isinstance(cfg.get("horizon_s"), (int, float)):
-            out["horizon"] = f"{float(cfg['horizon_s']):g}s"
         abl = cfg.get("ablation")
+        # a next-state-only network predicts one frame: its horizon is frame_dt_s (training.train)
+        key = "frame_dt_s" if isinstance(abl, dict) and abl.get("next_state_only") else "horizon_s"
+        if "horizon" not in out and isinstance(cfg.get(key), (int, float)):
+            out["horizon"] = f"{float(cfg[key]):g}s"
         if "ablation" not in out and isinstance(abl, dict) and abl.get("name"):
             out["ablation"] = str(abl["name"])
     return out
@@ -78,17 +87,26 @@ def _job_dirs(sweep: Path) -> list[Path]:
 
 
 def _job_results(job: Path) -> tuple[list[dict] | None, str]:
-    res = job / JOB_EVAL_DIR / "results.csv"
-    if res.exists():
-        rows = read_csv(res)
-        if rows:
-            return rows, "results.csv"
-    eps = job / JOB_EVAL_DIR / "episodes.csv"
-    if eps.exists():
-        rows = read_episodes(eps)
-        if rows:
-            return aggregate(rows), "episodes.csv"
+    for d in (job / JOB_EVAL_DIR, job):
+        res = d / "results.csv"
+        if res.exists():
+            rows = read_csv(res)
+            if rows:
+                return rows, "results.csv"
+        eps = d / "episodes.csv"
+        if eps.exists():
+            rows = read_episodes(eps)
+            if rows:
+                return aggregate(rows), "episodes.csv"
     return None, ""
+
+
+def _is_reference(row: dict) -> bool:
+    """A driver that uses no model (DWA): the same at every horizon, so one line across Fig. 10."""
+    from observenet.registry import DRIVERS  # noqa: PLC0415
+
+    e = DRIVERS.get(str(row.get("driver", "")))
+    return e is not None and not e.needs_model and not e.takes_model_spec
 
 
 def _pool(rows: Sequence[dict], key: str) -> tuple[float, float]:
@@ -130,9 +148,11 @@ def _plot_fig10(sweep: Path, rows: Sequence[dict], override_keys: Sequence[str])
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
     from matplotlib.figure import Figure  # noqa: PLC0415
 
-    ok = [r for r in rows if r.get("status") == "ok" and not math.isnan(float(r.get("horizon_s", math.nan)))]
+    done = [r for r in rows if r.get("status") == "ok"]
+    ref = [r for r in done if _is_reference(r)]
+    ok = [r for r in done if not _is_reference(r) and not math.isnan(float(r.get("horizon_s", math.nan)))]
     label_keys = [k for k in override_keys if k != "horizon" and not _is_replicate_key(k)]
-    scen = list(dict.fromkeys(r["scenario"] for r in ok))
+    scen = list(dict.fromkeys(r["scenario"] for r in ok + ref))
     panels = ["all scenarios"] + (scen if len(scen) > 1 else [])
     labels = list(dict.fromkeys(_series_label(r, label_keys) for r in ok))
 
@@ -168,6 +188,17 @@ def _plot_fig10(sweep: Path, rows: Sequence[dict], override_keys: Sequence[str])
                 else:
                     nc = [sum(int(r.get("collisions") or 0) for r in pts if float(r["horizon_s"]) == h) for h in hs]
                     ax.plot(hs, nc, color=col, marker="o", ms=4, lw=1.3, label=lab)
+            for drv in dict.fromkeys(r["driver"] for r in ref):
+                pts = [r for r in ref if r["driver"] == drv and panel in ("all scenarios", r["scenario"])]
+                if not pts:
+                    continue
+                if what == "ect":
+                    y = _pool(pts, "e_ct_m")[0]
+                else:  # collisions of one evaluation: a training sweep drives it in every job
+                    jobs = {r["job"] for r in pts}
+                    y = sum(int(r.get("collisions") or 0) for r in pts) / len(jobs)
+                ax.axhline(y, color=DRIVER_COLOURS.get(drv, "#555555"), ls="--", lw=1.2,
+                           label=f"{drv} (no model: the same at every horizon)")
             ax.set_xscale("log")
             ticks = sorted({float(r["horizon_s"]) for r in ok})
             ax.set_xticks(ticks)
@@ -227,7 +258,7 @@ def summarise_sweep(sweep_dir: str | Path, run_dirs: Sequence[str | Path] | None
             base[k] = ov.get(k, "")
         base["horizon_s"] = parse_horizon(ov.get("horizon"))
         if res is None:
-            rows.append({**base, "status": "missing", "source": source or "no closed_loop/final/results.csv",
+            rows.append({**base, "status": "missing", "source": source or "no results.csv or episodes.csv",
                          "scenario": "", "driver": ""})
             continue
         for r in res:

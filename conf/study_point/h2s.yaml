@@ -3,3 +3,4 @@
 defaults:
   - override /horizon: 2s
   - override /ablation: none
+weights: h2s  # the shipped model that train=false drives

@@ -3,3 +3,4 @@
 defaults:
   - override /horizon: 10s
   - override /ablation: none
+weights: h10s  # the shipped model that train=false drives

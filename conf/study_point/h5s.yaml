@@ -3,3 +3,4 @@
 defaults:
   - override /horizon: 5s
   - override /ablation: none
+weights: h5s  # the shipped model that train=false drives

@@ -3,3 +3,4 @@
 defaults:
   - override /horizon: 1s
   - override /ablation: none
+weights: h1s  # the shipped model that train=false drives

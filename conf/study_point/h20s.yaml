@@ -3,3 +3,4 @@
 defaults:
   - override /horizon: 20s
   - override /ablation: none
+weights: h20s  # the shipped model that train=false drives
