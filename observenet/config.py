@@ -148,6 +148,8 @@ class EvaluateConfig:
     predict_prior_flow: Optional[str] = None  # null: the checkpoint's motion-prior flow; dis: ~3 ms faster (docs/model.md)
     predict_backend: str = "torch"  # onnxruntime: the forward by ONNX Runtime, about half its time (float32; docs/model.md)
     temporal: Dict[str, Any] = field(default_factory=dict)  # TemporalConfig overrides (checked by EvalSpec)
+    ckpt_lbc: Optional[str] = None  # LBC's student checkpoint (drivers lbc, lbc_pid); null: the shipped lbc_student
+    ckpt_lbc_teacher: Optional[str] = None  # LBC's teacher checkpoint (lbc_teacher); null: the shipped lbc_teacher
     # ablation: the paper's ablation study from the shipped models, one out_dir/<model>/ per point
     # and out_dir/summary.md with Fig. 10; the study picks its own drivers and models
     study: Optional[str] = None
@@ -191,6 +193,39 @@ class TrainConfig:
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
     train: bool = True  # false: no training; the closed loop of `weights` (the ablation study's evaluation-only form)
     weights: Optional[str] = None  # train=false: the shipped name or checkpoint to drive (conf/study_point/<point>.yaml sets it)
+
+
+# -- Learning by Cheating: python -m observenet.lbc.train -------------------------------------------
+
+@dataclass
+class LBCModelConfig:
+    """``LBCModule``'s arguments (observenet/lbc/system.py documents each)."""
+
+    role: str = "teacher"  # teacher (the privileged view) | student (the lidar grid history)
+    supervision: str = "expert"  # a student's: expert (LBC's phase 0) | teacher (phase 1, white-box)
+    teacher: Optional[str] = None  # supervision=teacher: the teacher's checkpoint
+    init_from: Optional[str] = None  # an LBC checkpoint whose weights start the training (phase 1 from phase 0)
+    waypoints: int = 5  # future ego positions, frame_dt_s apart
+    channels: List[int] = field(default_factory=lambda: [32, 64, 96])  # encoder widths
+    lr: float = 1e-3
+    max_shift_m: float = 1.0  # augmentation: the ego moved by up to this ...
+    max_rotation_deg: float = 5.0  # ... and turned by up to this
+
+
+@dataclass
+class LBCTrainConfig:
+    """``python -m observenet.lbc.train``: LBC's teacher or student on the dataset's windows."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    lbc: LBCModelConfig = field(default_factory=LBCModelConfig)
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(max_epochs=4))
+    callbacks: CallbacksConfig = field(default_factory=CallbacksConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    frame_dt_s: float = WINDOW.frame_dt_s
+    tau_i: int = WINDOW.tau_i  # the student's past frames (the teacher's view needs 3)
+    seed: int = 0
+    ckpt_path: Optional[str] = None  # "last": resume from <run_dir>/checkpoints/last.ckpt
+    run_dir: Optional[str] = None  # null: Hydra's output directory
 
 
 # -- value checks the schemas cannot express ---------------------------------------------------
@@ -419,6 +454,7 @@ def register_configs() -> None:
     cs.store(name="generate_schema", node=GenerateConfig)
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
+    cs.store(name="lbc_schema", node=LBCTrainConfig)
 
 
 register_configs()

@@ -28,7 +28,8 @@ def spec_from_config(cfg) -> EvalSpec:
                     oracle_horizon_s=c["oracle_horizon_s"], scenario_params=dict(sc.get("params") or {}),
                     real_time=c["real_time"], predict_precision=c["predict_precision"],
                     predict_prior_flow=c["predict_prior_flow"], predict_backend=c["predict_backend"],
-                    temporal=dict(c.get("temporal") or {}))
+                    temporal=dict(c.get("temporal") or {}), ckpt_lbc=c["ckpt_lbc"],
+                    ckpt_lbc_teacher=c["ckpt_lbc_teacher"])
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")

@@ -159,3 +159,21 @@ class AugmentedMemory:
             tree.writeBinary(path)
             paths.append(path)
         return paths
+
+
+def network_inputs(memory: AugmentedMemory, route_xy_world, spec: GridSpec
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A learned driver's inputs from a ready memory, as ``WindowDataset`` serves them in
+    training: (grids (tau_i, H, W) float32, the held frames warped into the newest frame's ego
+    frame; states (tau_i, 4) float32 ``[x, y, v, phi]`` in that frame; route (H, W) float32, the
+    reference route rasterised there)."""
+    from .data.dataset import to_frame
+    from .perception.grid import rasterise_route
+
+    _, states_w, _ = memory.frames()
+    anchor = np.asarray(states_w[-1], np.float64)[[0, 1, 3]]
+    grids = memory.frames_in(spec=spec).astype(np.float32)
+    states = to_frame(np.asarray(states_w, np.float64), anchor).astype(np.float32)
+    route = rasterise_route(route_xy_world, anchor, spec).astype(np.float32)
+    return grids, states, route
+

@@ -54,6 +54,8 @@ class DriverOptions:
     predict_prior_flow: str | None = None
     predict_backend: str = "torch"
     temporal: TemporalConfig | None = None
+    ckpt_lbc: str | None = None  # LBC's student (lbc, lbc_pid); None: the shipped LBC_STUDENT
+    ckpt_lbc_teacher: str | None = None  # LBC's teacher (lbc_teacher); None: the shipped LBC_TEACHER
 
 
 Factory = Callable[[Any, DriverOptions], "Driver"]
@@ -68,13 +70,15 @@ class DriverEntry:
     takes_model_spec: bool = False  # a given checkpoint's horizon, history and grid, without its weights
     ablation: str | None = None  # the training ablation whose closed-loop driver this is
     plans_on_network_grids: bool = False  # plans on the network's predicted grids (not a next-state-only net's)
+    own_model: str | None = None  # a model of another system: the DriverOptions key naming it (ckpt_lbc, ...)
 
 
 DRIVERS: dict[str, DriverEntry] = {}  # in registration order: the order of the CLI's choices and reports
 
 
 def register(name: str, *, summary: str, needs_model: bool = False, takes_model_spec: bool = False,
-             ablation: str | None = None, plans_on_network_grids: bool = False) -> Callable[[Factory], Factory]:
+             ablation: str | None = None, plans_on_network_grids: bool = False,
+             own_model: str | None = None) -> Callable[[Factory], Factory]:
     """Decorator: ``factory`` builds the driver ``name``."""
     def add(factory: Factory) -> Factory:
         if name in DRIVERS:
@@ -83,8 +87,10 @@ def register(name: str, *, summary: str, needs_model: bool = False, takes_model_
             raise ValueError(f"driver {name!r}: needs_model and takes_model_spec exclude each other")
         if ablation is not None and ablation in {e.ablation for e in DRIVERS.values()}:
             raise ValueError(f"driver {name!r}: ablation {ablation!r} has a driver already")
+        if own_model is not None and (needs_model or takes_model_spec):
+            raise ValueError(f"driver {name!r}: a model of its own excludes ObserveNet's")
         DRIVERS[name] = DriverEntry(name, factory, summary, needs_model, takes_model_spec, ablation,
-                                    plans_on_network_grids)
+                                    plans_on_network_grids, own_model)
         return factory
     return add
 
@@ -226,13 +232,38 @@ register("oracle", takes_model_spec=True, summary="the temporal planner on the s
          "grids (an upper bound)")(_oracle(causal=False))
 
 
+LBC_STUDENT, LBC_TEACHER = "lbc_student", "lbc_teacher"  # the shipped names the LBC drivers default to
+
+
+def _lbc(role: str, control: str) -> Factory:
+    """Learning by Cheating's student or teacher (observenet/lbc/driver.py), ``control`` its tracking."""
+    def build(module, options: DriverOptions):
+        from .lbc.driver import lbc_driver
+        ckpt = (options.ckpt_lbc_teacher or LBC_TEACHER) if role == "teacher" else (options.ckpt_lbc or LBC_STUDENT)
+        try:
+            return lbc_driver(ckpt, role=role, control=control, **_back_end(options))
+        except (FileNotFoundError, ValueError) as exc:
+            key = "ckpt_lbc_teacher" if role == "teacher" else "ckpt_lbc"
+            raise DriverError(f"{key}={ckpt!r}: {exc}") from exc
+    return build
+
+
+register("lbc", own_model="ckpt_lbc", summary="Learning by Cheating's student: waypoints from the lidar grid "
+         "history and the route, timed by TOPP-RA and tracked by the NMPC")(_lbc("student", "nmpc"))
+register("lbc_pid", own_model="ckpt_lbc", summary="the LBC student with LBC's own controller: the circle "
+         "fit's steering and the waypoints' speed")(_lbc("student", "pid"))
+register("lbc_teacher", own_model="ckpt_lbc_teacher", summary="LBC's privileged teacher: waypoints from the "
+         "true road and traffic (an upper bound, as the oracle)")(_lbc("teacher", "nmpc"))
+
+
 @register("reference", summary="tracks the reference route at the reference speed, blind to the traffic")
 def _reference(module, options: DriverOptions):
     from sim_pybullet.runner import ReferenceDriver
     return ReferenceDriver()
 
 
-__all__ = ["DRIVERS", "DriverEntry", "DriverError", "DriverOptions", "ablation_drivers", "build", "get",
+__all__ = ["DRIVERS", "DriverEntry", "DriverError", "DriverOptions", "LBC_STUDENT", "LBC_TEACHER",
+           "ablation_drivers", "build", "get",
            "markdown_table", "names", "needing_model", "register", "taking_model_spec"]
 
 

@@ -266,6 +266,20 @@ class RunDirCheckpoint(ModelCheckpoint):
         super().load_state_dict(state)
 
 
+def run_checkpoints(run_dir: Path, cb: dict) -> tuple[RunDirCheckpoint, RunDirCheckpoint]:
+    """A run's two checkpoint callbacks (``cb``: the ``callbacks.checkpoint`` settings): the best
+    by the monitored metric and last.ckpt after each validation, and rolling.ckpt every N training
+    steps; ``ckpt_path=last`` resumes from the newer of last.ckpt and rolling.ckpt (both store
+    their paths relative to run_dir: a moved run dir resumes)."""
+    ckpt_dir = run_dir / "checkpoints"
+    checkpoint = RunDirCheckpoint(run_dir, dirpath=ckpt_dir, filename="best-epoch{epoch:03d}-step{step:06d}",
+                                  auto_insert_metric_name=False, monitor=cb["monitor"],
+                                  save_top_k=cb["save_top_k"], save_last=cb["save_last"])
+    rolling = RunDirCheckpoint(run_dir, dirpath=ckpt_dir, filename="rolling", save_top_k=1,
+                               every_n_train_steps=cb["every_n_train_steps"] or None)
+    return checkpoint, rolling
+
+
 def _progress(path: Path) -> tuple[int, bool, int]:
     """(global step, is last.ckpt, epoch) of a checkpoint: the newer of last.ckpt and rolling.ckpt
     by what they hold, not by mtime, which a copy of the run dir need not keep. At the same step
@@ -417,15 +431,7 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
               f"{init['source']}, {len(init['fresh'])} fresh\n  loaded: {', '.join(init['loaded']) or '-'}"
               f"\n  fresh: {', '.join(init['fresh']) or '-'}", file=sys.stderr)
     ckpt_dir = run_dir / "checkpoints"
-    cb = c["callbacks"]["checkpoint"]
-    # the best by the monitored metric and last.ckpt after each validation, and rolling.ckpt every N
-    # training steps; ckpt_path=last resumes from the newer of last.ckpt and rolling.ckpt
-    # (both store their paths relative to run_dir: a moved run dir resumes)
-    checkpoint = RunDirCheckpoint(run_dir, dirpath=ckpt_dir, filename="best-epoch{epoch:03d}-step{step:06d}",
-                                  auto_insert_metric_name=False, monitor=cb["monitor"],
-                                  save_top_k=cb["save_top_k"], save_last=cb["save_last"])
-    rolling = RunDirCheckpoint(run_dir, dirpath=ckpt_dir, filename="rolling", save_top_k=1,
-                               every_n_train_steps=cb["every_n_train_steps"] or None)
+    checkpoint, rolling = run_checkpoints(run_dir, c["callbacks"]["checkpoint"])
     throughput = Throughput(run_dir)
     callbacks = [checkpoint, rolling, throughput, FlushLogsOnCheckpoint()]
     if m["lr_decay_epochs"]:
@@ -519,4 +525,4 @@ def evaluate_only(c: dict, run_dir: Path) -> dict[str, Any]:
             "timing": [{"closed_loop_wall_s": time.perf_counter() - t0}]}
 
 
-__all__ = ["ABLATIONS", "ConfigError", "RunDirCheckpoint", "check_config", "evaluate_only", "train"]
+__all__ = ["ABLATIONS", "ConfigError", "RunDirCheckpoint", "check_config", "evaluate_only", "run_checkpoints", "train"]

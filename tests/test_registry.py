@@ -36,16 +36,40 @@ def filled_memory(grid_at, state=(0.0, 0.0, 0.0, 0.0), tau_i=5, frame_dt_s=0.5, 
 
 # -- the registry --------------------------------------------------------------------------------
 
-def test_every_registered_name_builds_its_driver(module):
+@pytest.fixture(scope="module")
+def lbc_checkpoints(tmp_path_factory) -> dict[str, str]:
+    """Untrained LBC teacher and student checkpoints, as Lightning writes them."""
+    import lightning as L
+
+    from observenet.lbc.system import LBCModule
+
+    out = {}
+    for role in ("teacher", "student"):
+        m = LBCModule(role=role)
+        path = tmp_path_factory.mktemp("lbc") / f"{role}.ckpt"
+        torch.save({"state_dict": m.state_dict(), "hyper_parameters": dict(m.hparams),
+                    "pytorch-lightning_version": L.__version__}, path)
+        out[role] = str(path)
+    return out
+
+
+def test_every_registered_name_builds_its_driver(module, lbc_checkpoints):
     assert registry.names() == ("dwa", "observenet", "no_kalman", "observenet_union", "next_state_only",
-                                "const_vel", "oracle_cv", "oracle", "reference")
+                                "const_vel", "oracle_cv", "oracle", "lbc", "lbc_pid", "lbc_teacher", "reference")
+    options = registry.DriverOptions(ckpt_lbc=lbc_checkpoints["student"], ckpt_lbc_teacher=lbc_checkpoints["teacher"])
     for name in registry.names():
         entry = registry.get(name)
-        driver = registry.build(name, module if entry.needs_model else None)
+        driver = registry.build(name, module if entry.needs_model else None, options)
         assert isinstance(driver, Driver) and driver.name == name, name
         if name != "reference":  # the one that needs no lidar and films no diagnostics
             assert driver.needs_lidar and hasattr(driver, "act_with_diagnostics"), name
             assert driver.nmpc.config.max_solve_time_s is None, name  # DriverOptions().real_time is False
+
+
+def test_an_lbc_driver_names_its_checkpoint_key_when_it_has_the_other_role(lbc_checkpoints):
+    with pytest.raises(registry.DriverError, match=r"^ckpt_lbc='.*teacher.ckpt': the checkpoint is LBC's teacher"):
+        registry.build("lbc", None, registry.DriverOptions(ckpt_lbc=lbc_checkpoints["teacher"]))
+    assert registry.build("lbc_pid", None, registry.DriverOptions(ckpt_lbc=lbc_checkpoints["student"])).control == "pid"
 
 
 def test_the_learned_drivers_differ_only_in_their_predictor_and_options(module):
@@ -80,11 +104,11 @@ def test_the_evaluation_and_training_read_the_registry():
 
 def test_an_unknown_name_fails_listing_the_names():
     with pytest.raises(registry.DriverError) as err:
-        registry.build("lbc")
-    assert str(err.value) == ("driver='lbc' is unknown; valid drivers: dwa, observenet, no_kalman, observenet_union, "
-                              "next_state_only, const_vel, oracle_cv, oracle, reference")
+        registry.build("wor")
+    assert str(err.value) == ("driver='wor' is unknown; valid drivers: dwa, observenet, no_kalman, observenet_union, "
+                              "next_state_only, const_vel, oracle_cv, oracle, lbc, lbc_pid, lbc_teacher, reference")
     with pytest.raises(EvalConfigError, match="valid drivers: dwa, observenet"):
-        closed_loop.make_driver("lbc")
+        closed_loop.make_driver("wor")
 
 
 def test_a_learned_driver_without_a_model_names_the_checkpoint():

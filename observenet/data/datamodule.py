@@ -24,7 +24,8 @@ class ObserveNetDataModule(L.LightningDataModule):
                  num_workers: int = 0, pin_memory: bool = False, split_seed: int = 0,
                  generate_workers: int = 2, test_scenarios: tuple[str, ...] = (),
                  eval_window_stride: int = 1, motion_prior: bool = False,
-                 prior_flow: str = WINDOW.prior_flow, with_moving: bool = False, precompute_windows: bool = False):
+                 prior_flow: str = WINDOW.prior_flow, with_moving: bool = False, precompute_windows: bool = False,
+                 with_privileged: bool = False):
         super().__init__()
         frame_stride(frame_dt_s)
         horizon_frames(horizon_s, frame_dt_s)
@@ -43,6 +44,7 @@ class ObserveNetDataModule(L.LightningDataModule):
         self.motion_prior, self.prior_flow = motion_prior, prior_flow
         self.with_moving = with_moving  # every split carries future_moving (the loss's moving_weight)
         self.precompute_windows = precompute_windows  # read windows from observenet.data.windows's cache
+        self.with_privileged = with_privileged  # the privileged view (LBC's teacher): ObserveNet never asks
         self.splits = None
 
     def prepare_data(self) -> None:
@@ -60,7 +62,7 @@ class ObserveNetDataModule(L.LightningDataModule):
                                       horizon_s=self.horizon_s, frame_dt_s=self.frame_dt_s,
                                       split_seed=self.split_seed, test_scenarios=self.test_scenarios,
                                       motion_prior=self.motion_prior, prior_flow=self.prior_flow,
-                                      with_moving=self.with_moving,
+                                      with_moving=self.with_moving, with_privileged=self.with_privileged,
                                       windows=(build_windows(self.data_dir, self._window_spec(), self.spec.grid,
                                                              workers=self.generate_workers)
                                                if self.precompute_windows else None))

@@ -20,6 +20,7 @@ from ..malloc import keep_freed_memory
 from ..perception import GridSpec, rasterise_route, warp_grids
 from ..perception.motion import constant_velocity
 from .format import REPAIR_HINT, DatasetError, read_shard, shard_name, unpack_grids
+from .privileged import VEHICLE_FRAMES_BACK, privileged_bev, shard_body
 
 TICK_DT_S = 0.1  # the simulator's control tick: one recorded sample per tick
 WORKER_MMAP_THRESHOLD_BYTES = 8 << 20  # glibc malloc in the processes that read windows
@@ -108,7 +109,9 @@ class WindowDataset(Dataset):
       past_grids (tau_i, H, W), future_grids (K, H, W), route (H, W) in {0, 1};
       past_states (tau_i, 4), future_states (K, 4): ``[x, y, v, phi]`` in the anchor frame;
       future_moving (K, H, W) only with ``with_moving`` (evaluation label, never an input);
-      motion_prior (K, H, W) only with ``motion_prior``: ``constant_velocity(past_grids, K, prior_flow)``.
+      motion_prior (K, H, W) only with ``motion_prior``: ``constant_velocity(past_grids, K, prior_flow)``;
+      privileged (5, H, W) only with ``with_privileged``: the ground-truth bird's-eye view of
+      ``observenet.data.privileged`` (LBC's teacher input; format-2 datasets; ObserveNet never asks).
     Shards are memory-mapped lazily in each DataLoader worker. With ``windows`` (a cache of
     ``observenet.data.windows.build_windows`` for this dataset, ``tau_i``, horizon, frame and
     ``prior_flow``) each item is read from it: the same tensors, to the bit (tested).
@@ -116,15 +119,19 @@ class WindowDataset(Dataset):
 
     def __init__(self, root: str | Path, episodes: list[EpisodeRef], *, shard_paths: list[Path],
                  grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float, with_moving: bool = False,
-                 motion_prior: bool = False, prior_flow: str = "farneback", windows: str | Path | None = None):
+                 motion_prior: bool = False, prior_flow: str = "farneback", windows: str | Path | None = None,
+                 with_privileged: bool = False):
         if tau_i < 1:
             raise ValueError(f"tau_i={tau_i} must be >= 1")
+        if with_privileged and tau_i <= max(VEHICLE_FRAMES_BACK):
+            raise ValueError(f"tau_i={tau_i}: the privileged view needs {max(VEHICLE_FRAMES_BACK) + 1} past frames")
         self.root = Path(root)
         self.grid = grid
         self.tau_i = tau_i
         self.stride = frame_stride(frame_dt_s)
         self.k = horizon_frames(horizon_s, frame_dt_s)
         self.with_moving = with_moving
+        self.with_privileged = with_privileged
         self.motion_prior = motion_prior
         self.prior_flow = prior_flow
         self.shard_paths = list(shard_paths)
@@ -174,7 +181,8 @@ class WindowDataset(Dataset):
     def _shard(self, i: int):
         opened = self._opened()
         if ("shard", i) not in opened:
-            opened["shard", i] = read_shard(self.shard_paths[i], grid_shape=(self.grid.cells, self.grid.cells))
+            opened["shard", i] = read_shard(self.shard_paths[i], grid_shape=(self.grid.cells, self.grid.cells),
+                                            privileged=self.with_privileged)
         return opened["shard", i]
 
     def _shard_windows(self, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -199,8 +207,21 @@ class WindowDataset(Dataset):
             out["motion_prior"] = g[sl["motion_prior"]]
         if self.with_moving:
             out["future_moving"] = g[sl["future_moving"]]
+        if self.with_privileged:
+            out["privileged"] = self.privileged(item)
         # astype copies: float32 tensors of their own, off the read-only map, only of the parts served
         return {k: torch.from_numpy(v.astype(np.float32)) for k, v in out.items()}
+
+    def privileged(self, item: int) -> np.ndarray:
+        """(5, H, W) uint8: window ``item``'s privileged bird's-eye view at its anchor."""
+        shard_i, t, ep = (int(v) for v in self.index[item])
+        shard = self._shard(shard_i)
+        a, e = shard.arrays, shard.meta["episodes"][ep]
+        anchor = np.asarray(a["states"][t], np.float64)[[0, 1, 3]]
+        frames = [t - back * self.stride for back in VEHICLE_FRAMES_BACK]
+        route = np.asarray(a["routes"][e["route_start"]:e["route_start"] + e["route_length"]], np.float64)
+        return privileged_bev(np.asarray(a["agents"][frames]), shard_body(shard.meta),
+                              np.asarray(e.get("roads", []), np.float64), route, anchor, self.grid)
 
     def compute(self, item: int) -> dict[str, torch.Tensor]:
         """Window ``item`` computed from the shards (what the window cache holds)."""
@@ -233,6 +254,8 @@ class WindowDataset(Dataset):
             out["motion_prior"] = torch.from_numpy(constant_velocity(past_w, self.k, self.prior_flow).astype(np.float32))
         if self.with_moving:
             out["future_moving"] = torch.from_numpy(future_w[:, 1].astype(np.float32))
+        if self.with_privileged:
+            out["privileged"] = torch.from_numpy(self.privileged(item).astype(np.float32))
         return out
 
 
@@ -248,9 +271,11 @@ def check_grid_shape(paths: list[Path], grid: GridSpec) -> None:
 def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float,
                 split_seed: int = 0, with_moving: bool = False,
                 test_scenarios: tuple[str, ...] = (), motion_prior: bool = False,
-                prior_flow: str = "farneback", windows: str | Path | None = None) -> dict[str, WindowDataset]:
+                prior_flow: str = "farneback", windows: str | Path | None = None,
+                with_privileged: bool = False) -> dict[str, WindowDataset]:
     """Train/val/test WindowDatasets (the test split with the moving layer); ``test_scenarios``
-    keeps only those scenarios' episodes in the test split (empty: all)."""
+    keeps only those scenarios' episodes in the test split (empty: all); ``with_privileged``:
+    every split serves the privileged view (LBC's teacher; never ObserveNet's)."""
     paths, refs = list_episodes(Path(root))
     check_grid_shape(paths, grid)
     splits = split_episodes(refs, split_seed)
@@ -263,7 +288,8 @@ def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: floa
         splits["test"] = [e for e in splits["test"] if e.scenario in test_scenarios]
     return {name: WindowDataset(root, eps, shard_paths=paths, grid=grid, tau_i=tau_i, horizon_s=horizon_s,
                                 frame_dt_s=frame_dt_s, with_moving=with_moving or name == "test",
-                                motion_prior=motion_prior, prior_flow=prior_flow, windows=windows)
+                                motion_prior=motion_prior, prior_flow=prior_flow, windows=windows,
+                                with_privileged=with_privileged)
             for name, eps in splits.items()}
 
 

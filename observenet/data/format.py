@@ -14,6 +14,15 @@ sample (a 10 Hz tick), and its own ``meta.json`` with counts, episodes and SHA-2
     t_s.npy        (N,) float32             episode time
     episode.npy    (N,) int32               episode index within the shard
     routes.npy     (P, 2) float32           every episode's reference route, concatenated
+    agents.npy     (N, M, 4) float32        privileged: every other vehicle's [x, y, v, phi],
+                                            world frame, NaN where an episode has fewer than M
+                                            (format 2; read only when a consumer asks for it)
+
+The shard's ``meta.json`` also gives, from format 2, each episode's road outlines (``roads``,
+world-frame polygons) and the vehicles' body rectangle (``agent_body``), so that a consumer can
+rasterise the full footprints of the other vehicles, occluded ones included: the privileged
+bird's-eye view of Learning by Cheating's teacher (``observenet/data/privileged.py``).
+ObserveNet never reads them.
 
 Bit-packing makes a 128 x 128 grid 2 KiB instead of 16 KiB; compression (npz) would forbid
 memory mapping.
@@ -25,14 +34,16 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-FORMAT_VERSION = 1
-ARRAYS = ("grids", "moving", "states", "commands", "t_s", "episode", "routes")
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # format 1: the same without the privileged layer
+ARRAYS = ("grids", "moving", "states", "commands", "t_s", "episode", "routes", "agents")
+PRIVILEGED_ARRAYS = ("agents",)  # opened only by read_shard(privileged=True)
 REPAIR_HINT = "run `python -m observenet.data.generate` again with the same config: it resumes and rebuilds only what is broken"
 
 
@@ -76,6 +87,7 @@ class EpisodeRecord:
     collisions: int
     truncated: bool
     info: dict[str, float]
+    roads: list = field(default_factory=list)  # (R, 4, 2) world-frame road outlines (format 2)
 
 
 def write_shard(root: Path, index: int, arrays: dict[str, np.ndarray], episodes: list[EpisodeRecord],
@@ -139,8 +151,10 @@ class Shard:
         return [EpisodeRecord(**e) for e in self.meta["episodes"]]
 
 
-def read_shard(path: Path, *, verify: bool = False, grid_shape: tuple[int, int] | None = None) -> Shard:
-    """Open a shard; ``verify`` recomputes checksums. Raises DatasetError naming the file."""
+def read_shard(path: Path, *, verify: bool = False, grid_shape: tuple[int, int] | None = None,
+               privileged: bool = False) -> Shard:
+    """Open a shard; ``verify`` recomputes checksums; ``privileged`` also opens the privileged
+    arrays (``agents``), which only a format-2 shard has. Raises DatasetError naming the file."""
     meta_path = path / "meta.json"
     if not meta_path.exists():
         raise DatasetError(f"{meta_path} is missing; {REPAIR_HINT}")
@@ -148,11 +162,17 @@ def read_shard(path: Path, *, verify: bool = False, grid_shape: tuple[int, int] 
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{meta_path} is not valid JSON ({exc}); {REPAIR_HINT}") from exc
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"{meta_path} has format version {meta.get('format_version')}, this release "
-                           f"reads version {FORMAT_VERSION}; regenerate the dataset into a new out_dir")
+    version = meta.get("format_version")
+    if version not in READABLE_VERSIONS:
+        raise DatasetError(f"{meta_path} has format version {version}, this release "
+                           f"reads versions {', '.join(map(str, READABLE_VERSIONS))}; regenerate the dataset into a new out_dir")
+    if privileged and version < 2:
+        raise DatasetError(f"{meta_path} is format version {version}: it has no privileged layer (agents.npy), "
+                           f"which Learning by Cheating's teacher needs; generate a format-{FORMAT_VERSION} dataset "
+                           f"(`python -m observenet.data.generate`, another out_dir)")
     arrays = {}
-    for name in ARRAYS:
+    wanted = [n for n in ARRAYS if n not in PRIVILEGED_ARRAYS or privileged]
+    for name in wanted:
         f = path / f"{name}.npy"
         if not f.exists():
             raise DatasetError(f"{f} is missing; {REPAIR_HINT}")
@@ -163,7 +183,7 @@ def read_shard(path: Path, *, verify: bool = False, grid_shape: tuple[int, int] 
         except ValueError as exc:  # truncated: numpy cannot map fewer bytes than the header says
             raise DatasetError(f"{f} is truncated or corrupt ({exc}); {REPAIR_HINT}") from exc
     n = meta["n_samples"]
-    for name in ("grids", "moving", "states", "commands", "t_s", "episode"):
+    for name in ("grids", "moving", "states", "commands", "t_s", "episode", *(PRIVILEGED_ARRAYS if privileged else ())):
         if len(arrays[name]) != n:
             raise DatasetError(f"{path / (name + '.npy')} has {len(arrays[name])} rows, meta.json says {n}; {REPAIR_HINT}")
     if grid_shape is not None:

@@ -46,7 +46,7 @@ from ..config import GenerateConfig, check_grid, check_keys  # importing registe
 from ..errors import is_int, is_number, need
 from .expert import ExpertDriver
 from ..perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego
-from .format import (FORMAT_VERSION, DatasetError, EpisodeRecord, pack_grids, read_shard, shard_name,
+from .format import (ARRAYS, FORMAT_VERSION, DatasetError, EpisodeRecord, pack_grids, read_shard, shard_name,
                      write_shard)
 
 
@@ -254,7 +254,8 @@ def _generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None)
     target = spec.shard_samples(index)
     perception = Perception(spec.grid, spec.perception)
     lidar_cfg = lidar_config(spec)
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("grids", "moving", "states", "commands", "t_s", "episode", "routes")}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS}
+    body = None
     episodes: list[EpisodeRecord] = []
     n = route_n = 0
     timing = {"episode_s": 0.0, "perception_s": 0.0, "expert_s": 0.0, "raycast_s": 0.0, "physics_s": 0.0}
@@ -284,20 +285,35 @@ def _generate_shard(root: Path, spec: GenerationSpec, index: int, progress=None)
             cols["commands"].append(arr["command"][:length].astype(np.float32))
             cols["t_s"].append(arr["t_s"][:length].astype(np.float32))
             cols["episode"].append(np.full(length, len(episodes), np.int32))
+            cols["agents"].append(arr["agents"][:length][..., [0, 1, 3, 2]].astype(np.float32))  # [x, y, v, phi]
             route = sc.route.points.astype(np.float32)
             cols["routes"].append(route)
+            body = _same_body(body, sc)
             episodes.append(EpisodeRecord(name, seed, n, length, route_n, len(route), log.end_reason,
                                           log.collisions + log.static_collisions, log.end_reason == "truncated",
-                                          {k: float(v) for k, v in sc.info.items()}))
+                                          {k: float(v) for k, v in sc.info.items()},
+                                          [r.polygon().round(3).tolist() for r in sc.world.layout.roads]))
             n += length
             route_n += len(route)
             if progress is not None:
                 progress.put(length)
         j += 1
+    m = max(a.shape[1] for a in cols["agents"])  # episodes with fewer vehicles are NaN-padded
+    cols["agents"] = [np.pad(a, ((0, 0), (0, m - a.shape[1]), (0, 0)), constant_values=np.nan) for a in cols["agents"]]
     arrays = {k: np.concatenate(v) for k, v in cols.items()}
     write_shard(root, index, arrays, episodes, {"grid_shape": [spec.grid.cells, spec.grid.cells],
-                                                "spec_digest": spec.digest()})
+                                                "spec_digest": spec.digest(), "agent_body": body})
     return timing
+
+
+def _same_body(body: dict | None, scenario) -> dict:
+    """The body rectangle every vehicle of ``scenario`` has (``VehicleParams``: one per
+    scenario); a shard holds one, so a scenario with another fails here."""
+    p = scenario.ego.params
+    this = {"length_m": p.length_m, "width_m": p.width_m, "centre_offset_m": p.centre_offset_m}
+    if any(a.vehicle.params != p for a in scenario.traffic) or (body is not None and body != this):
+        raise ValueError(f"scenario {scenario.name}: the shard's vehicles must share one body, got {this} and {body}")
+    return this
 
 
 def _shard_complete(root: Path, index: int, spec: GenerationSpec) -> bool:
@@ -305,7 +321,7 @@ def _shard_complete(root: Path, index: int, spec: GenerationSpec) -> bool:
     if not path.exists():
         return False
     try:
-        shard = read_shard(path, verify=True, grid_shape=(spec.grid.cells, spec.grid.cells))
+        shard = read_shard(path, verify=True, grid_shape=(spec.grid.cells, spec.grid.cells), privileged=True)
     except DatasetError as exc:
         print(f"generate: rebuilding {path}: {exc}", file=sys.stderr)
         return False

@@ -90,6 +90,8 @@ class EvalSpec:
     # TemporalConfig fields for every driver that plans with the temporal planner (all but dwa,
     # next_state_only and reference), e.g. {"offset_slow_fraction": 0.7}; {}: its defaults
     temporal: dict[str, Any] = field(default_factory=dict)
+    ckpt_lbc: str | None = None  # LBC's student (lbc, lbc_pid); None: the shipped registry.LBC_STUDENT
+    ckpt_lbc_teacher: str | None = None  # LBC's teacher (lbc_teacher); None: the shipped registry.LBC_TEACHER
     module: Any = None
 
     def check(self, *, need_model: bool = True) -> None:
@@ -143,6 +145,11 @@ class EvalSpec:
                 raise EvalConfigError(f"ckpt={self.ckpt!r}: {exc}") from exc
         need(self.module is None or self.workers == 1, "workers", self.workers,
              "an in-memory module runs in this process: workers=1 (or pass ckpt=)")
+        for key in dict.fromkeys(registry.DRIVERS[d].own_model for d in self.drivers if registry.DRIVERS[d].own_model):
+            default = registry.LBC_TEACHER if key == "ckpt_lbc_teacher" else registry.LBC_STUDENT
+            path = getattr(self, key) or default
+            need(Path(path).is_file(), key, path, "no such checkpoint (train one with python -m observenet.lbc.train; "
+                 "no LBC weights are shipped yet)")
 
 
 def with_default_model(spec: EvalSpec, log=print) -> EvalSpec:
@@ -196,7 +203,8 @@ def _load_module(ckpt: str):
 
 def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False,
                 predict_precision: str = "32", predict_prior_flow: str | None = None,
-                predict_backend: str = "torch", temporal: dict[str, Any] | None = None):
+                predict_backend: str = "torch", temporal: dict[str, Any] | None = None,
+                ckpt_lbc: str | None = None, ckpt_lbc_teacher: str | None = None):
     """A fresh driver by registry name (``observenet.registry``); ``module`` is the trained
     ObserveNetModule (its grid, history and frame spacing set the drivers' own); ``real_time``,
     ``predict_precision``, ``predict_prior_flow``, ``predict_backend`` and ``temporal``: see
@@ -204,7 +212,8 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
     options = registry.DriverOptions(real_time=real_time, horizon_s=oracle_horizon_s,
                                      predict_precision=predict_precision, predict_prior_flow=predict_prior_flow,
                                      predict_backend=predict_backend,
-                                     temporal=temporal_config(temporal) if temporal else None)
+                                     temporal=temporal_config(temporal) if temporal else None,
+                                     ckpt_lbc=ckpt_lbc, ckpt_lbc_teacher=ckpt_lbc_teacher)
     try:
         return registry.build(name, module, options)
     except registry.DriverError as exc:
@@ -241,7 +250,12 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
             row["model"] = str(spec.ckpt)
         driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
                              predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow,
-                             predict_backend=spec.predict_backend, temporal=spec.temporal)
+                             predict_backend=spec.predict_backend, temporal=spec.temporal,
+                             ckpt_lbc=spec.ckpt_lbc, ckpt_lbc_teacher=spec.ckpt_lbc_teacher)
+        own = registry.DRIVERS[driver_name].own_model
+        if own:
+            row["model"] = str(getattr(spec, own) or (registry.LBC_TEACHER if own == "ckpt_lbc_teacher"
+                                                      else registry.LBC_STUDENT))
         lidar = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
                             region=perception_ray_region(PerceptionConfig()))
         video = None

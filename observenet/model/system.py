@@ -21,10 +21,10 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ..data.dataset import frame_stride, horizon_frames, to_frame
+from ..data.dataset import frame_stride, horizon_frames
 from ..data.windows import WINDOW
 from ..errors import is_int, is_number, need
-from ..perception import GridSpec, rasterise_route
+from ..perception import GridSpec
 from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
 from ..precision import PREDICT_BACKENDS, PREDICT_PRECISIONS
 from ..perception.motion import FLOWS, constant_velocity
@@ -345,11 +345,9 @@ class ObserveNetModule(L.LightningModule):
         if abs(memory.frame_dt_s - self.hparams.frame_dt_s) > 1e-9:
             raise ValueError(f"memory.frame_dt_s={memory.frame_dt_s} but the model was trained with "
                              f"frame_dt_s={self.hparams.frame_dt_s}")
-        _, states_w, _ = memory.frames()
-        anchor = np.asarray(states_w[-1], np.float64)[[0, 1, 3]]
-        grids = memory.frames_in(spec=self.grid).astype(np.float32)
-        states = to_frame(np.asarray(states_w, np.float64), anchor).astype(np.float32)
-        route = rasterise_route(route_xy_world, anchor, self.grid).astype(np.float32)
+        from ..memory import network_inputs
+
+        grids, states, route = network_inputs(memory, route_xy_world, self.grid)
         prior = None
         if self.net_config.motion_prior and not self.net_config.next_state_only:
             prior = constant_velocity(grids, self.k, prior_flow or self.net_config.prior_flow).astype(np.float32)[None]

@@ -1,0 +1,89 @@
+"""The waypoint network of Learning by Cheating (Chen et al., CoRL 2019), on the ObserveNet grid.
+
+LBC's teacher and student share one architecture: a convolutional encoder of a bird's-eye
+image, the ego speed joined to its features, and a decoder to one heatmap per future waypoint;
+a spatial soft-argmax turns each heatmap into a position (the expectation over its cells), so
+the waypoints are differentiable and sub-cell. Here the image is the 128 x 128 grid at 0.8 m:
+the privileged view for the teacher (``observenet.data.privileged``), the warped lidar history
+and the route for the student (ObserveNet's own inputs). LBC conditions on a high-level command
+with one head per command; the route raster carries that here, so there is one head.
+
+Shapes: image (B, C, H, W), speed (B,) m/s -> waypoints (B, W, 2) ``[x, y]`` m in the ego frame,
+heatmaps (B, W, H/2, W/2) logits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..perception import GridSpec
+
+SPEED_SCALE_MPS = 10.0  # the speed channel is v / this
+
+
+@dataclass(frozen=True)
+class WaypointNetConfig:
+    in_channels: int
+    waypoints: int = 5
+    channels: tuple[int, ...] = (32, 64, 96)  # encoder widths, each a stride-2 stage
+    grid: GridSpec = GridSpec()
+
+
+def _stage(cin: int, cout: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+                         nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class SpatialSoftArgmax(nn.Module):
+    """(B, W, h, w) logits -> (B, W, 2) expected ego-frame ``[x, y]`` of the cells' centres
+    under each map's softmax: the h x w cells tile the grid's extent."""
+
+    def __init__(self, grid: GridSpec, h: int, w: int):
+        super().__init__()
+        scale = grid.cells / h  # ObserveNet cells per heatmap cell
+        rows = (torch.arange(h, dtype=torch.float32) + 0.5) * scale - 0.5  # heatmap centres in grid pixels
+        cols = (torch.arange(w, dtype=torch.float32) + 0.5) * scale - 0.5
+        r = grid.resolution_m
+        self.register_buffer("x", grid.x_max_m - (rows + 0.5) * r)  # row 0 is the front edge
+        self.register_buffer("y", grid.y_max_m - (cols + 0.5) * r)  # column 0 the left edge
+
+    def forward(self, logits: torch.Tensor) -> torch.Tensor:
+        b, k, h, w = logits.shape
+        p = torch.softmax(logits.reshape(b, k, h * w), -1).reshape(b, k, h, w)
+        x = (p.sum(3) * self.x).sum(2)
+        y = (p.sum(2) * self.y).sum(2)
+        return torch.stack([x, y], -1)
+
+
+class WaypointNet(nn.Module):
+    def __init__(self, config: WaypointNetConfig):
+        super().__init__()
+        self.config = config
+        ch = config.channels
+        stages, cin = [], config.in_channels + 1  # + the speed channel
+        for c in ch:
+            stages.append(_stage(cin, c, 2))
+            cin = c
+        self.encoder = nn.Sequential(*stages)
+        self.decoder = nn.Sequential(
+            nn.ConvTranspose2d(cin + 1, ch[-2], 4, 2, 1), nn.BatchNorm2d(ch[-2]), nn.ReLU(inplace=True),
+            nn.ConvTranspose2d(ch[-2], ch[0], 4, 2, 1), nn.BatchNorm2d(ch[0]), nn.ReLU(inplace=True),
+            nn.Conv2d(ch[0], config.waypoints, 1))
+        cells = config.grid.cells
+        down = 2 ** (len(ch) - 2)  # the decoder gives back two of the encoder's halvings
+        self.softargmax = SpatialSoftArgmax(config.grid, cells // down, cells // down)
+
+    def forward(self, image: torch.Tensor, speed_mps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, C, H, W), (B,) -> waypoints (B, W, 2) m, heatmap logits (B, W, h, w)."""
+        b, _, h, w = image.shape
+        v = (speed_mps / SPEED_SCALE_MPS).reshape(b, 1, 1, 1)
+        f = self.encoder(torch.cat([image, v.expand(b, 1, h, w)], 1))
+        f = torch.cat([f, v.expand(b, 1, *f.shape[2:])], 1)
+        logits = self.decoder(f)
+        return self.softargmax(logits), logits
+
+
+__all__ = ["SPEED_SCALE_MPS", "SpatialSoftArgmax", "WaypointNet", "WaypointNetConfig"]

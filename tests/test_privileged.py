@@ -1,0 +1,154 @@
+"""The dataset's privileged layer (format 2) and the privileged bird's-eye view of LBC's teacher:
+what generation records, what the view draws, and that ObserveNet never reads it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from observenet.data.dataset import WindowDataset, list_episodes
+from observenet.data.format import DatasetError, read_shard, shard_name, unpack_grids
+from observenet.data.generate import GenerationSpec, generate
+from observenet.data.privileged import PRIVILEGED_CHANNELS, box_corners, fill_convex, privileged_bev
+from observenet.dynamics import VehicleLimits
+from observenet.perception import GridSpec
+
+SPEC = GenerationSpec(("overtake", "multi_vehicle"), n_samples=120, samples_per_shard=60, seed=5)
+GRID = GridSpec()
+BODY = VehicleLimits(length_m=4.0, width_m=2.0, centre_offset_m=1.0)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("privds")
+    assert generate(SPEC, root, workers=1, progress=False)["complete"]
+    return root
+
+
+def _windows(root: Path, **kw) -> WindowDataset:
+    paths, refs = list_episodes(root)
+    return WindowDataset(root, refs, shard_paths=paths, grid=GRID, tau_i=5, horizon_s=1.0, frame_dt_s=0.5, **kw)
+
+
+def test_a_vehicle_fills_its_body_rectangle_at_its_pose():
+    # 4 m x 2 m at (20, -10) in the ego frame: 8 m^2 = 12.5 cells of 0.64 m^2
+    one = fill_convex(box_corners(np.array([[19.0, -10.0, 5.0, 0.0]]), BODY), GRID)
+    assert 10 <= one.sum() <= 16
+    r, c = np.argwhere(one).mean(0)
+    rows, cols = GRID.xy_to_cell(np.array([[20.0, -10.0]]))
+    assert (rows[0], cols[0]) == pytest.approx((r, c), abs=1.0)
+    # turned by 90 degrees, the body lies along y: 5 rows x 2-3 columns become 2-3 rows x 5 columns
+    turned = fill_convex(box_corners(np.array([[20.0, -11.0, 5.0, np.pi / 2]]), BODY), GRID)
+    rows, cols = np.ptp(np.argwhere(one), 0) + 1, np.ptp(np.argwhere(turned), 0) + 1
+    assert rows[0] > rows[1] and cols[1] > cols[0]
+    assert not fill_convex(box_corners(np.full((1, 4), np.nan), BODY), GRID).any()  # no vehicle
+
+
+def test_the_view_draws_road_route_and_every_vehicle_in_the_anchor_frame():
+    # a 7 m road along world x, the ego on it at x = 100 facing +x, a car 15 m ahead and a
+    # second one 30 m behind; 0.5 s earlier the car ahead was 5 m further back
+    road = np.array([[[0.0, -3.5], [300.0, -3.5], [300.0, 3.5], [0.0, 3.5]]])
+    route = np.stack([np.linspace(0, 300, 61), np.full(61, -1.75)], 1)
+    now = np.array([[115.0, -1.75, 10.0, 0.0], [70.0, 1.75, 8.0, np.pi]])
+    agents = np.stack([now, now - [[5.0, 0, 0, 0], [-4.0, 0, 0, 0]], now - [[10.0, 0, 0, 0], [-8.0, 0, 0, 0]]])
+    bev = privileged_bev(agents, BODY, road, route, (100.0, -1.75, 0.0), GRID)
+    assert bev.shape == (len(PRIVILEGED_CHANNELS), 128, 128) and bev.dtype == np.uint8
+    # the road: 7 m wide across the whole grid (102.4 m long) = 8-9 columns x 128 rows
+    assert 8 * 128 <= bev[0].sum() <= 10 * 128
+    assert bev[0, :, GRID.xy_to_cell(np.array([[0.0, 6.5]]))[1][0]].sum() == 0  # 6.5 m left of the ego: off the road
+    # the route: one cell wide in the ego's column, everywhere on the road
+    assert np.all(bev[1] <= bev[0]) and bev[1][:, 63].sum() >= 120
+    # two bodies in each vehicle frame, the car ahead 5 m further back each 0.5 s earlier
+    centres = []
+    for ch in (2, 3, 4):
+        cells = np.argwhere(bev[ch])
+        assert 20 <= len(cells) <= 32  # two 12.5-cell bodies
+        ahead = cells[cells[:, 0] < 64]
+        centres.append(ahead[:, 0].mean())
+    assert np.diff(centres) == pytest.approx([5.0 / 0.8, 5.0 / 0.8], abs=0.6)  # rows grow rearwards
+
+
+def test_generation_records_every_other_vehicle_its_body_and_the_roads(dataset):
+    from sim_pybullet import scenarios
+
+    shard = read_shard(dataset / shard_name(0), verify=True, privileged=True)
+    agents = np.asarray(shard.arrays["agents"])
+    assert agents.dtype == np.float32 and agents.shape[0] == shard.meta["n_samples"] and agents.shape[2] == 4
+    body = shard.meta["agent_body"]
+    assert body["length_m"] > body["width_m"] > 1.0
+    for e in shard.episodes:
+        rows = agents[e.start:e.start + e.length]
+        with scenarios.build(e.scenario, e.seed) as sc:
+            m = len(sc.traffic)
+            start = np.array([[a.vehicle.state().x_m, a.vehicle.state().y_m] for a in sc.traffic])
+            assert len(e.roads) == len(sc.world.layout.roads)
+        assert np.isfinite(rows[:, :m]).all() and np.isnan(rows[:, m:]).all()  # padded to the shard's most
+        # the first sample is one 0.1 s tick after the spawn: at most 1.5 m from it
+        assert np.abs(rows[0, :m, :2] - start).max() < 1.5
+        # every vehicle stays on a road of the episode, moving forward along its heading
+        xy = rows[:, :m, :2].reshape(-1, 2)
+        on_road = np.zeros(len(xy), bool)
+        for poly in np.asarray(e.roads):
+            lo, hi = poly.min(0) - 1.0, poly.max(0) + 1.0
+            on_road |= np.all((xy >= lo) & (xy <= hi), axis=1)
+        assert on_road.all()
+        step = np.diff(rows[:, :m, :2], axis=0)
+        heading = np.stack([np.cos(rows[:-1, :m, 3]), np.sin(rows[:-1, :m, 3])], -1)
+        assert (np.sum(step * heading, -1) > -1e-3).all()
+
+
+def test_the_privileged_view_covers_the_moving_objects_the_lidar_hit(dataset):
+    ds = _windows(dataset, with_privileged=True)
+    covered = total = 0
+    for item in range(0, len(ds), max(1, len(ds) // 12)):
+        shard_i, t, _ = (int(v) for v in ds.index[item])
+        hits = unpack_grids(np.asarray(ds._shard(shard_i).arrays["moving"][t]), GRID.cells).astype(bool)
+        x = ds[item]
+        assert x["privileged"].shape == (len(PRIVILEGED_CHANNELS), 128, 128)
+        assert np.array_equal(x["privileged"][1].numpy(), x["route"].numpy())  # one route raster
+        import cv2
+        vehicles = cv2.dilate(x["privileged"][2].numpy().astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        covered += (hits & vehicles).sum()
+        total += hits.sum()
+    assert total > 50 and covered / total > 0.95
+
+
+def test_observenet_never_reads_the_privileged_layer(dataset, tmp_path):
+    copy = tmp_path / "no_agents"
+    shutil.copytree(dataset, copy)
+    for shard in sorted(copy.glob("shard_*")):
+        (shard / "agents.npy").unlink()
+    ds = _windows(copy)  # as ObserveNet's DataModule opens it
+    item = ds[0]
+    assert "privileged" not in item and set(item) == {"past_grids", "future_grids", "route", "past_states",
+                                                      "future_states"}
+    with pytest.raises(DatasetError, match=r"agents\.npy is missing"):
+        _windows(copy, with_privileged=True)[0]
+
+
+def test_a_format_1_shard_reads_without_the_layer_and_says_what_the_teacher_needs(dataset, tmp_path):
+    copy = tmp_path / "v1"
+    shutil.copytree(dataset / shard_name(0), copy)
+    meta = json.loads((copy / "meta.json").read_text())
+    meta["format_version"] = 1
+    (copy / "meta.json").write_text(json.dumps(meta))
+    assert "agents" not in read_shard(copy).arrays
+    with pytest.raises(DatasetError, match="format version 1: it has no privileged layer"):
+        read_shard(copy, privileged=True)
+
+
+def test_an_observenet_training_runs_on_a_dataset_without_the_privileged_layer(tiny_dataset, tmp_path):
+    from conftest import tiny_cfg
+
+    from observenet.training import train
+
+    copy = tmp_path / "data"
+    shutil.copytree(tiny_dataset, copy)
+    for shard in sorted(copy.glob("shard_*")):
+        (shard / "agents.npy").unlink()
+    out = train(tiny_cfg(copy, tmp_path / "run", "trainer.fast_dev_run=true", "run_test=false"))
+    assert np.isfinite(out["fit"]["train/loss"])
