@@ -223,6 +223,10 @@ class LBCTrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     frame_dt_s: float = WINDOW.frame_dt_s
     tau_i: int = WINDOW.tau_i  # the student's past frames (the teacher's view needs 3)
+    # LBC's phase 2 (DAgger): datasets the student drove (generate driver=lbc ckpt=<student>),
+    # joined to the training and validation windows; a collided episode's last seconds are dropped
+    on_policy_data: List[str] = field(default_factory=list)
+    drop_before_collision_s: float = 1.0
     seed: int = 0
     ckpt_path: Optional[str] = None  # "last": resume from <run_dir>/checkpoints/last.ckpt
     run_dir: Optional[str] = None  # null: Hydra's output directory

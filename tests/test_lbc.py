@@ -132,6 +132,8 @@ def test_the_teacher_learns_the_expert_waypoints_and_supervises_the_student():
     (["lbc.waypoints=0"], "lbc.waypoints", "an integer >= 1"),
     (["lbc.max_shift_m=-1"], "lbc.max_shift_m", "must be >= 0"),
     (["tau_i=2"], "tau_i", "must be >= 3"),
+    (["drop_before_collision_s=-1"], "drop_before_collision_s", "must be >= 0 s"),
+    (["lbc.role=student", "on_policy_data=[d]"], "on_policy_data", "the teacher labels them"),
 ])
 def test_the_lbc_config_checks_name_the_key(overrides, key, allowed):
     from hydra import compose, initialize_config_dir
@@ -197,3 +199,43 @@ def test_the_lbc_drivers_need_their_checkpoints_before_any_episode(tmp_path):
         EvalSpec(scenarios=("overtake",), drivers=("dwa", "lbc")).check()
     with pytest.raises(EvalConfigError, match=r"ckpt_lbc_teacher='nope.ckpt': no such checkpoint"):
         EvalSpec(scenarios=("overtake",), drivers=("lbc_teacher",), ckpt_lbc_teacher="nope.ckpt").check()
+
+
+def test_on_policy_generation_by_the_lbc_student_needs_its_checkpoint():
+    from observenet.data.generate import GenerationSpec
+
+    with pytest.raises(ConfigError, match="ckpt=None: driver lbc needs a trained model"):
+        GenerationSpec(("overtake",), 100, 50, 0, driver="lbc")
+
+
+@pytest.mark.slow
+def test_the_three_phases_run_end_to_end(tiny_dataset, tmp_path):
+    """Teacher, student on the expert (phase 0), episodes the student drives (recorded with the
+    privileged layer), and the white-box student on the union, labelled by the teacher (phases
+    1 and 2): a few batches each on the tiny dataset."""
+    from conftest import as_dict
+    from hydra import compose, initialize_config_dir
+
+    from observenet.data.format import read_shard, shard_name
+    from observenet.data.generate import GenerationSpec, generate
+    from observenet.lbc.training import train_lbc
+    from sim_pybullet.config import CONF_DIR
+
+    def run(name, *overrides):
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = as_dict(compose("lbc", overrides=["data=tiny", f"data.data_dir={tiny_dataset}", "trainer.max_epochs=1",
+                                                    "trainer.limit_train_batches=2", "trainer.limit_val_batches=1",
+                                                    "trainer.limit_test_batches=1", "callbacks.progress_bar=false",
+                                                    f"run_dir={tmp_path / name}", *overrides]))
+        return train_lbc(cfg)["best_checkpoint"]
+
+    teacher = run("teacher")
+    student0 = run("student0", "lbc.role=student")
+    spec = GenerationSpec(("overtake",), 60, 60, 0, driver="lbc", ckpt=student0)
+    on_policy = tmp_path / "on_policy"
+    assert generate(spec, on_policy, workers=1, progress=False)["complete"]
+    shard = read_shard(on_policy / shard_name(0), privileged=True)
+    assert shard.meta["n_samples"] == 60 and np.isfinite(np.asarray(shard.arrays["agents"])[:, 0]).all()
+    student2 = run("student2", "lbc.role=student", "lbc.supervision=teacher", f"lbc.teacher={teacher}",
+                   f"lbc.init_from={student0}", f"on_policy_data=[{on_policy}]")
+    assert LBCModule.load(student2).hparams.supervision == "teacher"

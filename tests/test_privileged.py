@@ -13,9 +13,9 @@ import pytest
 from observenet.data.dataset import WindowDataset, list_episodes
 from observenet.data.format import DatasetError, read_shard, shard_name, unpack_grids
 from observenet.data.generate import GenerationSpec, generate
-from observenet.data.privileged import PRIVILEGED_CHANNELS, box_corners, fill_convex, privileged_bev
+from observenet.data.privileged import PRIVILEGED_CHANNELS, box_corners, privileged_bev
 from observenet.dynamics import VehicleLimits
-from observenet.perception import GridSpec
+from observenet.perception import GridSpec, rasterise_footprints
 
 SPEC = GenerationSpec(("overtake", "multi_vehicle"), n_samples=120, samples_per_shard=60, seed=5)
 GRID = GridSpec()
@@ -35,17 +35,20 @@ def _windows(root: Path, **kw) -> WindowDataset:
 
 
 def test_a_vehicle_fills_its_body_rectangle_at_its_pose():
-    # 4 m x 2 m at (20, -10) in the ego frame: 8 m^2 = 12.5 cells of 0.64 m^2
-    one = fill_convex(box_corners(np.array([[19.0, -10.0, 5.0, 0.0]]), BODY), GRID)
-    assert 10 <= one.sum() <= 16
+    # 4 m x 2 m at (20, -10) in the ego frame: 8 m^2 = 12.5 cells of 0.64 m^2; the fill (the
+    # oracle's, cv2.fillPoly) also takes the cells its outline crosses
+    one = rasterise_footprints(box_corners(np.array([[19.0, -10.0, 5.0, 0.0]]), BODY), (0.0, 0.0, 0.0), GRID) > 0
+    assert 12 <= one.sum() <= 24
     r, c = np.argwhere(one).mean(0)
     rows, cols = GRID.xy_to_cell(np.array([[20.0, -10.0]]))
     assert (rows[0], cols[0]) == pytest.approx((r, c), abs=1.0)
     # turned by 90 degrees, the body lies along y: 5 rows x 2-3 columns become 2-3 rows x 5 columns
-    turned = fill_convex(box_corners(np.array([[20.0, -11.0, 5.0, np.pi / 2]]), BODY), GRID)
+    turned = rasterise_footprints(box_corners(np.array([[20.0, -11.0, 5.0, np.pi / 2]]), BODY), (0.0, 0.0, 0.0),
+                                  GRID) > 0
     rows, cols = np.ptp(np.argwhere(one), 0) + 1, np.ptp(np.argwhere(turned), 0) + 1
     assert rows[0] > rows[1] and cols[1] > cols[0]
-    assert not fill_convex(box_corners(np.full((1, 4), np.nan), BODY), GRID).any()  # no vehicle
+    nobody = privileged_bev(np.full((3, 2, 4), np.nan), BODY, np.zeros((0, 4, 2)), np.zeros((0, 2)), (0, 0, 0), GRID)
+    assert not nobody.any()  # NaN rows: no vehicle; no road, no route
 
 
 def test_the_view_draws_road_route_and_every_vehicle_in_the_anchor_frame():
@@ -57,8 +60,8 @@ def test_the_view_draws_road_route_and_every_vehicle_in_the_anchor_frame():
     agents = np.stack([now, now - [[5.0, 0, 0, 0], [-4.0, 0, 0, 0]], now - [[10.0, 0, 0, 0], [-8.0, 0, 0, 0]]])
     bev = privileged_bev(agents, BODY, road, route, (100.0, -1.75, 0.0), GRID)
     assert bev.shape == (len(PRIVILEGED_CHANNELS), 128, 128) and bev.dtype == np.uint8
-    # the road: 7 m wide across the whole grid (102.4 m long) = 8-9 columns x 128 rows
-    assert 8 * 128 <= bev[0].sum() <= 10 * 128
+    # the road: 7 m wide across the whole grid (102.4 m long) = 8.75 columns (and the crossed ones) x 128 rows
+    assert 8 * 128 <= bev[0].sum() <= 11 * 128
     assert bev[0, :, GRID.xy_to_cell(np.array([[0.0, 6.5]]))[1][0]].sum() == 0  # 6.5 m left of the ego: off the road
     # the route: one cell wide in the ego's column, everywhere on the road
     assert np.all(bev[1] <= bev[0]) and bev[1][:, 63].sum() >= 120
@@ -66,10 +69,10 @@ def test_the_view_draws_road_route_and_every_vehicle_in_the_anchor_frame():
     centres = []
     for ch in (2, 3, 4):
         cells = np.argwhere(bev[ch])
-        assert 20 <= len(cells) <= 32  # two 12.5-cell bodies
+        assert 24 <= len(cells) <= 48  # two bodies of 12.5 cells and their outlines
         ahead = cells[cells[:, 0] < 64]
         centres.append(ahead[:, 0].mean())
-    assert np.diff(centres) == pytest.approx([5.0 / 0.8, 5.0 / 0.8], abs=0.6)  # rows grow rearwards
+    assert np.diff(centres) == pytest.approx([5.0 / 0.8, 5.0 / 0.8], abs=1.0)  # rows grow rearwards
 
 
 def test_generation_records_every_other_vehicle_its_body_and_the_roads(dataset):
@@ -152,3 +155,30 @@ def test_an_observenet_training_runs_on_a_dataset_without_the_privileged_layer(t
         (shard / "agents.npy").unlink()
     out = train(tiny_cfg(copy, tmp_path / "run", "trainer.fast_dev_run=true", "run_test=false"))
     assert np.isfinite(out["fit"]["train/loss"])
+
+
+def test_a_collided_episode_loses_its_last_second_of_windows(dataset, tmp_path):
+    from observenet.data.dataset import open_splits
+
+    copy = tmp_path / "collided"
+    shutil.copytree(dataset, copy)
+    meta_path = copy / shard_name(0) / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta["episodes"][0]["end_reason"] = "collision"
+    meta_path.write_text(json.dumps(meta))
+    kw = dict(grid=GRID, tau_i=5, horizon_s=1.0, frame_dt_s=0.5)
+    n = {d: sum(len(v) for v in open_splits(copy, drop_before_collision_s=d, **kw).values()) for d in (0.0, 1.0, 2.5)}
+    assert n[0.0] - n[1.0] == 10 and n[0.0] - n[2.5] == 25  # ticks of 0.1 s
+    assert sum(len(v) for v in open_splits(dataset, drop_before_collision_s=1.0, **kw).values()) == n[0.0]
+
+
+def test_on_policy_datasets_join_the_training_and_validation_splits_only(dataset):
+    from observenet.data.datamodule import ObserveNetDataModule
+
+    def splits(extra):
+        dm = ObserveNetDataModule(spec=SPEC, data_dir=str(dataset), horizon_s=1.0, extra_data_dirs=extra)
+        dm.setup()
+        return {k: len(v) for k, v in dm.splits.items()}
+
+    one, two = splits(()), splits((str(dataset),))
+    assert two == {"train": 2 * one["train"], "val": 2 * one["val"], "test": one["test"]}

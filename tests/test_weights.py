@@ -29,7 +29,7 @@ def test_the_default_model_ships():
     assert weights.DEFAULT_MODEL in weights.shipped()
 
 
-@pytest.mark.parametrize("name", weights.shipped())
+@pytest.mark.parametrize("name", weights.observenet_models())
 def test_every_shipped_model_loads_and_agrees_with_its_card(name):
     card = weights.read_card(name)
     pt, _ = weights.paths(name)
@@ -44,20 +44,26 @@ def test_every_shipped_model_loads_and_agrees_with_its_card(name):
     for key in ("prediction_metrics", "train_wall_s", "data_digest", "commit"):
         assert card.raw.get(key) is not None, f"{name}.json lacks {key}"
     pm = card.prediction_metrics
-    assert len(pm["steps_s"]) == module.k
+    assert len(pm["steps_s"]) == len(pm["model_state_pos_err_m"]) == module.k
+    if module.hparams.next_state_only:  # one branch, the next ego state: no grids to score
+        assert module.k == 1 and "model" not in pm
+        return
     for predictor in ("model", "copy_last", "const_vel"):
         assert len(pm[predictor]["mse"]) == len(pm[predictor]["dyn_iou"]) == module.k
 
 
-@pytest.mark.parametrize("name", weights.shipped())
+@pytest.mark.parametrize("name", weights.observenet_models())
 def test_a_shipped_model_predicts_the_documented_shapes(name):
     module = ObserveNetModule.load(name)
     cells = module.grid.cells
     memory, route = turning_memory(cells)
     grids, states = module.predict(memory, route)
+    assert states.shape == (module.k, 4) and np.isfinite(states).all()
+    if module.hparams.next_state_only:
+        assert grids is None
+        return
     assert grids.shape == (module.k, cells, cells) and grids.dtype == np.float32
-    assert states.shape == (module.k, 4)
-    assert np.all((grids >= 0) & (grids <= 1)) and np.isfinite(states).all()
+    assert np.all((grids >= 0) & (grids <= 1))
 
 
 def _windows(n=8, k=4, cells=32):
@@ -120,6 +126,40 @@ def test_export_then_load_round_trips_to_identical_logits(run, tmp_weights):
     x = {k: torch.stack([it[k] for it in b]) for k in b[0]}
     assert_same_outputs(trained, loaded, x["past_grids"], x["route"], x["past_states"])
     assert "tiny2s" in list_table() and "2 s" in list_table()
+
+
+def test_an_lbc_checkpoint_exports_with_its_waypoint_errors_and_loads_by_name(run, tmp_weights, tmp_path):
+    import lightning as L
+
+    from observenet.lbc.system import LBCModule
+
+    run_dir = tmp_path / "lbc_run"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "logs" / "version_0").mkdir(parents=True)
+    (run_dir / "logs" / "version_0" / "metrics.csv").write_text(
+        "epoch,step,test/expert_err_m,test/straight_err_m,val/loss\n0,10,,,0.9\n0,10,0.81,0.52,\n")
+    (run_dir / "run_info.json").write_text(json.dumps({"command": "python -m observenet.lbc.train", "commit": "abc",
+                                                       "data_digest": "ccde223a5366", "train_wall_s": 60.0}))
+    torch.manual_seed(0)
+    teacher = LBCModule(role="teacher", grid_size_m=25.6)
+    ckpt = run_dir / "checkpoints" / "best.ckpt"
+    torch.save({"state_dict": teacher.state_dict(), "hyper_parameters": dict(teacher.hparams),
+                "pytorch-lightning_version": L.__version__, "epoch": 2, "global_step": 30}, ckpt)
+    _, card_path = export(ckpt, "lbc_teacher", out_dir=tmp_weights)
+    card = json.loads(card_path.read_text())
+    assert card["system"] == "lbc" and card["waypoint_metrics"] == {"test/expert_err_m": 0.81, "test/straight_err_m": 0.52}
+    assert card["training"]["epochs"] == 3 and card["data_digest"] == "ccde223a5366"
+    assert weights.observenet_models() == [] and weights.read_card("lbc_teacher").horizon_s == 2.5
+    loaded = LBCModule.load("lbc_teacher")
+    image, speed = torch.rand(2, 5, 32, 32), torch.tensor([3.0, 8.0])
+    teacher.eval()
+    with torch.no_grad():
+        assert torch.equal(loaded(image, speed), teacher(image, speed))
+    assert "| lbc_teacher | 2.5 s |" in list_table()
+    export(run[0], "tiny2s", out_dir=tmp_weights)
+    assert weights.observenet_models() == ["tiny2s"]
+    with pytest.raises(ValueError, match="the shipped model tiny2s is not an LBC model"):
+        LBCModule.load("tiny2s")
 
 
 def test_export_refuses_to_overwrite_without_force(run, tmp_weights, capsys):

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import lightning as L
-from torch.utils.data import DataLoader, Subset
+from torch.utils.data import ConcatDataset, DataLoader, Subset
 
 from .dataset import frame_stride, horizon_frames, open_splits
 from .generate import GenerationSpec, default_out_dir, generate
@@ -25,7 +25,8 @@ class ObserveNetDataModule(L.LightningDataModule):
                  generate_workers: int = 2, test_scenarios: tuple[str, ...] = (),
                  eval_window_stride: int = 1, motion_prior: bool = False,
                  prior_flow: str = WINDOW.prior_flow, with_moving: bool = False, precompute_windows: bool = False,
-                 with_privileged: bool = False):
+                 with_privileged: bool = False, extra_data_dirs: tuple[str, ...] = (),
+                 drop_before_collision_s: float = 0.0):
         super().__init__()
         frame_stride(frame_dt_s)
         horizon_frames(horizon_s, frame_dt_s)
@@ -45,6 +46,10 @@ class ObserveNetDataModule(L.LightningDataModule):
         self.with_moving = with_moving  # every split carries future_moving (the loss's moving_weight)
         self.precompute_windows = precompute_windows  # read windows from observenet.data.windows's cache
         self.with_privileged = with_privileged  # the privileged view (LBC's teacher): ObserveNet never asks
+        # more datasets (LBC's on-policy episodes) joined to the training and validation splits;
+        # the test split stays this dataset's, so that runs with and without them compare
+        self.extra_data_dirs = tuple(Path(d) for d in extra_data_dirs)
+        self.drop_before_collision_s = drop_before_collision_s
         self.splits = None
 
     def prepare_data(self) -> None:
@@ -56,16 +61,24 @@ class ObserveNetDataModule(L.LightningDataModule):
     def _window_spec(self) -> WindowSpec:
         return WindowSpec(self.tau_i, self.horizon_s, self.frame_dt_s, self.prior_flow)
 
+    def _open(self, data_dir: Path) -> dict:
+        return open_splits(data_dir, grid=self.spec.grid, tau_i=self.tau_i,
+                           horizon_s=self.horizon_s, frame_dt_s=self.frame_dt_s,
+                           split_seed=self.split_seed, test_scenarios=self.test_scenarios,
+                           motion_prior=self.motion_prior, prior_flow=self.prior_flow,
+                           with_moving=self.with_moving, with_privileged=self.with_privileged,
+                           drop_before_collision_s=self.drop_before_collision_s,
+                           windows=(build_windows(data_dir, self._window_spec(), self.spec.grid,
+                                                  workers=self.generate_workers)
+                                    if self.precompute_windows else None))
+
     def setup(self, stage: str | None = None) -> None:
         if self.splits is None:
-            self.splits = open_splits(self.data_dir, grid=self.spec.grid, tau_i=self.tau_i,
-                                      horizon_s=self.horizon_s, frame_dt_s=self.frame_dt_s,
-                                      split_seed=self.split_seed, test_scenarios=self.test_scenarios,
-                                      motion_prior=self.motion_prior, prior_flow=self.prior_flow,
-                                      with_moving=self.with_moving, with_privileged=self.with_privileged,
-                                      windows=(build_windows(self.data_dir, self._window_spec(), self.spec.grid,
-                                                             workers=self.generate_workers)
-                                               if self.precompute_windows else None))
+            self.splits = self._open(self.data_dir)
+            extra = [self._open(d) for d in self.extra_data_dirs]
+            for name in ("train", "val"):
+                if extra:
+                    self.splits[name] = ConcatDataset([self.splits[name], *(e[name] for e in extra)])
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         data = self.splits[split]

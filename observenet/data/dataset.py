@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +67,7 @@ class EpisodeRef:
     seed: int
     start: int
     length: int
+    end_reason: str = ""  # the recorded episode's (collision, timeout, completed, truncated)
 
 
 def list_episodes(root: Path) -> tuple[list[Path], list[EpisodeRef]]:
@@ -85,7 +86,7 @@ def list_episodes(root: Path) -> tuple[list[Path], list[EpisodeRef]]:
         shard = read_shard(path)
         paths.append(path)
         for j, e in enumerate(shard.episodes):
-            refs.append(EpisodeRef(i, j, e.scenario, e.seed, e.start, e.length))
+            refs.append(EpisodeRef(i, j, e.scenario, e.seed, e.start, e.length, e.end_reason))
     return paths, refs
 
 
@@ -272,11 +273,16 @@ def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: floa
                 split_seed: int = 0, with_moving: bool = False,
                 test_scenarios: tuple[str, ...] = (), motion_prior: bool = False,
                 prior_flow: str = "farneback", windows: str | Path | None = None,
-                with_privileged: bool = False) -> dict[str, WindowDataset]:
+                with_privileged: bool = False, drop_before_collision_s: float = 0.0) -> dict[str, WindowDataset]:
     """Train/val/test WindowDatasets (the test split with the moving layer); ``test_scenarios``
     keeps only those scenarios' episodes in the test split (empty: all); ``with_privileged``:
-    every split serves the privileged view (LBC's teacher; never ObserveNet's)."""
+    every split serves the privileged view (LBC's teacher; never ObserveNet's);
+    ``drop_before_collision_s``: an episode that ended in a collision loses its last seconds, so
+    no window reaches into them (LBC's on-policy data: what led to a crash is no example)."""
     paths, refs = list_episodes(Path(root))
+    cut = int(round(drop_before_collision_s / TICK_DT_S))
+    if cut > 0:
+        refs = [replace(e, length=max(0, e.length - cut)) if e.end_reason == "collision" else e for e in refs]
     check_grid_shape(paths, grid)
     splits = split_episodes(refs, split_seed)
     if test_scenarios:

@@ -86,7 +86,8 @@ class GenerationSpec:
              self.lidar_noise_std_m, "must be >= 0 m")
         need(self.driver == "expert" or self.driver in registry.names(), "driver", self.driver,
              f"expert or a closed-loop driver: {', '.join(registry.names())}")
-        need(self.driver == "expert" or not registry.get(self.driver).needs_model or self.ckpt, "ckpt", self.ckpt,
+        entry = None if self.driver == "expert" else registry.get(self.driver)
+        need(entry is None or not (entry.needs_model or entry.own_model) or self.ckpt, "ckpt", self.ckpt,
              f"driver {self.driver} needs a trained model (a shipped name or a checkpoint)")
 
     @property
@@ -157,6 +158,11 @@ def closed_loop_driver(name: str, ckpt: str | None):
     """The registry's driver ``name``, on the model ``ckpt`` when given."""
     from ..eval.closed_loop import make_driver
 
+    from .. import registry
+
+    own = registry.get(name).own_model
+    if own is not None:  # another system's model (LBC's student for DAgger): ckpt is its checkpoint
+        return make_driver(name, None, **{own: ckpt})
     module = None
     if ckpt is not None:
         from ..model import ObserveNetModule

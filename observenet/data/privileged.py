@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..dynamics import VehicleLimits
-from ..perception import GridSpec, rasterise_route, world_to_ego
+from ..perception import GridSpec, rasterise_footprints, rasterise_route
 
 PRIVILEGED_CHANNELS = ("road", "route", "vehicles", "vehicles_-0.5s", "vehicles_-1.0s")
 VEHICLE_FRAMES_BACK = (0, 1, 2)  # the vehicles channels: frames (of frame_dt_s) before the anchor
@@ -42,28 +42,6 @@ def box_corners(states: np.ndarray, body: VehicleLimits) -> np.ndarray:
     return np.stack([x, y], -1)
 
 
-def cell_centres(spec: GridSpec) -> np.ndarray:
-    """(H, W, 2) ego-frame xy of every cell centre."""
-    rows, cols = np.mgrid[0:spec.cells, 0:spec.cells]
-    uv1 = np.stack([cols, rows, np.ones_like(rows)], -1).astype(np.float64)
-    return (uv1 @ spec.pixel_to_ego().T)[..., :2]
-
-
-def fill_convex(polygons: np.ndarray, spec: GridSpec) -> np.ndarray:
-    """(H, W) bool: the cells whose centre lies inside any of the (P, K, 2) ego-frame convex
-    polygons (either winding); polygons with a NaN vertex are left out."""
-    polygons = np.asarray(polygons, np.float64).reshape(-1, *np.shape(polygons)[-2:])
-    polygons = polygons[np.all(np.isfinite(polygons), axis=(1, 2))]
-    if len(polygons) == 0:
-        return np.zeros(spec.shape, bool)
-    p = cell_centres(spec).reshape(1, 1, -1, 2)  # (1, 1, C, 2)
-    a = polygons[:, :, None, :]  # (P, K, 1, 2)
-    edge = np.roll(polygons, -1, axis=1)[:, :, None, :] - a
-    cross = edge[..., 0] * (p[..., 1] - a[..., 1]) - edge[..., 1] * (p[..., 0] - a[..., 0])  # (P, K, C)
-    inside = np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)  # (P, C)
-    return inside.any(0).reshape(spec.shape)
-
-
 def privileged_bev(agents: np.ndarray, body: VehicleLimits, roads: np.ndarray, route_xy: np.ndarray, pose,
                    spec: GridSpec) -> np.ndarray:
     """(5, H, W) uint8, the channels of ``PRIVILEGED_CHANNELS`` in the ego frame of ``pose``
@@ -71,16 +49,11 @@ def privileged_bev(agents: np.ndarray, body: VehicleLimits, roads: np.ndarray, r
     0.5 s and 1.0 s earlier (NaN rows: no vehicle); ``roads`` (R, 4, 2) world-frame outlines;
     ``route_xy`` (P, 2) the world-frame reference route."""
     roads = np.asarray(roads, np.float64).reshape(-1, 4, 2)
-    road = fill_convex(world_to_ego(roads.reshape(-1, 2), pose).reshape(roads.shape), spec) if len(roads) \
-        else np.zeros(spec.shape, bool)
-    layers = [road, rasterise_route(route_xy, pose, spec) > 0]
+    layers = [rasterise_footprints(roads, pose, spec), rasterise_route(route_xy, pose, spec)]
     for frame in np.asarray(agents, np.float64):
-        corners = box_corners(frame, body)  # (M, 4, 2) world
-        ego = world_to_ego(np.nan_to_num(corners.reshape(-1, 2), nan=1e9), pose).reshape(corners.shape)
-        ego[~np.isfinite(corners)] = np.nan
-        layers.append(fill_convex(ego, spec))
-    return np.stack(layers).astype(np.uint8)
+        present = np.all(np.isfinite(frame), axis=1)  # NaN rows: no vehicle
+        layers.append(rasterise_footprints(box_corners(frame[present], body), pose, spec))
+    return (np.stack(layers) > 0).astype(np.uint8)
 
 
-__all__ = ["PRIVILEGED_CHANNELS", "VEHICLE_FRAMES_BACK", "box_corners", "cell_centres", "fill_convex",
-           "privileged_bev", "shard_body"]
+__all__ = ["PRIVILEGED_CHANNELS", "VEHICLE_FRAMES_BACK", "box_corners", "privileged_bev", "shard_body"]

@@ -148,8 +148,11 @@ class EvalSpec:
         for key in dict.fromkeys(registry.DRIVERS[d].own_model for d in self.drivers if registry.DRIVERS[d].own_model):
             default = registry.LBC_TEACHER if key == "ckpt_lbc_teacher" else registry.LBC_STUDENT
             path = getattr(self, key) or default
-            need(Path(path).is_file(), key, path, "no such checkpoint (train one with python -m observenet.lbc.train; "
-                 "no LBC weights are shipped yet)")
+            from .. import weights
+
+            need(Path(path).is_file() or (weights.looks_like_name(path) and path in weights.shipped()), key, path,
+                 f"no such checkpoint or shipped model (shipped: {', '.join(weights.shipped())}; train one with "
+                 f"python -m observenet.lbc.train)")
 
 
 def with_default_model(spec: EvalSpec, log=print) -> EvalSpec:

@@ -52,6 +52,10 @@ class LBCModule(L.LightningModule):
         self.net = WaypointNet(WaypointNetConfig(in_channels, waypoints, tuple(channels), self.grid))
         self.teacher: LBCModule | None = None  # supervision="teacher": set by set_teacher, never trained
 
+    @property
+    def n_parameters(self) -> int:
+        return sum(p.numel() for p in self.net.parameters())
+
     def set_teacher(self, teacher: "LBCModule") -> None:
         if teacher.hparams.role != "teacher" or teacher.hparams.waypoints != self.hparams.waypoints:
             raise ValueError("set_teacher needs a teacher LBCModule with the same number of waypoints")
@@ -116,9 +120,16 @@ class LBCModule(L.LightningModule):
 
     @classmethod
     def load(cls, path: str, map_location: str = "cpu") -> "LBCModule":
-        """A trained LBCModule from its Lightning checkpoint, in eval mode."""
+        """A trained LBCModule from its Lightning checkpoint or a shipped name (``lbc_student``,
+        ``lbc_teacher``: ``observenet.weights``), in eval mode."""
+        from .. import weights
         from ..model.system import read_checkpoint
 
+        if weights.looks_like_name(path):
+            module = weights.load(str(path), map_location=map_location)
+            if not isinstance(module, cls):
+                raise ValueError(f"the shipped model {path} is not an LBC model")
+            return module
         ckpt = read_checkpoint(path)  # names the file when it is missing or corrupt
         if "role" not in ckpt.get("hyper_parameters", {}):
             raise ValueError(f"{path} is not a checkpoint of LBCModule (no role among its hyper-parameters)")

@@ -1,5 +1,6 @@
-"""Shipped ObserveNet weights: ``<name>.pt`` (the module's ``state_dict``, float32) and
-``<name>.json`` (its card) in this package's directory.
+"""Shipped weights: ``<name>.pt`` (the module's ``state_dict``, float32) and ``<name>.json`` (its
+card) in this package's directory; ObserveNet's models, and the baselines' (a card with
+``"system": "lbc"`` builds an ``observenet.lbc.LBCModule``).
 
 Anything that takes a checkpoint path also takes a shipped name::
 
@@ -75,9 +76,12 @@ class Card:
     train_wall_s: float | None
     prediction_metrics: dict[str, Any] | None
     raw: dict[str, Any]
+    system: str = "observenet"  # which module the weights build: observenet | lbc (observenet.lbc)
 
     @property
     def horizon_s(self) -> float:
+        if self.system == "lbc":  # the waypoints' reach
+            return float(self.hparams["waypoints"]) * float(self.hparams["frame_dt_s"])
         return float(self.hparams.get("horizon_s", 5.0))
 
     def metric_at(self, predictor: str, metric: str, t_s: float) -> float:
@@ -101,7 +105,7 @@ def read_card(name: str) -> Card:
         return Card(name=name, hparams=dict(raw["hparams"]), n_parameters=int(raw["n_parameters"]),
                     data_digest=raw.get("data_digest"), commit=raw.get("commit"),
                     train_wall_s=raw.get("train_wall_s"), prediction_metrics=raw.get("prediction_metrics"),
-                    raw=raw)
+                    raw=raw, system=str(raw.get("system", "observenet")))
     except (ValueError, KeyError, TypeError) as e:
         raise WeightsError(f"card {path} is not a valid ObserveNet card ({type(e).__name__}: {e})") from e
 
@@ -118,24 +122,34 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     return sd
 
 
+def observenet_models() -> list[str]:
+    """The shipped ObserveNet models (not another system's, such as LBC's), sorted."""
+    return [n for n in shipped() if read_card(n).system == "observenet"]
+
+
 def load(name: str, map_location: str = "cpu"):
-    """The ``ObserveNetModule`` of a shipped model, in eval mode, after checking that its card
-    agrees with its tensors (names, shapes, parameter count)."""
+    """The module of a shipped model (``ObserveNetModule``, or ``LBCModule`` for an LBC card), in
+    eval mode, after checking that its card agrees with its tensors (names, shapes, parameter
+    count)."""
     from ..model.system import ObserveNetModule
 
     pt, card_path = paths(name)
     card = read_card(name)
     sd = read_state_dict(pt)
+    if card.system == "lbc":
+        from ..lbc.system import LBCModule as cls
+    else:
+        cls = ObserveNetModule
     try:
-        module = ObserveNetModule(**card.hparams)
+        module = cls(**card.hparams)
     except (TypeError, ValueError) as e:
-        raise WeightsError(f"card {card_path}: its hparams do not build an ObserveNetModule ({e})") from e
+        raise WeightsError(f"card {card_path}: its hparams do not build an {cls.__name__} ({e})") from e
     try:
         module.load_state_dict(sd, strict=True)
     except RuntimeError as e:
         first = str(e).splitlines()
         raise WeightsError(f"weights {pt} do not match their card {card_path.name} (horizon "
-                           f"{card.horizon_s} s, K={module.k}): {' '.join(first[:3])}") from e
+                           f"{card.horizon_s} s): {' '.join(first[:3])}") from e
     if module.n_parameters != card.n_parameters:
         raise WeightsError(f"card {card_path} says {card.n_parameters} parameters, its weights {pt.name} "
                            f"have {module.n_parameters}")
@@ -173,4 +187,5 @@ def init_from(module: torch.nn.Module, source: str | Path) -> dict[str, Any]:
 
 
 __all__ = ["CARD_FORMAT", "Card", "DEFAULT_MODEL", "MAX_WEIGHTS_BYTES", "WEIGHTS_DIR", "WeightsError", "init_from",
-           "load", "looks_like_name", "paths", "read_card", "read_state_dict", "shipped", "source_state_dict"]
+           "load", "looks_like_name", "observenet_models", "paths", "read_card", "read_state_dict", "shipped",
+           "source_state_dict"]

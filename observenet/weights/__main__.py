@@ -71,7 +71,7 @@ def _test_metrics(module, data_dir: Path, batch_size: int = 32) -> dict:
 def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None = None,
            out_dir: Path = WEIGHTS_DIR) -> tuple[Path, Path]:
     """Writes ``<out_dir>/<name>.pt`` and ``<name>.json`` from a Lightning checkpoint of
-    ``ObserveNetModule``; refuses to overwrite without ``force``."""
+    ``ObserveNetModule`` or of ``LBCModule``; refuses to overwrite without ``force``."""
     from ..model.system import ObserveNetModule, read_checkpoint
 
     if not name or not name.replace("_", "").replace("-", "").isalnum():
@@ -80,9 +80,11 @@ def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None 
     if not force and (pt.exists() or card_path.exists()):
         raise WeightsError(f"{pt} or {card_path.name} exists already; pass --force to overwrite it")
     ck = read_checkpoint(ckpt)  # a clear error for a missing or corrupt file
-    module = ObserveNetModule.load_from_checkpoint(str(ckpt), map_location="cpu")
     run_dir = Path(ckpt).resolve().parent.parent
     info = _read_json(run_dir / "run_info.json") or {}
+    if "role" in (ck.get("hyper_parameters") or {}):  # an LBC teacher or student (observenet.lbc)
+        return _export_lbc(ck, Path(ckpt), run_dir, info, pt, card_path, out_dir, name)
+    module = ObserveNetModule.load_from_checkpoint(str(ckpt), map_location="cpu")
     metrics = _read_json(run_dir / "prediction_metrics.json")
     if metrics is None:
         root = data_dir or (Path(info["data_dir"]) if info.get("data_dir") else None)
@@ -91,12 +93,7 @@ def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None 
                                f"pass --data-dir <dataset> to compute the metrics")
         metrics = _test_metrics(module, root)
     timing = _read_json(run_dir / "timing.json") or []
-    val_loss = None
-    for cb_key, cb_state in (ck.get("callbacks") or {}).items():
-        if cb_key.startswith("ModelCheckpoint") and isinstance(cb_state, dict) and cb_state.get("current_score") is not None:
-            val_loss = float(cb_state["current_score"])
-            break
-    sd = {k: v.detach().to(torch.float32).contiguous() for k, v in module.state_dict().items()}
+    val_loss = _val_loss(ck)
     hp = dict(module.hparams)
     card = {
         "name": name, "format": CARD_FORMAT,
@@ -116,6 +113,52 @@ def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None 
         "prediction_metrics": metrics,
         "screen": None,
     }
+    return _write(module, card, pt, card_path, out_dir, name)
+
+
+def _val_loss(ck: dict) -> float | None:
+    for cb_key, cb_state in (ck.get("callbacks") or {}).items():
+        if cb_key.startswith("ModelCheckpoint") and isinstance(cb_state, dict) and cb_state.get("current_score") is not None:
+            return float(cb_state["current_score"])
+    return None
+
+
+def _logged_test_metrics(run_dir: Path) -> dict[str, float]:
+    """The last value of every ``test/`` column of the run's CSV logs (the training's test)."""
+    out: dict[str, float] = {}
+    for path in sorted((run_dir / "logs").glob("version_*/metrics.csv")):
+        with path.open(newline="") as f:
+            for row in csv.DictReader(f):
+                out.update({k: float(v) for k, v in row.items() if k.startswith("test/") and v not in ("", None)})
+    return out
+
+
+def _export_lbc(ck: dict, ckpt: Path, run_dir: Path, info: dict, pt: Path, card_path: Path, out_dir: Path,
+                name: str) -> tuple[Path, Path]:
+    """An LBC checkpoint's weights and card: the card says ``"system": "lbc"`` and holds the test
+    split's waypoint errors (against the expert, and of driving straight on) in place of the
+    prediction metrics."""
+    from ..lbc.system import LBCModule
+
+    module = LBCModule.load(str(ckpt))
+    timing = _read_json(run_dir / "timing.json") or []
+    card = {
+        "name": name, "format": CARD_FORMAT, "system": "lbc",
+        "hparams": dict(module.hparams), "n_parameters": module.n_parameters,
+        "data_digest": info.get("data_digest"), "commit": info.get("commit"),
+        "train_wall_s": info.get("train_wall_s", sum(r.get("epoch_s", 0.0) for r in timing) or None),
+        "training": {"command": info.get("command"), "epochs": int(ck.get("epoch", -1)) + 1,
+                     "steps": int(ck.get("global_step", -1)), "val_loss": _val_loss(ck), "cpu": info.get("cpu"),
+                     "threads": info.get("threads"), "samples_per_s": [r.get("samples_per_s") for r in timing],
+                     "checkpoint": str(ckpt)},
+        "waypoint_metrics": _logged_test_metrics(run_dir),
+        "screen": None,
+    }
+    return _write(module, card, pt, card_path, out_dir, name)
+
+
+def _write(module, card: dict, pt: Path, card_path: Path, out_dir: Path, name: str) -> tuple[Path, Path]:
+    sd = {k: v.detach().to(torch.float32).contiguous() for k, v in module.state_dict().items()}
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.save(sd, pt)
     if pt.stat().st_size > MAX_WEIGHTS_BYTES:
