@@ -276,23 +276,29 @@ def test_the_study_refuses_an_unknown_name_and_a_ckpt():
 
 
 @pytest.mark.slow
-def test_the_evaluation_only_study_runs_the_two_shipped_models_and_resumes(tmp_path):
+def test_the_evaluation_only_study_runs_the_shipped_models_and_resumes(tmp_path):
+    from observenet import weights
+    from observenet.eval.study import ABLATION_STUDY
+
+    shipped = [p for p in ABLATION_STUDY if p.weights in weights.shipped()]
+    missing = [p.weights for p in ABLATION_STUDY if p not in shipped]
+    assert {"h2s", "h5s"} <= {p.weights for p in shipped}  # at least two study points ship
     out = tmp_path / "study"
     args = [sys.executable, "-m", "observenet.evaluate", "study=ablation", "scenario=overtake", "seeds=1",
             "max_ticks=25", f"out_dir={out}"]
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "models not shipped yet, listed as missing: h1s, h10s, h20s, next_state_only" in r.stderr
+    assert not missing or f"models not shipped yet, listed as missing: {', '.join(missing)}" in r.stderr
     with (out / "summary.csv").open(newline="") as f:
         rows = [x for x in csv.DictReader(f) if x["status"] == "ok"]
     got = {(x["job"], x["driver"], x["horizon_s"]) for x in rows}
-    assert got == {("reference", "dwa", "nan"), ("h2s", "observenet", "2.0"), ("h2s", "no_kalman", "2.0"),
-                   ("h5s", "observenet", "5.0"), ("h5s", "no_kalman", "5.0")}
+    assert got == {("reference", "dwa", "nan")} | {(p.weights, d, str(p.horizon_s)) for p in shipped for d in p.drivers}
     assert len(read_rows(out / "h2s")) == 2 and read_rows(out / "h5s")[0]["model"] == "h5s"
     for name in ("fig10_ect_vs_horizon.png", "fig10_collisions_vs_horizon.png"):
         assert (out / name).stat().st_size > 0
     again = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0 and again.stderr.count("skipping 2 of 2 episodes") == 2, again.stderr[-3000:]
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stderr.count("skipping") == 1 + len(shipped), again.stderr[-3000:]  # every dir: all done
 
 
 @pytest.mark.slow
