@@ -352,6 +352,13 @@ def test_summarise_sweep(tmp_path):
     assert "2 job dirs, 2 with results, 0 missing" in md and md.count("| no_kalman |") == 8
 
 
+def test_fig10_draws_a_line_per_driver_and_ablation_not_per_study_point():
+    from observenet.eval.report_sweep import line_keys
+
+    keys = ["horizon", "ablation", "study_point", "weights", "train", "seed", "model.lr"]
+    assert line_keys(keys) == ["ablation", "model.lr"]
+
+
 def test_summarise_sweep_missing_job(tmp_path):
     _job(tmp_path, 0, ["horizon=1s"])
     _job(tmp_path, 1, ["horizon=2s", "+seed=3"])

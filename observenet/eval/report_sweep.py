@@ -30,6 +30,8 @@ from .study import POINT_FILE
 # out_dir is <run_dir>/closed_loop and its end-of-fit report goes to final/.
 JOB_EVAL_DIR = Path("closed_loop") / "final"
 REPLICATE_KEYS = frozenset({"seed", "run_dir", "ckpt_path"})  # pooled in Fig. 10, not separate lines
+# keys that name a study point, as its horizon does: points along one line of Fig. 10, not lines
+POINT_KEYS = frozenset({"study_point", "weights", "train"})
 
 
 def parse_horizon(value: Any) -> float:
@@ -131,6 +133,12 @@ def _is_replicate_key(key: str) -> bool:
     return key in REPLICATE_KEYS or key.startswith("hydra.")
 
 
+def line_keys(override_keys: Sequence[str]) -> list[str]:
+    """The override keys whose values make separate lines in Fig. 10: not the horizon (the
+    x-axis), the replicates (pooled) or what names a study point (points along a line)."""
+    return [k for k in override_keys if k != "horizon" and not _is_replicate_key(k) and k not in POINT_KEYS]
+
+
 def _series_label(row: dict, keys: Sequence[str]) -> str:
     """The Fig. 10 line of a summary row: its driver and its values of ``keys`` (ablation=none
     left out)."""
@@ -151,7 +159,7 @@ def _plot_fig10(sweep: Path, rows: Sequence[dict], override_keys: Sequence[str])
     done = [r for r in rows if r.get("status") == "ok"]
     ref = [r for r in done if _is_reference(r)]
     ok = [r for r in done if not _is_reference(r) and not math.isnan(float(r.get("horizon_s", math.nan)))]
-    label_keys = [k for k in override_keys if k != "horizon" and not _is_replicate_key(k)]
+    label_keys = line_keys(override_keys)
     scen = list(dict.fromkeys(r["scenario"] for r in ok + ref))
     panels = ["all scenarios"] + (scen if len(scen) > 1 else [])
     labels = list(dict.fromkeys(_series_label(r, label_keys) for r in ok))
