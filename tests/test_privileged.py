@@ -182,3 +182,32 @@ def test_on_policy_datasets_join_the_training_and_validation_splits_only(dataset
 
     one, two = splits(()), splits((str(dataset),))
     assert two == {"train": 2 * one["train"], "val": 2 * one["val"], "test": one["test"]}
+
+
+def test_the_teacher_in_the_closed_loop_sees_what_generation_recorded(dataset):
+    """One featurisation path: the view the LBC teacher draws from the live scenario equals the
+    one WindowDataset draws from the recorded shard, at the same tick of the same episode."""
+    import types
+
+    from observenet.lbc.driver import LBCDriver
+    from observenet.lbc.system import LBCModule
+    from sim_pybullet import scenarios
+
+    ds = _windows(dataset, with_privileged=True)
+    item = 0
+    shard_i, t, ep = (int(v) for v in ds.index[item])
+    shard = ds._shard(shard_i)
+    e = shard.episodes[ep]
+    want = ds.privileged(item)
+    driver = LBCDriver(LBCModule(role="teacher"))
+    with scenarios.build(e.scenario, e.seed) as sc:
+        driver.reset(sc)
+        ego = shard.arrays["states"]
+        for k in range(e.start, t + 1):  # the recorded traffic, tick by tick, as the teacher would read it live
+            for agent, row in zip(sc.traffic, np.asarray(shard.arrays["agents"][k])):
+                agent.vehicle.state = (lambda r: lambda: types.SimpleNamespace(x_m=r[0], y_m=r[1], v_mps=r[2],
+                                                                                phi_rad=r[3]))(row)
+            x, y, v, phi = (float(c) for c in ego[k])
+            obs = types.SimpleNamespace(ego=types.SimpleNamespace(x_m=x, y_m=y, v_mps=v, phi_rad=phi), route=sc.route)
+            got = driver._image(obs, None)
+    assert got is not None and np.array_equal(got[0].astype(np.uint8), want)

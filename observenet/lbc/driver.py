@@ -58,6 +58,7 @@ class LBCDriver(_ClosedLoopDriver):
         self.traffic.clear()
         self.scenario = scenario
         self.roads = np.array([r.polygon() for r in scenario.world.layout.roads]).reshape(-1, 4, 2)
+        self.body = scenario.ego.params  # every vehicle's body (one VehicleParams per scenario, as recorded)
 
     def _image(self, obs, grid: np.ndarray) -> tuple[np.ndarray, float] | None:
         """(C, H, W) float32 input and the ego speed, or None while the history fills."""
@@ -70,7 +71,7 @@ class LBCDriver(_ClosedLoopDriver):
             if len(self.traffic) < self.traffic.maxlen:
                 return None
             frames = np.stack([self.traffic[-1 - b * self.history.stride] for b in VEHICLE_FRAMES_BACK])
-            bev = privileged_bev(frames, self.limits, self.roads, obs.route.points,
+            bev = privileged_bev(frames, self.body, self.roads, obs.route.points,
                                  (ego.x_m, ego.y_m, ego.phi_rad), self.grid)
             return bev.astype(np.float32), ego.v_mps
         memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
