@@ -233,17 +233,23 @@ register("oracle", takes_model_spec=True, summary="the temporal planner on the s
 
 
 LBC_STUDENT, LBC_TEACHER = "lbc_student", "lbc_teacher"  # the shipped names the LBC drivers default to
+OWN_MODEL_DEFAULTS = {"ckpt_lbc": LBC_STUDENT, "ckpt_lbc_teacher": LBC_TEACHER}
+
+
+def own_model_ckpt(key: str, given: str | None) -> str:
+    """The model a driver with ``own_model=key`` uses: ``given``, else the shipped default."""
+    return given or OWN_MODEL_DEFAULTS[key]
 
 
 def _lbc(role: str, control: str) -> Factory:
     """Learning by Cheating's student or teacher (observenet/lbc/driver.py), ``control`` its tracking."""
     def build(module, options: DriverOptions):
         from .lbc.driver import lbc_driver
-        ckpt = (options.ckpt_lbc_teacher or LBC_TEACHER) if role == "teacher" else (options.ckpt_lbc or LBC_STUDENT)
+        key = "ckpt_lbc_teacher" if role == "teacher" else "ckpt_lbc"
+        ckpt = own_model_ckpt(key, getattr(options, key))
         try:
             return lbc_driver(ckpt, role=role, control=control, **_back_end(options))
         except (FileNotFoundError, ValueError) as exc:
-            key = "ckpt_lbc_teacher" if role == "teacher" else "ckpt_lbc"
             raise DriverError(f"{key}={ckpt!r}: {exc}") from exc
     return build
 
@@ -262,7 +268,7 @@ def _reference(module, options: DriverOptions):
     return ReferenceDriver()
 
 
-__all__ = ["DRIVERS", "DriverEntry", "DriverError", "DriverOptions", "LBC_STUDENT", "LBC_TEACHER",
+__all__ = ["DRIVERS", "DriverEntry", "DriverError", "DriverOptions", "LBC_STUDENT", "LBC_TEACHER", "own_model_ckpt",
            "ablation_drivers", "build", "get",
            "markdown_table", "names", "needing_model", "register", "taking_model_spec"]
 

@@ -146,8 +146,7 @@ class EvalSpec:
         need(self.module is None or self.workers == 1, "workers", self.workers,
              "an in-memory module runs in this process: workers=1 (or pass ckpt=)")
         for key in dict.fromkeys(registry.DRIVERS[d].own_model for d in self.drivers if registry.DRIVERS[d].own_model):
-            default = registry.LBC_TEACHER if key == "ckpt_lbc_teacher" else registry.LBC_STUDENT
-            path = getattr(self, key) or default
+            path = registry.own_model_ckpt(key, getattr(self, key))
             from .. import weights
 
             need(Path(path).is_file() or (weights.looks_like_name(path) and path in weights.shipped()), key, path,
@@ -257,8 +256,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
                              ckpt_lbc=spec.ckpt_lbc, ckpt_lbc_teacher=spec.ckpt_lbc_teacher)
         own = registry.DRIVERS[driver_name].own_model
         if own:
-            row["model"] = str(getattr(spec, own) or (registry.LBC_TEACHER if own == "ckpt_lbc_teacher"
-                                                      else registry.LBC_STUDENT))
+            row["model"] = registry.own_model_ckpt(own, getattr(spec, own))
         lidar = LidarConfig(range_noise_std_m=spec.lidar_noise_std_m,
                             region=perception_ray_region(PerceptionConfig()))
         video = None

@@ -21,13 +21,13 @@ import math
 import lightning as L
 import torch
 
+from ..data.privileged import PRIVILEGED_CHANNELS
 from ..perception import GridSpec
 from .augment import rigid_shift
 from .network import WaypointNet, WaypointNetConfig
 
 ROLES = ("teacher", "student")
 SUPERVISIONS = ("expert", "teacher")
-PRIVILEGED_CHANNELS_N = 5
 
 
 def student_image(batch: dict) -> torch.Tensor:
@@ -48,7 +48,7 @@ class LBCModule(L.LightningModule):
                              f"a student from {' or '.join(SUPERVISIONS)}")
         self.save_hyperparameters()
         self.grid = GridSpec(grid_size_m, grid_resolution_m)
-        in_channels = PRIVILEGED_CHANNELS_N if role == "teacher" else tau_i + 1
+        in_channels = len(PRIVILEGED_CHANNELS) if role == "teacher" else tau_i + 1
         self.net = WaypointNet(WaypointNetConfig(in_channels, waypoints, tuple(channels), self.grid))
         self.teacher: LBCModule | None = None  # supervision="teacher": set by set_teacher, never trained
 
