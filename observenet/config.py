@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -74,6 +75,11 @@ class DataConfig(DatasetConfig):
     split_seed: int = 0  # the 80/10/10 split by episode
     eval_window_stride: int = 1  # validate / test on every n-th window (neighbours are 0.1 s apart)
     precompute_windows: bool = True  # every window computed once into $OBSERVENET_CACHE/windows (observenet.data.windows)
+    # on-policy data (DAgger): datasets a closed-loop driver drove (generate driver=<name> ...),
+    # joined to the training and validation splits; the test split stays data_dir's, so that runs
+    # with and without them compare. A collided episode's last seconds are dropped.
+    on_policy_data: List[str] = field(default_factory=list)
+    drop_before_collision_s: float = 1.0
 
 
 @dataclass
@@ -223,10 +229,6 @@ class LBCTrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     frame_dt_s: float = WINDOW.frame_dt_s
     tau_i: int = WINDOW.tau_i  # the student's past frames (the teacher's view needs 3)
-    # LBC's phase 2 (DAgger): datasets the student drove (generate driver=lbc ckpt=<student>),
-    # joined to the training and validation windows; a collided episode's last seconds are dropped
-    on_policy_data: List[str] = field(default_factory=list)
-    drop_before_collision_s: float = 1.0
     seed: int = 0
     ckpt_path: Optional[str] = None  # "last": resume from <run_dir>/checkpoints/last.ckpt
     run_dir: Optional[str] = None  # null: Hydra's output directory
@@ -254,6 +256,17 @@ def check_keys(c: Mapping, schema: type, prefix: str = "") -> None:
         sub = getattr(defaults, name)
         if dataclasses.is_dataclass(sub) and isinstance(value, Mapping):
             check_keys(value, type(sub), f"{key}.")
+
+
+def check_on_policy(d: Mapping) -> None:
+    """``data.on_policy_data`` names generated datasets; ``data.drop_before_collision_s`` >= 0."""
+    cut = d["drop_before_collision_s"]
+    if not (is_number(cut) and cut >= 0):
+        fail("data.drop_before_collision_s", cut, "must be >= 0 s")
+    for path in d["on_policy_data"]:
+        if not (Path(path).expanduser() / "meta.json").is_file():
+            fail("data.on_policy_data", path, "no dataset there (no meta.json): generate it with "
+                 "python -m observenet.data.generate driver=<closed-loop driver> out_dir=<dir>")
 
 
 def check_grid(grid: Mapping, key: str = "grid"):
@@ -445,9 +458,11 @@ def check_monitor(c: Mapping) -> None:
 
 def check_train_config(c: Mapping) -> None:
     """What the ``TrainConfig`` schema cannot check: unknown ``+key`` overrides, ``data.grid``, the
+    on-policy datasets, the
     ``trainer`` group and the checkpoint monitor. ``c``: a plain dict of the composed config."""
     check_keys(c, TrainConfig)
     check_grid(c["data"]["grid"], "data.grid")
+    check_on_policy(c["data"])
     check_trainer(c["trainer"])
     check_monitor(c)
 

@@ -343,12 +343,17 @@ def cpu_model() -> str:
     return f"{name}, {os.cpu_count()} cores"
 
 
+def _spec_digest(data_dir: str | Path) -> str | None:
+    """The generation spec digest a dataset's ``spec.json`` records (None without one)."""
+    try:
+        return json.loads((Path(data_dir) / "spec.json").read_text())["spec_digest"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def _data_digest(datamodule) -> str:
     """The generation spec digest of the dataset the run reads (its ``spec.json`` when present)."""
-    try:
-        return json.loads((Path(datamodule.data_dir) / "spec.json").read_text())["spec_digest"]
-    except (OSError, ValueError, KeyError):
-        return datamodule.spec.digest()
+    return _spec_digest(datamodule.data_dir) or datamodule.spec.digest()
 
 
 class RunInfo:
@@ -421,7 +426,8 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         pin_memory=d["pin_memory"], split_seed=d["split_seed"], generate_workers=d["generate_workers"],
         test_scenarios=tuple(c["eval_scenarios"]), eval_window_stride=d["eval_window_stride"],
         motion_prior=m["motion_prior"] and not next_state_only, prior_flow=m["prior_flow"], with_moving=module.uses_moving_layer,
-        precompute_windows=d["precompute_windows"])
+        precompute_windows=d["precompute_windows"], extra_data_dirs=tuple(d["on_policy_data"]),
+        drop_before_collision_s=d["drop_before_collision_s"])
     module.run_dir = run_dir
     init = None
     if m.get("init_from") and c["ckpt_path"] is None:  # a resume restores its own weights
@@ -471,6 +477,9 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         enable_progress_bar=c["callbacks"]["progress_bar"], **t.get("extra", {}))
     info = RunInfo(run_dir)
     start_fields = {"data_dir": str(datamodule.data_dir), "precision": precision}
+    if datamodule.extra_data_dirs:
+        start_fields["on_policy_data"] = [{"data_dir": str(p), "digest": _spec_digest(p)}
+                                          for p in datamodule.extra_data_dirs]
     if init is not None:
         start_fields["init_from"] = {"source": init["source"], "loaded": len(init["loaded"]),
                                      "fresh": init["fresh"]}

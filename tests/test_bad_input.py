@@ -195,6 +195,9 @@ TRAIN_CONFIG_ROWS = [
      "lower is better: epoch, step, train/loss, train/state_loss, val/loss, val/state_loss"),
     ("train_config", ["+callbacks.checkpoint.monitr=val/loss"], "callbacks.checkpoint.monitr", "val/loss",
      "unknown key; did you mean callbacks.checkpoint.monitor?"),
+    ("train_config", ["data.on_policy_data=[/nowhere/on_policy]"], "data.on_policy_data", "/nowhere/on_policy",
+     "no dataset there (no meta.json): generate it with python -m observenet.data.generate driver="),
+    ("train_config", ["data.drop_before_collision_s=-0.5"], "data.drop_before_collision_s", -0.5, "must be >= 0 s"),
 ]
 VALUE_ROWS += TRAIN_CONFIG_ROWS
 VALUE_ROWS += [  # train=false: the evaluation-only form of a training run (the ablation study's)

@@ -132,8 +132,10 @@ def test_the_teacher_learns_the_expert_waypoints_and_supervises_the_student():
     (["lbc.waypoints=0"], "lbc.waypoints", "an integer >= 1"),
     (["lbc.max_shift_m=-1"], "lbc.max_shift_m", "must be >= 0"),
     (["tau_i=2"], "tau_i", "must be >= 3"),
-    (["drop_before_collision_s=-1"], "drop_before_collision_s", "must be >= 0 s"),
-    (["lbc.role=student", "on_policy_data=[d]"], "on_policy_data", "the teacher labels them"),
+    (["data.drop_before_collision_s=-1"], "data.drop_before_collision_s", "must be >= 0 s"),
+    (["lbc.role=student", "data.on_policy_data=[d]"], "data.on_policy_data", "the teacher labels them"),
+    (["lbc.role=student", "lbc.supervision=teacher", "lbc.teacher=t.ckpt", "data.on_policy_data=[/nowhere]"],
+     "data.on_policy_data", "no dataset there"),
 ])
 def test_the_lbc_config_checks_name_the_key(overrides, key, allowed):
     from hydra import compose, initialize_config_dir
@@ -237,5 +239,5 @@ def test_the_three_phases_run_end_to_end(tiny_dataset, tmp_path):
     shard = read_shard(on_policy / shard_name(0), privileged=True)
     assert shard.meta["n_samples"] == 60 and np.isfinite(np.asarray(shard.arrays["agents"])[:, 0]).all()
     student2 = run("student2", "lbc.role=student", "lbc.supervision=teacher", f"lbc.teacher={teacher}",
-                   f"lbc.init_from={student0}", f"on_policy_data=[{on_policy}]")
+                   f"lbc.init_from={student0}", f"data.on_policy_data=[{on_policy}]")
     assert LBCModule.load(student2).hparams.supervision == "teacher"

@@ -114,6 +114,37 @@ def test_short_training_writes_checkpoints_that_load_without_hydra(tiny_dataset,
     assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["version_0", "version_1"]
 
 
+def test_on_policy_data_reaches_the_datamodule_and_the_run_record(tiny_dataset, tmp_path, monkeypatch):
+    """``data.on_policy_data`` (DAgger): train() joins the datasets to its DataModule (whose join
+    ``test_privileged.py`` tests) and records their directories and digests in run_info.json,
+    which the card copies."""
+    import shutil
+
+    from observenet.data.datamodule import ObserveNetDataModule
+
+    on_policy = tmp_path / "on_policy"
+    shutil.copytree(tiny_dataset, on_policy)
+    seen = []
+    setup = ObserveNetDataModule.setup
+
+    def spy(self, stage=None):
+        setup(self, stage)
+        seen.append((len(self.splits["train"]), self.extra_data_dirs))
+    monkeypatch.setattr(ObserveNetDataModule, "setup", spy)
+    cfg = tiny_cfg(tiny_dataset, tmp_path / "run", "trainer.fast_dev_run=true", "run_test=false",
+                   "data.precompute_windows=false", f"data.on_policy_data=[{on_policy}]")
+    train(cfg)
+    info = json.loads((tmp_path / "run" / "run_info.json").read_text())
+    digest = json.loads((tiny_dataset / "spec.json").read_text())["spec_digest"]
+    assert info["on_policy_data"] == [{"data_dir": str(on_policy), "digest": digest}]
+    n_train, extra = seen[0]
+    assert extra == (on_policy,)
+    from observenet.training import _generation_spec
+    alone = ObserveNetDataModule(spec=_generation_spec(cfg["data"]), data_dir=str(tiny_dataset), horizon_s=2.0)
+    alone.setup()
+    assert n_train == 2 * len(alone.splits["train"])  # the same episodes twice
+
+
 def test_next_state_only_trains_states_only(tiny_dataset, tmp_path):
     result = train(tiny_cfg(tiny_dataset, tmp_path, "ablation=next_state_only", "trainer.fast_dev_run=true"))
     metrics = json.loads((tmp_path / "prediction_metrics.json").read_text())

@@ -17,7 +17,7 @@ from typing import Any
 import lightning as L
 import torch
 
-from ..config import LBCTrainConfig, check_grid, check_keys, check_trainer
+from ..config import LBCTrainConfig, check_grid, check_keys, check_on_policy, check_trainer
 from ..errors import is_number, need
 from ..training import (RunInfo, Throughput, _container, _data_digest, _generation_spec, _resolve_ckpt,
                         run_checkpoints)
@@ -42,10 +42,10 @@ def check_lbc_config(c: dict) -> None:
     for key in ("max_shift_m", "max_rotation_deg"):
         need(is_number(m[key]) and m[key] >= 0, f"lbc.{key}", m[key], "must be >= 0")
     need(c["tau_i"] >= 3, "tau_i", c["tau_i"], "must be >= 3 (the teacher's view reaches 1 s back)")
-    need(is_number(c["drop_before_collision_s"]) and c["drop_before_collision_s"] >= 0, "drop_before_collision_s",
-         c["drop_before_collision_s"], "must be >= 0 s")
-    need(not c["on_policy_data"] or m["supervision"] == "teacher", "on_policy_data", c["on_policy_data"],
+    d = c["data"]
+    need(not d["on_policy_data"] or m["supervision"] == "teacher", "data.on_policy_data", d["on_policy_data"],
          "on-policy episodes have no expert labels: the teacher labels them (lbc.supervision=teacher)")
+    check_on_policy(d)
 
 
 def train_lbc(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
@@ -76,7 +76,7 @@ def train_lbc(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         num_workers=d["num_workers"], pin_memory=d["pin_memory"], split_seed=d["split_seed"],
         generate_workers=d["generate_workers"], eval_window_stride=d["eval_window_stride"],
         precompute_windows=d["precompute_windows"], with_privileged=privileged,
-        extra_data_dirs=tuple(c["on_policy_data"]), drop_before_collision_s=c["drop_before_collision_s"])
+        extra_data_dirs=tuple(d["on_policy_data"]), drop_before_collision_s=d["drop_before_collision_s"])
     ckpt_dir = run_dir / "checkpoints"
     checkpoint, rolling = run_checkpoints(run_dir, c["callbacks"]["checkpoint"])
     from lightning.pytorch.loggers import CSVLogger

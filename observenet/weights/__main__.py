@@ -104,6 +104,7 @@ def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None 
                            "forward_offset_m": module.grid.forward_offset_m, "cells": module.grid.cells},
                   "core": hp["core"], "prior_flow": hp["prior_flow"], "motion_prior": hp["motion_prior"]},
         "data_digest": info.get("data_digest"),
+        "on_policy_data": info.get("on_policy_data", []),  # datasets joined to its training and validation splits
         "commit": info.get("commit"),
         "train_wall_s": info.get("train_wall_s", sum(r.get("epoch_s", 0.0) for r in timing) or None),
         "training": {"command": info.get("command"), "epochs": int(ck.get("epoch", -1)) + 1,
