@@ -152,6 +152,7 @@ class EvaluateConfig:
     real_time: bool = False  # true: NMPC solves also bounded by wall/CPU time (results then depend on load)
     predict_precision: str = "32"  # "bf16": the forward under a bfloat16 autocast (CPUs with native bf16)
     predict_prior_flow: Optional[str] = None  # null: the checkpoint's motion-prior flow; dis: ~3 ms faster (docs/model.md)
+    predict_prior_gap_s: Optional[float] = None  # null: the checkpoint's prior gap (const_vel: its model's); 0.1-0.4 s (docs/model.md)
     predict_backend: str = "torch"  # onnxruntime: the forward by ONNX Runtime, about half its time (float32; docs/model.md)
     temporal: Dict[str, Any] = field(default_factory=dict)  # TemporalConfig overrides (checked by EvalSpec)
     ckpt_lbc: Optional[str] = None  # LBC's student checkpoint (drivers lbc, lbc_pid); null: the shipped lbc_student

@@ -435,6 +435,7 @@ class NextStateDriver(_PredictingDriver):
 
 def observenet_driver(module, *, kalman: bool = True, next_state_only: bool = False, name: str | None = None,
                       predict_precision: str = "32", predict_prior_flow: str | None = None,
+                      predict_prior_gap_s: float | None = None,
                       predict_backend: str = "torch", torch_threads: int | None = 1,
                       **kwargs) -> TemporalDriver | NextStateDriver:
     """ObserveNet Control on a trained ``ObserveNetModule`` (``ObserveNetModule.load(path)``):
@@ -442,37 +443,41 @@ def observenet_driver(module, *, kalman: bool = True, next_state_only: bool = Fa
     ``next_state_only`` the ``NextStateDriver``. The ``predict_*`` and ``torch_threads``
     arguments are ``NetworkPredictor``'s; the rest go to the driver."""
     predictor = NetworkPredictor(module, precision=predict_precision, prior_flow=predict_prior_flow,
-                                 backend=predict_backend, torch_threads=torch_threads)
+                                 prior_gap_s=predict_prior_gap_s, backend=predict_backend, torch_threads=torch_threads)
     if next_state_only:
         return NextStateDriver(predictor, name=name or "next_state_only", **kwargs)
     return TemporalDriver(predictor, name=name or ("observenet" if kalman else "no_kalman"), kalman=kalman, **kwargs)
 
 
 def union_driver(module, *, flow: str | None = None, predict_precision: str = "32",
-                 predict_prior_flow: str | None = None, predict_backend: str = "torch",
-                 torch_threads: int | None = 1, name: str = "observenet_union", **kwargs) -> TemporalDriver:
+                 predict_prior_flow: str | None = None, predict_prior_gap_s: float | None = None,
+                 predict_backend: str = "torch", torch_threads: int | None = 1, name: str = "observenet_union",
+                 **kwargs) -> TemporalDriver:
     """ObserveNet Control on ``Union(NetworkPredictor(module), ConstantVelocity(...))``: the
     network's grids with the constant-velocity prior's as a floor (cell-wise maximum), on the
     network's history, frames and grid, EKF on the network's states. ``flow``: the prior's
     optical flow (None: the one the network was trained with)."""
     net = NetworkPredictor(module, precision=predict_precision, prior_flow=predict_prior_flow,
-                           backend=predict_backend, torch_threads=torch_threads)
+                           prior_gap_s=predict_prior_gap_s, backend=predict_backend, torch_threads=torch_threads)
     if flow is None:
         flow = predict_prior_flow or (str(module.net_config.prior_flow) if hasattr(module, "net_config")
                                       else "farneback")
     prior = ConstantVelocity(tau_i=net.tau_i, frame_dt_s=net.frame_dt_s, horizon_s=net.horizon_s, grid=net.grid,
-                             flow=flow)
+                             flow=flow, prior_gap_s=predict_prior_gap_s or getattr(getattr(module, "net_config", None),
+                                                                                   "prior_gap_s", None))
     return TemporalDriver(Union(net, prior, name=name), name=name, kalman=True, **kwargs)
 
 
 def const_vel_driver(*, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
-                     grid: GridSpec = GridSpec(), flow: str = "farneback", **kwargs) -> TemporalDriver:
+                     grid: GridSpec = GridSpec(), flow: str = "farneback", prior_gap_s: float | None = None,
+                     **kwargs) -> TemporalDriver:
     """The temporal planner on constant-velocity predictions: ObserveNet Control with the
     network replaced by the classic occupancy-forecasting baseline (no predicted states, so no
     EKF and no state prior). Between DWA (no prediction) and the oracle (the true future), it
     shows how much of ObserveNet Control's result comes from the learned prediction and how much
     from the planner, and it needs no checkpoint."""
-    predictor = ConstantVelocity(tau_i=tau_i, frame_dt_s=frame_dt_s, horizon_s=horizon_s, grid=grid, flow=flow)
+    predictor = ConstantVelocity(tau_i=tau_i, frame_dt_s=frame_dt_s, horizon_s=horizon_s, grid=grid, flow=flow,
+                                 prior_gap_s=prior_gap_s)
     return TemporalDriver(predictor, **kwargs)
 
 

@@ -27,7 +27,8 @@ def spec_from_config(cfg) -> EvalSpec:
                     video=c["video"], max_ticks=c["max_ticks"], lidar_noise_std_m=c["lidar_noise_std_m"],
                     oracle_horizon_s=c["oracle_horizon_s"], scenario_params=dict(sc.get("params") or {}),
                     real_time=c["real_time"], predict_precision=c["predict_precision"],
-                    predict_prior_flow=c["predict_prior_flow"], predict_backend=c["predict_backend"],
+                    predict_prior_flow=c["predict_prior_flow"], predict_prior_gap_s=c["predict_prior_gap_s"],
+                    predict_backend=c["predict_backend"],
                     temporal=dict(c.get("temporal") or {}), ckpt_lbc=c["ckpt_lbc"],
                     ckpt_lbc_teacher=c["ckpt_lbc_teacher"])
 

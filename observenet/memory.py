@@ -51,6 +51,10 @@ class AugmentedMemory:
         self._states = np.zeros((self.tau_i, 4), dtype=np.float32)
         self._times = np.zeros(self.tau_i, dtype=np.float64)
         self._trees: deque = deque(maxlen=self.tau_i)
+        # every tick since the newest kept frame's predecessor: the lidar frames between kept
+        # ones, for a motion prior taken over a shorter gap (``recent_in``)
+        self._ticks: deque = deque(maxlen=self.stride)
+        self._before_newest: list = []  # (t, grid, state) of the ticks before the newest frame, oldest first
         self._has_trees = False
         self._next = 0  # slot of the next frame
         self._count = 0  # frames held
@@ -64,6 +68,8 @@ class AugmentedMemory:
         self._last_push_s = self._last_kept_s = -math.inf
         self._trees.clear()
         self._has_trees = False
+        self._ticks.clear()
+        self._before_newest = []
 
     def push(self, t_s: float, grid: np.ndarray, state, tree=None) -> bool:
         """Offer the tick at time ``t_s``; returns True when it was kept as a frame.
@@ -79,11 +85,13 @@ class AugmentedMemory:
             raise ValueError(f"push times must increase: got t_s = {t} after {self._last_push_s} "
                              f"(call reset() to start a new episode)")
         self._last_push_s = t
-        if t - self._last_kept_s < self.frame_dt_s - 0.5 * self.tick_dt_s:
-            return False
         g = np.asarray(grid)
         if g.ndim != 2:
             raise ValueError(f"grid must have shape (H, W), got {g.shape}")
+        if t - self._last_kept_s < self.frame_dt_s - 0.5 * self.tick_dt_s:
+            st = state.as_array() if hasattr(state, "as_array") else state
+            self._ticks.append((t, g.astype(np.uint8), np.array(st, dtype=np.float64).reshape(-1)))
+            return False
         if self._grids is None or self._grids.shape[1:] != g.shape:
             if self._count:
                 raise ValueError(f"grid shape {g.shape} differs from the held frames' "
@@ -105,6 +113,8 @@ class AugmentedMemory:
         self._next = (i + 1) % self.tau_i
         self._count = min(self._count + 1, self.tau_i)
         self._last_kept_s = t
+        self._before_newest = list(self._ticks)
+        self._ticks.clear()
         return True
 
     # -- reading ---------------------------------------------------------------------------
@@ -141,6 +151,22 @@ class AugmentedMemory:
             pose_to = poses[-1]
         return warp_grids(grids, poses, pose_to, spec)
 
+    def recent_in(self, gap_ticks: int, spec: GridSpec | None = None) -> np.ndarray | None:
+        """The lidar grid pushed ``gap_ticks`` ticks before the newest frame, warped into that
+        frame's ego frame, (H, W) uint8; None when that tick was not pushed (the episode's
+        first frame, or a skipped tick). ``gap_ticks`` < the ticks per frame."""
+        if not 1 <= gap_ticks < self.stride:
+            raise ValueError(f"gap_ticks={gap_ticks} must be in [1, {self.stride - 1}] (the ticks between two frames)")
+        if len(self._before_newest) < gap_ticks:
+            return None
+        t, grid, state = self._before_newest[-gap_ticks]
+        newest = self._order()[-1]
+        if abs(self._times[newest] - t - gap_ticks * self.tick_dt_s) > 0.5 * self.tick_dt_s:
+            return None
+        spec = spec or GridSpec()
+        pose = state[[0, 1, 3]]
+        return warp_grids(grid[None], pose[None], self._states[newest][[0, 1, 3]].astype(np.float64), spec)[0]
+
     @property
     def trees(self) -> list:
         """The frames' OcTrees oldest first (None where a frame had none); [] if none pushed."""
@@ -159,6 +185,23 @@ class AugmentedMemory:
             tree.writeBinary(path)
             paths.append(path)
         return paths
+
+
+def motion_prior(memory: AugmentedMemory, grids: np.ndarray, k: int, flow: str, prior_gap_s: float | None,
+                 spec: GridSpec) -> np.ndarray:
+    """(K, H, W) uint8: ``constant_velocity`` of ``grids`` (``network_inputs``' frames), as
+    ``WindowDataset`` computes a window's motion prior: with ``prior_gap_s``, its flow from the
+    lidar frame that long before the newest (``recent_in``; the two newest frames when the memory
+    does not hold that tick)."""
+    from .data.dataset import prior_gap_ticks
+    from .perception.motion import constant_velocity
+
+    recent, gap_frames = None, 1.0
+    if prior_gap_s is not None:
+        gap = prior_gap_ticks(prior_gap_s, memory.frame_dt_s, memory.tick_dt_s)
+        recent = memory.recent_in(gap, spec)
+        gap_frames = gap / memory.stride
+    return constant_velocity(grids, k, flow, recent=recent, recent_gap_frames=gap_frames)
 
 
 def network_inputs(memory: AugmentedMemory, route_xy_world, spec: GridSpec

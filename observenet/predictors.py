@@ -85,7 +85,7 @@ class NetworkPredictor(_Frames):
     ``predict``, ``hparams`` (``tau_i``, ``frame_dt_s``), ``k`` and ``grid``.
     precision: "32", or "bf16" (a bfloat16 autocast of the forward).
     prior_flow: None (the flow the model was trained with), or a flow of ``motion.FLOWS`` for
-    its motion prior.
+    its motion prior; prior_gap_s: None (the model's), or the prior's flow over this gap.
     backend: "torch", or "onnxruntime" (the same outputs to float32 rounding in about half the
     time; float32 only). Its export (seconds) happens here, not in the first tick's time.
     torch_threads: intra-op threads of the prediction, set before the export because the ONNX
@@ -96,7 +96,7 @@ class NetworkPredictor(_Frames):
     name = "observenet"
 
     def __init__(self, module, *, precision: str = "32", prior_flow: str | None = None,
-                 backend: str = "torch", torch_threads: int | None = 1):
+                 prior_gap_s: float | None = None, backend: str = "torch", torch_threads: int | None = 1):
         hp = module.hparams
         super().__init__(int(hp.tau_i), float(hp.frame_dt_s), int(module.k), module.grid)
         if torch_threads:
@@ -107,6 +107,8 @@ class NetworkPredictor(_Frames):
         self.predict_kwargs: dict[str, str] = {"precision": precision}
         if prior_flow is not None:
             self.predict_kwargs["prior_flow"] = prior_flow
+        if prior_gap_s is not None:
+            self.predict_kwargs["prior_gap_s"] = prior_gap_s
         if backend != "torch":
             self.predict_kwargs["backend"] = backend
             if hasattr(module, "onnx_forward"):
@@ -120,22 +122,29 @@ class NetworkPredictor(_Frames):
 class ConstantVelocity(_Frames):
     """The classic occupancy-forecasting baseline (the motion prior's and the prediction
     metrics' ``const_vel``, ``perception.motion.constant_velocity``): every occupied cell of the
-    newest observed grid moved on by its optical flow between the two newest frames. No states."""
+    newest observed grid moved on by its optical flow between the two newest frames (with
+    ``prior_gap_s``: from the lidar frame that long before the newest, as a model's prior of that
+    gap). No states."""
 
     name = "const_vel"
 
     def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
-                 grid: GridSpec = GridSpec(), flow: str = "farneback"):
+                 grid: GridSpec = GridSpec(), flow: str = "farneback", prior_gap_s: float | None = None):
+        from .data.dataset import prior_gap_ticks
         from .perception.motion import FLOWS
         if flow not in FLOWS:
             raise ValueError(f"ConstantVelocity flow={flow!r}; choose from {', '.join(FLOWS)}")
+        if prior_gap_s is not None:
+            prior_gap_ticks(prior_gap_s, frame_dt_s)
         super().__init__(tau_i, frame_dt_s, frames_for(horizon_s, frame_dt_s), grid)
         self.flow = flow
+        self.prior_gap_s = prior_gap_s  # the flow from the lidar frame this long before the newest (None: the previous frame)
 
     def predict(self, memory, route_xy_world) -> Prediction:
-        from .perception.motion import constant_velocity
-        return Prediction(constant_velocity(memory.frames_in(spec=self.grid), self.k, self.flow).astype(np.float32),
-                          None)
+        from .memory import motion_prior
+        grids = memory.frames_in(spec=self.grid)
+        return Prediction(motion_prior(memory, grids, self.k, self.flow, self.prior_gap_s, self.grid)
+                          .astype(np.float32), None)
 
 
 def _facts(p: Predictor) -> tuple:

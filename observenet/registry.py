@@ -44,14 +44,15 @@ class DriverOptions:
     real_time: False bounds NMPC solves by their iteration count only; True also by
     ``NMPCConfig.max_solve_time_s``. horizon_s: the weightless predictors' horizon (None: the
     module's, else ``DEFAULT_HORIZON_S``). predict_precision, predict_prior_flow,
-    predict_backend: ``NetworkPredictor``'s (``predict_prior_flow`` also sets ``const_vel``'s
-    flow). temporal: the temporal planner's settings (None: ``TemporalConfig()``).
+    predict_prior_gap_s, predict_backend: ``NetworkPredictor``'s (``predict_prior_flow`` and
+    ``predict_prior_gap_s`` also set ``const_vel``'s flow and gap). temporal: the temporal planner's settings (None: ``TemporalConfig()``).
     """
 
     real_time: bool = False
     horizon_s: float | None = None
     predict_precision: str = "32"
     predict_prior_flow: str | None = None
+    predict_prior_gap_s: float | None = None
     predict_backend: str = "torch"
     temporal: TemporalConfig | None = None
     ckpt_lbc: str | None = None  # LBC's student (lbc, lbc_pid); None: the shipped LBC_STUDENT
@@ -155,7 +156,7 @@ def _temporal(options: DriverOptions) -> dict[str, Any]:
 
 def _network(options: DriverOptions) -> dict[str, Any]:
     return {"predict_precision": options.predict_precision, "predict_prior_flow": options.predict_prior_flow,
-            "predict_backend": options.predict_backend}
+            "predict_prior_gap_s": options.predict_prior_gap_s, "predict_backend": options.predict_backend}
 
 
 def _weightless_frames(module, options: DriverOptions) -> dict[str, Any]:
@@ -213,7 +214,8 @@ def _const_vel(module, options: DriverOptions):
     from .drivers import const_vel_driver
     flow = options.predict_prior_flow or (str(module.net_config.prior_flow) if hasattr(module, "net_config")
                                           else "farneback")
-    return const_vel_driver(flow=flow, **_weightless_frames(module, options), name="const_vel",
+    gap = options.predict_prior_gap_s or getattr(getattr(module, "net_config", None), "prior_gap_s", None)
+    return const_vel_driver(flow=flow, prior_gap_s=gap, **_weightless_frames(module, options), name="const_vel",
                             **_temporal(options), **_back_end(options))
 
 

@@ -23,7 +23,7 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressBar
 
-from .data.dataset import frame_stride, horizon_frames
+from .data.dataset import frame_stride, horizon_frames, prior_gap_ticks
 from .config import ConfigError, check_grid, check_train_config  # ConfigError re-exported
 from .errors import is_number, need
 from .model.network import ObserveNetConfig
@@ -92,9 +92,15 @@ def check_config(c: dict) -> None:
         ObserveNetConfig(grid_cells=grid.cells, tau_i=c["tau_i"], horizon_frames=1, core=m["core"],
                          enc_channels=m["enc_channels"], hidden_channels=m["hidden_channels"],
                          branch_channels=m["branch_channels"], motion_prior=m["motion_prior"],
-                         prior_flow=m["prior_flow"])
+                         prior_flow=m["prior_flow"], prior_gap_s=m["prior_gap_s"])
     except ConfigError as e:
         raise ConfigError(f"model.{e}") from e
+    if m["prior_gap_s"] is not None:
+        try:
+            prior_gap_ticks(m["prior_gap_s"], c["frame_dt_s"])
+        except ValueError:
+            need(False, "model.prior_gap_s", m["prior_gap_s"],
+                 f"a multiple of the 0.1 s tick shorter than frame_dt_s={c['frame_dt_s']}, or null")
     need(c["logger"]["name"] in LOGGERS, "logger.name", c["logger"]["name"], f"choose from {', '.join(LOGGERS)}")
     ck = c["callbacks"]["checkpoint"]
     need(ck["save_top_k"] >= -1, "callbacks.checkpoint.save_top_k", ck["save_top_k"],
@@ -415,7 +421,7 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         tau_i=c["tau_i"], horizon_s=horizon_s, frame_dt_s=c["frame_dt_s"], core=m["core"],
         enc_channels=tuple(m["enc_channels"]), hidden_channels=m["hidden_channels"],
         branch_channels=m["branch_channels"], next_state_only=next_state_only,
-        motion_prior=m["motion_prior"], prior_flow=m["prior_flow"], grid_loss=m["grid_loss"],
+        motion_prior=m["motion_prior"], prior_flow=m["prior_flow"], prior_gap_s=m["prior_gap_s"], grid_loss=m["grid_loss"],
         pos_weight=m["pos_weight"], focal_gamma=m["focal_gamma"], moving_weight=m["moving_weight"],
         moving_weight_exponent=m["moving_weight_exponent"], state_loss_weight=m["state_loss_weight"],
         lr=m["lr"], weight_decay=m["weight_decay"], lr_decay_epochs=m["lr_decay_epochs"])
@@ -425,7 +431,8 @@ def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
         frame_dt_s=c["frame_dt_s"], batch_size=d["batch_size"], num_workers=d["num_workers"],
         pin_memory=d["pin_memory"], split_seed=d["split_seed"], generate_workers=d["generate_workers"],
         test_scenarios=tuple(c["eval_scenarios"]), eval_window_stride=d["eval_window_stride"],
-        motion_prior=m["motion_prior"] and not next_state_only, prior_flow=m["prior_flow"], with_moving=module.uses_moving_layer,
+        motion_prior=m["motion_prior"] and not next_state_only, prior_flow=m["prior_flow"], prior_gap_s=m["prior_gap_s"],
+        with_moving=module.uses_moving_layer,
         precompute_windows=d["precompute_windows"], extra_data_dirs=tuple(d["on_policy_data"]),
         drop_before_collision_s=d["drop_before_collision_s"])
     module.run_dir = run_dir

@@ -366,3 +366,41 @@ def test_a_closed_loop_driver_drives_the_recorded_episodes(tmp_path):
     # the same episode start, another driver: the ego's commands differ
     other = read_shard(list_episodes(tmp_path / "ex")[0][0])
     assert not np.array_equal(shard.arrays["commands"], other.arrays["commands"])
+
+
+@pytest.mark.parametrize("prior_gap_s", [None, 0.2])
+def test_the_closed_loops_motion_prior_equals_the_windows(dataset, prior_gap_s):
+    """One featurisation path: a recorded episode's ticks pushed into an AugmentedMemory give the
+    window's past grids and its motion prior, to the cell, with the flow over the two newest frames
+    and over a 0.2 s gap (the lidar frame 2 ticks before the newest)."""
+    from observenet.memory import AugmentedMemory, motion_prior, network_inputs
+
+    ds = open_splits(dataset, grid=SPEC.grid, tau_i=3, horizon_s=1.0, frame_dt_s=0.5, motion_prior=True,
+                     prior_gap_s=prior_gap_s)["train"]
+    item_i = len(ds) // 2
+    shard_i, t, ep = (int(v) for v in ds.index[item_i])
+    shard = read_shard(ds.shard_paths[shard_i])
+    e = shard.meta["episodes"][ep]
+    grids, states = np.asarray(shard.arrays["grids"]), np.asarray(shard.arrays["states"], np.float64)
+    from observenet.data.format import unpack_grids
+    memory = AugmentedMemory(tau_i=3, frame_dt_s=0.5)
+    first = t - ((t - e["start"]) // 5) * 5  # the episode's first tick on the anchor's 0.5 s phase: kept first
+    for tick in range(first, t + 1):
+        memory.push(0.1 * (tick - e["start"]), unpack_grids(grids[tick:tick + 1], 128)[0], states[tick])
+    assert memory.ready and memory.frames()[2][-1] == pytest.approx(0.1 * (t - e["start"]))
+    window = ds.compute(item_i)
+    past, _, _ = network_inputs(memory, np.zeros((2, 2)), SPEC.grid)
+    np.testing.assert_array_equal(past, window["past_grids"].numpy())
+    prior = motion_prior(memory, past, 2, "farneback", prior_gap_s, SPEC.grid)
+    np.testing.assert_array_equal(prior, window["motion_prior"].numpy())
+    if prior_gap_s is not None:  # the gap changes the prior: it is not the two-frame one
+        two_frame = open_splits(dataset, grid=SPEC.grid, tau_i=3, horizon_s=1.0, frame_dt_s=0.5,
+                                motion_prior=True)["train"].compute(item_i)["motion_prior"].numpy()
+        assert not np.array_equal(prior, two_frame)
+
+
+@pytest.mark.parametrize("gap, match", [(0.5, "shorter than frame_dt_s"), (0.15, "multiple of the 0.1 s")])
+def test_a_prior_gap_outside_the_frame_fails_naming_it(dataset, gap, match):
+    with pytest.raises(ValueError, match=match):
+        open_splits(dataset, grid=SPEC.grid, tau_i=3, horizon_s=1.0, frame_dt_s=0.5, motion_prior=True,
+                    prior_gap_s=gap)

@@ -111,10 +111,8 @@ def test_observenet_driver_runs_the_whole_pipeline_with_an_untrained_network():
     assert_commands_within_limits(a, driver)
 
 
-@pytest.mark.parametrize("flow, backend", [(None, "torch"), ("dis", "torch"),
-                                           pytest.param(None, "onnxruntime", marks=pytest.mark.slow)])
-def test_observenet_driver_passes_its_prior_flow_and_backend_to_predict(flow, backend):
-    module = ObserveNetModule(horizon_s=2.0)
+def _spy_on_predict(module) -> list[dict]:
+    """The keyword arguments of each ``module.predict`` call, in a list that fills as it runs."""
     calls, real = [], module.predict
 
     def predict(memory, route, **kw):
@@ -122,6 +120,14 @@ def test_observenet_driver_passes_its_prior_flow_and_backend_to_predict(flow, ba
         return real(memory, route, **kw)
 
     module.predict = predict
+    return calls
+
+
+@pytest.mark.parametrize("flow, backend", [(None, "torch"), ("dis", "torch"),
+                                           pytest.param(None, "onnxruntime", marks=pytest.mark.slow)])
+def test_observenet_driver_passes_its_prior_flow_and_backend_to_predict(flow, backend):
+    module = ObserveNetModule(horizon_s=2.0)
+    calls = _spy_on_predict(module)
     driver = observenet_driver(module, predict_prior_flow=flow, predict_backend=backend, **UNTIMED)
     assert (module._onnx is not None) == (backend == "onnxruntime")  # exported before the first tick
     _, _, ticks = drive(scenarios.build("overtake", 0), driver, 21)
@@ -132,6 +138,22 @@ def test_observenet_driver_passes_its_prior_flow_and_backend_to_predict(flow, ba
         want["backend"] = backend
     assert calls == [want]
     assert ticks[-1].prediction.grids.shape == (4, 128, 128)
+
+
+def test_the_prior_gap_reaches_predict_and_const_vel_takes_its_models():
+    """predict_prior_gap_s reaches ObserveNetModule.predict; const_vel's gap is the option's,
+    else its model's (the network's own prior), else none."""
+    from observenet.eval.closed_loop import make_driver
+
+    module = ObserveNetModule(horizon_s=2.0)
+    calls = _spy_on_predict(module)
+    driver = observenet_driver(module, predict_prior_gap_s=0.2, **UNTIMED)
+    drive(scenarios.build("overtake", 0), driver, 21)
+    assert calls == [{"precision": "32", "prior_gap_s": 0.2}]
+    gap_model = ObserveNetModule(horizon_s=2.0, prior_gap_s=0.3)
+    assert make_driver("const_vel", ObserveNetModule(horizon_s=2.0)).predictor.prior_gap_s is None
+    assert make_driver("const_vel", gap_model).predictor.prior_gap_s == 0.3
+    assert make_driver("const_vel", gap_model, predict_prior_gap_s=0.2).predictor.prior_gap_s == 0.2
 
 
 @pytest.mark.parametrize("keep", [True, False])

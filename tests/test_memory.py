@@ -142,3 +142,29 @@ def test_trees_ring_and_save(tmp_path):
     back.readBinary(paths[-1])
     assert back.getResolution() == pytest.approx(0.8) and back.getNumLeafNodes() > 0
     assert AugmentedMemory(2, 0.1).trees == []
+
+
+def test_recent_in_gives_the_tick_before_the_newest_frame_in_its_ego_frame():
+    """The lidar frames between kept frames (a motion prior over a 0.2 s gap): recent_in(2) is
+    the grid pushed 2 ticks before the newest kept frame, warped into that frame's pose."""
+    from observenet.perception import GridSpec
+
+    spec = GridSpec()
+    memory = AugmentedMemory(tau_i=2, frame_dt_s=0.5)
+    grids = {}
+    for i in range(11):  # 0.0 .. 1.0 s at 10 m/s along +x: kept at 0.0, 0.5, 1.0
+        g = np.zeros((128, 128), np.uint8)
+        g[10 + i, 20] = 1  # a marker cell that moves a row a tick (in its own ego frame)
+        grids[i] = g
+        memory.push(0.1 * i, g, [1.0 * i, 0.0, 10.0, 0.0])
+        if i == 0:
+            assert memory.recent_in(2, spec) is None  # nothing before the first frame
+    recent = memory.recent_in(2, spec)  # the tick at 0.8 s, 2 m behind the 1.0 s pose
+    rows, cols = np.nonzero(recent)
+    r8, c8 = np.nonzero(grids[8])
+    assert cols.tolist() == c8.tolist() and rows[0] == r8[0] + round(2.0 / spec.resolution_m)  # 2 m further back
+    with pytest.raises(ValueError, match="gap_ticks=5"):
+        memory.recent_in(5, spec)
+    memory.reset()
+    memory.push(0.0, grids[0], [0.0, 0.0, 0.0, 0.0])
+    assert memory.recent_in(1, spec) is None

@@ -393,3 +393,29 @@ def test_reliability_bins_probabilities_per_step_and_domain_and_counts_the_cars_
     # static domain: the wall (at 0.95, occupied) and the 10 free cells
     assert sum(sta["cells"][0]) == 12 and sta["freq"][0][9] == 1.0
     assert out["car_mean_p"] == pytest.approx([0.65, 0.25]) and out["car_kept"] == [1.0, 0.0]
+
+
+def test_a_short_gap_prior_is_computed_from_the_memory_and_never_guessed():
+    """model.prior_gap_s: ObserveNetModule.predict takes the prior's flow from the memory's lidar
+    frame 0.2 s before the newest (as the closed loop's const_vel does), and the bare forward
+    refuses to compute a two-frame prior in its place."""
+    from conftest import turning_memory
+    from observenet.memory import motion_prior, network_inputs
+    from observenet.predictors import ConstantVelocity
+
+    module = ObserveNetModule(grid_size_m=25.6, horizon_s=1.0, prior_gap_s=0.2)
+    memory, route = turning_memory(32)
+    grids, states, route_grid = network_inputs(memory, route, module.grid)
+    with pytest.raises(ValueError, match="prior_gap_s=0.2"):
+        module.net(torch.from_numpy(grids)[None], torch.from_numpy(route_grid)[None], torch.from_numpy(states)[None])
+    prior = motion_prior(memory, grids, module.k, "farneback", 0.2, module.grid)
+    assert memory.recent_in(2, module.grid) is not None
+    with torch.no_grad():
+        logits, _ = module.net(torch.from_numpy(grids)[None], torch.from_numpy(route_grid)[None],
+                               torch.from_numpy(states)[None], torch.from_numpy(prior.astype(np.float32))[None])
+    prob, _ = module.predict(memory, route)
+    np.testing.assert_allclose(prob, torch.sigmoid(logits[0]).numpy(), atol=1e-6)
+    cv = ConstantVelocity(tau_i=5, frame_dt_s=0.5, horizon_s=1.0, grid=module.grid, prior_gap_s=0.2)
+    np.testing.assert_array_equal(cv.predict(memory, route).grids, prior)
+    with pytest.raises(ValueError, match="shorter than frame_dt_s"):
+        ObserveNetModule(grid_size_m=25.6, horizon_s=1.0, prior_gap_s=0.5)

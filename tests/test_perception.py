@@ -471,3 +471,23 @@ def test_overlapping_footprints_fill_their_union():
     both = rasterise_footprints(np.stack([a, b]), np.zeros(3), spec)
     union = np.maximum(rasterise_footprints(a, np.zeros(3), spec), rasterise_footprints(b, np.zeros(3), spec))
     assert np.array_equal(both, union) and both.sum() > rasterise_footprints(a, np.zeros(3), spec).sum()
+
+
+def test_the_constant_velocity_prior_over_a_short_gap_moves_cells_as_far_as_over_a_frame():
+    """A block moving 5 cells a 0.5 s frame: its flow from the frame 0.2 s before the newest
+    (2 cells, recent_gap_frames=0.4) predicts the same future as the flow over the whole frame."""
+    from observenet.perception.motion import constant_velocity
+
+    def block(shift):
+        g = np.zeros((64, 64), np.uint8)
+        g[30 - shift:36 - shift, 20:23] = 1
+        return g
+    past = np.stack([block(0), block(5)])  # 0.5 s apart: 5 rows up
+    short = constant_velocity(past, 3, recent=block(3), recent_gap_frames=0.4)
+    frame = constant_velocity(past, 3)
+    for j in range(3):
+        rows = np.nonzero(short[j])[0]
+        assert abs(rows.mean() - (32.5 - 5 * (j + 2))) <= 1.0, (j, rows.mean())
+        assert abs(rows.mean() - np.nonzero(frame[j])[0].mean()) <= 1.0
+    with pytest.raises(ValueError, match="recent_gap_frames"):
+        constant_velocity(past, 3, recent=block(3), recent_gap_frames=0.0)

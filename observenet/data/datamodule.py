@@ -26,7 +26,7 @@ class ObserveNetDataModule(L.LightningDataModule):
                  eval_window_stride: int = 1, motion_prior: bool = False,
                  prior_flow: str = WINDOW.prior_flow, with_moving: bool = False, precompute_windows: bool = False,
                  with_privileged: bool = False, extra_data_dirs: tuple[str, ...] = (),
-                 drop_before_collision_s: float = 0.0):
+                 drop_before_collision_s: float = 0.0, prior_gap_s: float | None = None):
         super().__init__()
         frame_stride(frame_dt_s)
         horizon_frames(horizon_s, frame_dt_s)
@@ -42,7 +42,7 @@ class ObserveNetDataModule(L.LightningDataModule):
         if eval_window_stride < 1:
             raise ValueError(f"eval_window_stride={eval_window_stride} must be >= 1")
         self.eval_window_stride = eval_window_stride
-        self.motion_prior, self.prior_flow = motion_prior, prior_flow
+        self.motion_prior, self.prior_flow, self.prior_gap_s = motion_prior, prior_flow, prior_gap_s
         self.with_moving = with_moving  # every split carries future_moving (the loss's moving_weight)
         self.precompute_windows = precompute_windows  # read windows from observenet.data.windows's cache
         self.with_privileged = with_privileged  # the privileged view (LBC's teacher): ObserveNet never asks
@@ -59,7 +59,7 @@ class ObserveNetDataModule(L.LightningDataModule):
             build_windows(self.data_dir, self._window_spec(), self.spec.grid, workers=self.generate_workers)
 
     def _window_spec(self) -> WindowSpec:
-        return WindowSpec(self.tau_i, self.horizon_s, self.frame_dt_s, self.prior_flow)
+        return WindowSpec(self.tau_i, self.horizon_s, self.frame_dt_s, self.prior_flow, self.prior_gap_s)
 
     def _open(self, data_dir: Path) -> dict:
         return open_splits(data_dir, grid=self.spec.grid, tau_i=self.tau_i,
@@ -67,7 +67,7 @@ class ObserveNetDataModule(L.LightningDataModule):
                            split_seed=self.split_seed, test_scenarios=self.test_scenarios,
                            motion_prior=self.motion_prior, prior_flow=self.prior_flow,
                            with_moving=self.with_moving, with_privileged=self.with_privileged,
-                           drop_before_collision_s=self.drop_before_collision_s,
+                           drop_before_collision_s=self.drop_before_collision_s, prior_gap_s=self.prior_gap_s,
                            windows=(build_windows(data_dir, self._window_spec(), self.spec.grid,
                                                   workers=self.generate_workers)
                                     if self.precompute_windows else None))

@@ -47,6 +47,17 @@ def horizon_frames(horizon_s: float, frame_dt_s: float) -> int:
                            f"horizon_s={horizon_s} must be a positive multiple of frame_dt_s={frame_dt_s}")
 
 
+def prior_gap_ticks(prior_gap_s: float, frame_dt_s: float, tick_dt_s: float = TICK_DT_S) -> int:
+    """Ticks between the newest frame and the lidar frame the motion prior's flow starts from;
+    ``prior_gap_s`` must be a positive multiple of the tick shorter than ``frame_dt_s``."""
+    gap = _whole_multiple(prior_gap_s, tick_dt_s,
+                          f"prior_gap_s={prior_gap_s} must be a positive multiple of the {tick_dt_s} s control tick")
+    if gap >= frame_stride(frame_dt_s, tick_dt_s):
+        raise ValueError(f"prior_gap_s={prior_gap_s} must be shorter than frame_dt_s={frame_dt_s} "
+                         f"(null: the flow between the two newest frames)")
+    return gap
+
+
 def to_frame(states: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """World-frame states (T, 4) ``[x, y, v, phi]`` in the ego frame at ``pose`` (x, y, phi)."""
     c, s = np.cos(pose[2]), np.sin(pose[2])
@@ -121,7 +132,7 @@ class WindowDataset(Dataset):
     def __init__(self, root: str | Path, episodes: list[EpisodeRef], *, shard_paths: list[Path],
                  grid: GridSpec, tau_i: int, horizon_s: float, frame_dt_s: float, with_moving: bool = False,
                  motion_prior: bool = False, prior_flow: str = "farneback", windows: str | Path | None = None,
-                 with_privileged: bool = False):
+                 with_privileged: bool = False, prior_gap_s: float | None = None):
         if tau_i < 1:
             raise ValueError(f"tau_i={tau_i} must be >= 1")
         if with_privileged and tau_i <= max(VEHICLE_FRAMES_BACK):
@@ -135,6 +146,8 @@ class WindowDataset(Dataset):
         self.with_privileged = with_privileged
         self.motion_prior = motion_prior
         self.prior_flow = prior_flow
+        # the prior's flow from the lidar frame prior_gap ticks before the anchor (None: the previous frame)
+        self.prior_gap = None if prior_gap_s is None else prior_gap_ticks(prior_gap_s, frame_dt_s)
         self.shard_paths = list(shard_paths)
         before, after = (tau_i - 1) * self.stride, self.k * self.stride
         anchors = [np.stack([np.full(e.length - before - after, e.shard),
@@ -252,7 +265,14 @@ class WindowDataset(Dataset):
             "future_states": torch.from_numpy(to_frame(states[future - off], anchor).astype(np.float32)),
         }
         if self.motion_prior:  # the network's input, computed in the DataLoader's workers
-            out["motion_prior"] = torch.from_numpy(constant_velocity(past_w, self.k, self.prior_flow).astype(np.float32))
+            recent, gap_frames = None, 1.0
+            if self.prior_gap is not None:
+                r = t - self.prior_gap
+                recent = warp_grids(unpack_grids(np.asarray(a["grids"][r:r + 1]), w),
+                                    np.asarray(a["states"][r:r + 1], np.float64)[:, [0, 1, 3]], anchor, self.grid)[0]
+                gap_frames = self.prior_gap / self.stride
+            out["motion_prior"] = torch.from_numpy(constant_velocity(
+                past_w, self.k, self.prior_flow, recent=recent, recent_gap_frames=gap_frames).astype(np.float32))
         if self.with_moving:
             out["future_moving"] = torch.from_numpy(future_w[:, 1].astype(np.float32))
         if self.with_privileged:
@@ -273,7 +293,8 @@ def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: floa
                 split_seed: int = 0, with_moving: bool = False,
                 test_scenarios: tuple[str, ...] = (), motion_prior: bool = False,
                 prior_flow: str = "farneback", windows: str | Path | None = None,
-                with_privileged: bool = False, drop_before_collision_s: float = 0.0) -> dict[str, WindowDataset]:
+                with_privileged: bool = False, drop_before_collision_s: float = 0.0,
+                prior_gap_s: float | None = None) -> dict[str, WindowDataset]:
     """Train/val/test WindowDatasets (the test split with the moving layer); ``test_scenarios``
     keeps only those scenarios' episodes in the test split (empty: all); ``with_privileged``:
     every split serves the privileged view (LBC's teacher; never ObserveNet's);
@@ -295,9 +316,9 @@ def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: floa
     return {name: WindowDataset(root, eps, shard_paths=paths, grid=grid, tau_i=tau_i, horizon_s=horizon_s,
                                 frame_dt_s=frame_dt_s, with_moving=with_moving or name == "test",
                                 motion_prior=motion_prior, prior_flow=prior_flow, windows=windows,
-                                with_privileged=with_privileged)
+                                with_privileged=with_privileged, prior_gap_s=prior_gap_s)
             for name, eps in splits.items()}
 
 
-__all__ = ["WindowDataset", "EpisodeRef", "frame_stride", "horizon_frames", "list_episodes", "open_splits",
+__all__ = ["WindowDataset", "EpisodeRef", "frame_stride", "horizon_frames", "list_episodes", "open_splits", "prior_gap_ticks",
            "split_episodes", "to_frame", "shard_name"]

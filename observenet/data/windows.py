@@ -24,6 +24,7 @@ import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -45,6 +46,9 @@ class WindowSpec:
     horizon_s: float = 5.0  # prediction horizon (train.py's horizon group: 1s 2s 5s 10s 20s)
     frame_dt_s: float = 0.5  # predictor frame spacing, a multiple of the 0.1 s tick
     prior_flow: str = MODEL_DEFAULTS.prior_flow
+    # the motion prior's flow from the newest frame and the lidar frame this long before it
+    # (a multiple of the 0.1 s tick below frame_dt_s); None: the previous frame, frame_dt_s before
+    prior_gap_s: Optional[float] = MODEL_DEFAULTS.prior_gap_s
 
 
 WINDOW = WindowSpec()
@@ -110,7 +114,7 @@ def _build_shard(args) -> tuple[str, int]:
         return name, len(np.load(states_path, mmap_mode="r"))
     ds = WindowDataset(data_dir, [e for e in refs if e.shard == shard_i], shard_paths=paths, grid=grid,
                        tau_i=spec.tau_i, horizon_s=spec.horizon_s, frame_dt_s=spec.frame_dt_s,
-                       with_moving=True, motion_prior=True, prior_flow=spec.prior_flow)
+                       with_moving=True, motion_prior=True, prior_flow=spec.prior_flow, prior_gap_s=spec.prior_gap_s)
     n, f = len(ds), frame_slices(spec.tau_i, ds.k)[FRAME_LAYOUT[-1]].stop
     tmp_frames, tmp_states = frames_path.with_suffix(".tmp.npy"), states_path.with_suffix(".tmp.npy")
     frames = np.lib.format.open_memmap(tmp_frames, "w+", np.uint8, (n, f, grid.cells, (grid.cells + 7) // 8))

@@ -86,6 +86,7 @@ class EvalSpec:
     real_time: bool = False
     predict_precision: str = "32"  # "bf16": ObserveNetModule.predict under a bfloat16 autocast
     predict_prior_flow: str | None = None  # None: the checkpoint's motion-prior flow (const_vel: its flow, else farneback); else one of motion.FLOWS
+    predict_prior_gap_s: float | None = None  # None: the checkpoint's (const_vel: its model's); else the prior's flow over this gap
     predict_backend: str = "torch"  # "onnxruntime": ObserveNetModule.predict's ONNX Runtime forward (float32)
     # TemporalConfig fields for every driver that plans with the temporal planner (all but dwa,
     # next_state_only and reference), e.g. {"offset_slow_fraction": 0.7}; {}: its defaults
@@ -126,6 +127,14 @@ class EvalSpec:
 
         need(self.predict_prior_flow is None or self.predict_prior_flow in FLOWS, "predict_prior_flow",
              self.predict_prior_flow, f"null (the checkpoint's) or one of {', '.join(FLOWS)}")
+        if self.predict_prior_gap_s is not None:
+            from ..data.dataset import prior_gap_ticks
+            try:
+                prior_gap_ticks(self.predict_prior_gap_s, 0.5 if self.module is None else
+                                float(self.module.hparams.frame_dt_s))
+            except (ValueError, TypeError):
+                need(False, "predict_prior_gap_s", self.predict_prior_gap_s,
+                     "null (the checkpoint's) or a multiple of the 0.1 s tick shorter than the model's frame_dt_s")
         temporal_config(self.temporal)
         learned = [d for d in self.drivers if d in LEARNED_DRIVERS]
         if learned and self.module is None and need_model:
@@ -205,6 +214,7 @@ def _load_module(ckpt: str):
 
 def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None, real_time: bool = False,
                 predict_precision: str = "32", predict_prior_flow: str | None = None,
+                predict_prior_gap_s: float | None = None,
                 predict_backend: str = "torch", temporal: dict[str, Any] | None = None,
                 ckpt_lbc: str | None = None, ckpt_lbc_teacher: str | None = None):
     """A fresh driver by registry name (``observenet.registry``); ``module`` is the trained
@@ -213,7 +223,7 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
     ``EvalSpec`` (``oracle_horizon_s`` is its name for ``DriverOptions.horizon_s``)."""
     options = registry.DriverOptions(real_time=real_time, horizon_s=oracle_horizon_s,
                                      predict_precision=predict_precision, predict_prior_flow=predict_prior_flow,
-                                     predict_backend=predict_backend,
+                                     predict_prior_gap_s=predict_prior_gap_s, predict_backend=predict_backend,
                                      temporal=temporal_config(temporal) if temporal else None,
                                      ckpt_lbc=ckpt_lbc, ckpt_lbc_teacher=ckpt_lbc_teacher)
     try:
@@ -252,6 +262,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
             row["model"] = str(spec.ckpt)
         driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
                              predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow,
+                             predict_prior_gap_s=spec.predict_prior_gap_s,
                              predict_backend=spec.predict_backend, temporal=spec.temporal,
                              ckpt_lbc=spec.ckpt_lbc, ckpt_lbc_teacher=spec.ckpt_lbc_teacher)
         own = registry.DRIVERS[driver_name].own_model

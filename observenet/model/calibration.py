@@ -114,7 +114,8 @@ def measure(module, dataset, *, windows: int, threshold: float, batch_size: int 
         target, moving, past = batch["future_grids"], batch["future_moving"], batch["past_grids"]
         acc["model"].update(torch.sigmoid(out["_logits"]), target, moving)
         # the baseline is full-resolution Farneback, as in the test metrics, whatever the network's prior uses
-        same = "motion_prior" in batch and module.net_config.prior_flow == "farneback"
+        same = ("motion_prior" in batch and module.net_config.prior_flow == "farneback"
+                and module.net_config.prior_gap_s is None)
         prior = batch["motion_prior"] if same else constant_velocity_batch(past, module.k, "farneback")
         acc["const_vel"].update(prior, target, moving)
         for name, prob in (("model", torch.sigmoid(out["_logits"])), ("copy_last", copy_last(past, module.k)),
@@ -193,7 +194,8 @@ def main(argv=None) -> dict:
     hp = module.hparams
     splits = open_splits(data_dir, grid=module.grid, tau_i=int(hp.tau_i), horizon_s=float(hp.horizon_s),
                        frame_dt_s=float(hp.frame_dt_s), motion_prior=bool(module.net_config.motion_prior),
-                       prior_flow=str(module.net_config.prior_flow), with_moving=True)
+                       prior_flow=str(module.net_config.prior_flow), prior_gap_s=module.net_config.prior_gap_s,
+                       with_moving=True)
     windows = splits["test"] if a.split == "test" else torch.utils.data.ConcatDataset(list(splits.values()))
     result = measure(module, windows, windows=a.windows, threshold=TemporalConfig().predicted_occupied_threshold)
     result.update(model_name=str(a.model), data_dir=str(data_dir), split=a.split)

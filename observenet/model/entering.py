@@ -13,7 +13,8 @@ other vehicle inside the grid's square at the window's anchor:
 - *seen*: at least ``SEEN_CELLS`` occupied cells of the newest observed frame inside its footprint.
 - the *flow's speed*: the mean optical-flow displacement (``backward_flow`` of the two newest
   frames, the motion prior's) over those cells, per ``frame_dt_s``, along the vehicle's heading,
-  against its true speed (world motion, in the anchor's axes).
+  against its true speed (world motion, in the anchor's axes); and the same from the newest frame
+  and the lidar frame ``FLOW_GAPS_TICKS`` ticks before it (a denser recent history).
 - a predictor's *implied speed* at each future step ``t``: the shift of the vehicle's present
   footprint along its heading that maximises the mean predicted probability over the shifted
   footprint (the target frame's static cells masked out, shifts up to +-``MAX_SPEED_MPS * t``),
@@ -40,6 +41,7 @@ import torch
 AGE_BINS_S = (0.0, 0.5, 1.0, 2.0, np.inf)  # [0, 0.5), [0.5, 1), [1, 2), >= 2 s on the grid
 SEEN_CELLS = 3  # occupied cells of the newest frame inside the footprint: the lidar sees the car
 CARRIED_P = 0.1  # a predictor carries the car at a step if some shift of its footprint averages this much
+FLOW_GAPS_TICKS = (1, 2)  # also the flow from frames 0.1 and 0.2 s apart: the denser history's lever
 MAX_SPEED_MPS = 25.0  # the displacement search radius per second ahead (scenario cars: <= 12 m/s, the ego <= 12)
 
 
@@ -134,6 +136,9 @@ def measure(module, dataset, *, per_bin: int, threshold: float, seed: int = 0, p
     from ..data.dataset import to_frame
     from ..data.privileged import box_corners, shard_body
     from ..perception import rasterise_footprints
+    from ..data.dataset import TICK_DT_S
+    from ..data.format import unpack_grids
+    from ..perception import warp_grids
     from ..perception.motion import constant_velocity
 
     pairs = select_pairs(dataset, per_bin=per_bin, seed=seed)
@@ -157,6 +162,9 @@ def measure(module, dataset, *, per_bin: int, threshold: float, seed: int = 0, p
         agents = np.asarray(shard.arrays["agents"], np.float64)
         anchor = np.asarray(shard.arrays["states"][t], np.float64)[[0, 1, 3]]
         body = shard_body(shard.meta)
+        recent = {gap: warp_grids(unpack_grids(np.asarray(shard.arrays["grids"][t - gap:t - gap + 1]), dataset.grid.cells),
+                                  np.asarray(shard.arrays["states"][t - gap:t - gap + 1], np.float64)[:, [0, 1, 3]],
+                                  anchor, dataset.grid)[0] for gap in FLOW_GAPS_TICKS}
         for _, m, age in (p for p in pairs if p[0] == w):
             now = agents[t, m]
             future = agents[t + stride * (np.arange(k) + 1), m]
@@ -174,6 +182,9 @@ def measure(module, dataset, *, per_bin: int, threshold: float, seed: int = 0, p
             if seen.sum() >= SEEN_CELLS:
                 v_flow = flow_velocity(past[-2], past[-1], seen, res, dt)
                 row["flow_err_mps"] = float(abs(v_flow @ heading - local[0, 2]))  # along the heading
+                for gap in FLOW_GAPS_TICKS:  # the same flow between the newest frame and one gap ticks older
+                    v = flow_velocity(recent[gap], past[-1], seen, res, gap * TICK_DT_S)
+                    row[f"flow_err_mps@{gap}"] = float(abs(v @ heading - local[0, 2]))
             for name, p in (("model", prob), ("const_vel", cv)):
                 masked = p.masked_fill(static, 0.0)
                 speed, best_p = implied_speed(masked, fp_now, float(local[0, 3]), steps, res)
@@ -200,7 +211,9 @@ def summarise(rows: list[dict], k: int) -> list[dict]:
         seen = [r for r in sel if "flow_err_mps" in r]
         s = {"age_s": [lo, hi if np.isfinite(hi) else None], "vehicles": len(sel), "seen": len(seen),
              "speed_mps": float(np.median([r["speed_mps"] for r in sel])) if sel else None,
-             "flow_err_mps": float(np.median([r["flow_err_mps"] for r in seen])) if seen else None}
+             "flow_err_mps": float(np.median([r["flow_err_mps"] for r in seen])) if seen else None,
+             **{f"flow_err_mps@{g}": float(np.median([r[f"flow_err_mps@{g}"] for r in seen])) if seen else None
+                for g in FLOW_GAPS_TICKS}}
         for name in ("model", "const_vel"):
             err = np.asarray([r[f"{name}_speed_err_mps"] for r in seen], float).reshape(len(seen), -1)
             s[f"{name}_lost"] = np.isnan(err).mean(0).tolist() if seen else None
@@ -273,7 +286,8 @@ def main(argv=None) -> dict:
     hp = module.hparams
     test = open_splits(data_dir, grid=module.grid, tau_i=int(hp.tau_i), horizon_s=float(hp.horizon_s),
                        frame_dt_s=float(hp.frame_dt_s), motion_prior=bool(module.net_config.motion_prior),
-                       prior_flow=str(module.net_config.prior_flow), with_moving=True, with_privileged=True)["test"]
+                       prior_flow=str(module.net_config.prior_flow), prior_gap_s=module.net_config.prior_gap_s,
+                       with_moving=True, with_privileged=True)["test"]
     result = measure(module, test, per_bin=a.per_bin, threshold=TemporalConfig().predicted_occupied_threshold)
     result.update(model_name=str(a.model), data_dir=str(data_dir))
     a.out.mkdir(parents=True, exist_ok=True)
@@ -285,7 +299,8 @@ def main(argv=None) -> dict:
         if not s["seen"]:
             continue
         print(f"age {s['age_s']}: {s['vehicles']} vehicles, {s['seen']} seen, median speed {s['speed_mps']:.1f} m/s; "
-              f"flow's speed error {f(s['flow_err_mps'])} m/s")
+              f"flow's speed error {f(s['flow_err_mps'])} m/s (frames 0.5 s apart), "
+              + ", ".join(f"{f(s[f'flow_err_mps@{g}'])} m/s ({g / 10:g} s)" for g in FLOW_GAPS_TICKS))
         for name in ("model", "const_vel"):
             print(f"  {name:>9}: implied speed error at 0.5 / 1 s {f(s[name + '_speed_err_mps'][0])} / "
                   f"{f(s[name + '_speed_err_mps'][1])} m/s, lost {f(s[name + '_lost'][0], '.0%')} / "

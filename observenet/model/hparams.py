@@ -19,6 +19,9 @@ class ModelConfig:
     branch_channels: int = 16  # per output branch
     motion_prior: bool = True  # branches see the constant-velocity extrapolation of the input
     prior_flow: str = "farneback"  # its dense flow: farneback | farneback_half | dis (docs/model.md)
+    # the flow between the newest frame and the lidar frame prior_gap_s before it (0.1-0.4 s), scaled
+    # to the frame spacing; null: between the two newest frames, frame_dt_s apart (docs/model.md)
+    prior_gap_s: Optional[float] = None
     grid_loss: str = "bce"  # mse (the paper's) | bce | focal
     pos_weight: float = 1.0  # weight of occupied cells in bce / focal
     focal_gamma: float = 2.0

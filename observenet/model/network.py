@@ -32,6 +32,7 @@ newest past frame); states are ``[x_m, y_m, v_mps, phi_rad]``, scaled inside the
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Optional
 
 import torch
 from torch import nn
@@ -64,6 +65,7 @@ class ObserveNetConfig:
     next_state_only: bool = False  # the paper's third ablation: only the t+1 branch, states only
     motion_prior: bool = DEFAULTS.motion_prior  # branch k also sees the constant-velocity extrapolation of the input
     prior_flow: str = DEFAULTS.prior_flow  # the prior's dense flow (``motion.FLOWS``); not a weight: no shape change
+    prior_gap_s: Optional[float] = DEFAULTS.prior_gap_s  # its flow from the frame this long before the newest; not a weight
 
     def __post_init__(self) -> None:
         """Raises ConfigError ``<field>=<value>: <allowed>`` for the first field out of range."""
@@ -71,6 +73,8 @@ class ObserveNetConfig:
             value = getattr(self, name)
             need(is_int(value) and value >= 1, name, value, "must be an integer >= 1")
         need(self.prior_flow in FLOWS, "prior_flow", self.prior_flow, f"choose from {', '.join(FLOWS)}")
+        need(self.prior_gap_s is None or (isinstance(self.prior_gap_s, (int, float)) and self.prior_gap_s > 0),
+             "prior_gap_s", self.prior_gap_s, "a positive number of seconds, or null")
         need(self.grid_cells % (2 * SPACE_TO_DEPTH) == 0, "grid_cells", self.grid_cells,
              f"must be a multiple of {2 * SPACE_TO_DEPTH} (the grid's side in cells)")
         need(self.core in CORES, "core", self.core, f"choose from {', '.join(CORES)}")
@@ -235,6 +239,10 @@ class ObserveNet(nn.Module):
         # element-wise steps a fresh tensor's memory costs more than the arithmetic
         y = F.relu(self.branch1(joint), inplace=True)
         if cfg.motion_prior and motion_prior is None:
+            if cfg.prior_gap_s is not None:
+                raise ValueError(f"this ObserveNet's motion prior takes its flow from the lidar frame prior_gap_s="
+                                 f"{cfg.prior_gap_s} s before the newest, which past_grids lacks: pass motion_prior "
+                                 f"(ObserveNetModule.predict and WindowDataset compute it)")
             motion_prior = constant_velocity_batch(past_grids, k, cfg.prior_flow).to(past_grids.device)
         y = self._branch_up(y, motion_prior if cfg.motion_prior else None)
         y = F.relu(self.branch2(y), inplace=True)

@@ -21,13 +21,13 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ..data.dataset import frame_stride, horizon_frames
+from ..data.dataset import frame_stride, horizon_frames, prior_gap_ticks
 from ..data.windows import WINDOW
 from ..errors import is_int, is_number, need
 from ..perception import GridSpec
 from .metrics import StepAccumulator, constant_velocity_batch, copy_last, step_key, steps_s
 from ..precision import PREDICT_BACKENDS, PREDICT_PRECISIONS
-from ..perception.motion import FLOWS, constant_velocity
+from ..perception.motion import FLOWS
 from .hparams import DEFAULTS as D
 from .network import ObserveNet, ObserveNetConfig, STATE_SCALE, count_parameters
 
@@ -77,7 +77,7 @@ class ObserveNetModule(L.LightningModule):
                  horizon_s: float = WINDOW.horizon_s, frame_dt_s: float = WINDOW.frame_dt_s, core: str = D.core, enc_channels: tuple[int, int] = tuple(D.enc_channels),
                  hidden_channels: int = D.hidden_channels, branch_channels: int = D.branch_channels,
                  next_state_only: bool = False, motion_prior: bool = D.motion_prior, prior_flow: str = D.prior_flow,
-                 grid_loss: str = D.grid_loss, pos_weight: float = D.pos_weight, focal_gamma: float = D.focal_gamma,
+                 prior_gap_s: float | None = D.prior_gap_s, grid_loss: str = D.grid_loss, pos_weight: float = D.pos_weight, focal_gamma: float = D.focal_gamma,
                  moving_weight: float = D.moving_weight, moving_weight_exponent: float = D.moving_weight_exponent,
                  state_loss_weight: float = D.state_loss_weight, lr: float = D.lr,
                  weight_decay: float = D.weight_decay, lr_decay_epochs: int = D.lr_decay_epochs,
@@ -89,6 +89,8 @@ class ObserveNetModule(L.LightningModule):
                             state_loss_weight=state_loss_weight, lr=lr, weight_decay=weight_decay,
                             lr_decay_epochs=lr_decay_epochs)
         frame_stride(frame_dt_s)
+        if prior_gap_s is not None:
+            prior_gap_ticks(prior_gap_s, frame_dt_s)
         self.grid = GridSpec(size_m=grid_size_m, resolution_m=grid_resolution_m,
                              forward_offset_m=grid_forward_offset_m)
         k = 1 if next_state_only else horizon_frames(horizon_s, frame_dt_s)
@@ -96,7 +98,7 @@ class ObserveNetModule(L.LightningModule):
             grid_cells=self.grid.cells, tau_i=tau_i, horizon_frames=k, core=core,
             enc_channels=tuple(enc_channels), hidden_channels=hidden_channels,
             branch_channels=branch_channels, next_state_only=next_state_only, motion_prior=motion_prior,
-            prior_flow=prior_flow)
+            prior_flow=prior_flow, prior_gap_s=prior_gap_s)
         self.net = net if net is not None else ObserveNet(self.net_config)
         self.k = k
         self.steps_s = steps_s(k, frame_dt_s)
@@ -234,8 +236,10 @@ class ObserveNetModule(L.LightningModule):
         prob = torch.sigmoid(out["_logits"])
         self._acc["model"].update(prob, target, moving)
         self._acc["copy_last"].update(copy_last(past, self.k), target, moving)
-        # the baseline is full-resolution Farneback whatever flow the network's prior uses
-        same = "motion_prior" in batch and self.net_config.prior_flow == "farneback"
+        # the baseline is full-resolution Farneback between the two newest frames, whatever flow
+        # and gap the network's prior uses
+        same = ("motion_prior" in batch and self.net_config.prior_flow == "farneback"
+                and self.net_config.prior_gap_s is None)
         const_vel = batch["motion_prior"] if same else constant_velocity_batch(past, self.k, "farneback")
         self._acc["const_vel"].update(const_vel, target, moving)
         if self._example is None:
@@ -313,7 +317,7 @@ class ObserveNetModule(L.LightningModule):
     # -- the closed loop -------------------------------------------------------------------
     @torch.inference_mode()  # no autograd bookkeeping at all: ~1 ms of the ~11 ms forward
     def predict(self, memory, route_xy_world, *, precision: str = "32", prior_flow: str | None = None,
-                backend: str = "torch") -> tuple[np.ndarray | None, np.ndarray]:
+                prior_gap_s: float | None = None, backend: str = "torch") -> tuple[np.ndarray | None, np.ndarray]:
         """One prediction from an ``AugmentedMemory`` holding ``tau_i`` frames.
 
         route_xy_world: (N, 2) world-frame reference route (or a ``Route``).
@@ -322,6 +326,8 @@ class ObserveNetModule(L.LightningModule):
         prior_flow: the motion prior's flow (``motion.FLOWS``) in place of the one the model was
         trained with (None: that one); the prior is an input, not a weight, and the README's
         training section measures what a swap costs ("dis" for a Farneback-trained model: nothing).
+        prior_gap_s: the prior's flow over this gap (``model.prior_gap_s``) in place of the model's
+        (None: the model's).
         backend: "torch" (the eager forward), or "onnxruntime": the same forward exported to ONNX
         (``model.export``) and run by ONNX Runtime on ``torch.get_num_threads()`` threads, float32
         only, about half the time for one window on one thread; the export (about 10 s) is kept
@@ -345,12 +351,13 @@ class ObserveNetModule(L.LightningModule):
         if abs(memory.frame_dt_s - self.hparams.frame_dt_s) > 1e-9:
             raise ValueError(f"memory.frame_dt_s={memory.frame_dt_s} but the model was trained with "
                              f"frame_dt_s={self.hparams.frame_dt_s}")
-        from ..memory import network_inputs
+        from ..memory import motion_prior, network_inputs
 
         grids, states, route = network_inputs(memory, route_xy_world, self.grid)
         prior = None
         if self.net_config.motion_prior and not self.net_config.next_state_only:
-            prior = constant_velocity(grids, self.k, prior_flow or self.net_config.prior_flow).astype(np.float32)[None]
+            prior = motion_prior(memory, grids, self.k, prior_flow or self.net_config.prior_flow,
+                                 prior_gap_s or self.net_config.prior_gap_s, self.grid).astype(np.float32)[None]
         if backend == "onnxruntime":
             logits, pred = self.onnx_forward()(grids[None], route[None], states[None], prior)
             prob = None if logits is None else torch.from_numpy(logits[0]).sigmoid_().numpy()  # ours to overwrite

@@ -75,17 +75,26 @@ def backward_flow(prev: np.ndarray, last: np.ndarray, flow: str = "farneback") -
     return _FLOW_FUNCTIONS[flow](prev, last)
 
 
-def constant_velocity(past_grids: np.ndarray, k: int, flow: str = "farneback") -> np.ndarray:
+def constant_velocity(past_grids: np.ndarray, k: int, flow: str = "farneback", *, recent: np.ndarray | None = None,
+                      recent_gap_frames: float = 1.0) -> np.ndarray:
     """(T >= 2, H, W) in {0, 1} -> (K, H, W) uint8: each occupied cell of the newest frame moved
-    by ``j`` times its optical-flow displacement for ``j = 1..K``."""
-    prev, last = past_grids[-2], past_grids[-1]
+    by ``j`` times its optical-flow displacement per frame for ``j = 1..K``.
+
+    The flow is taken between the two newest frames, one frame apart; with ``recent`` (H, W), a
+    lidar frame ``recent_gap_frames`` frames before the newest (e.g. 0.4: 0.2 s at 0.5 s frames),
+    warped into the newest one's ego frame, it is taken from that frame instead and scaled by
+    ``1 / recent_gap_frames``: a car closing at 20 m/s moves 5 cells in 0.2 s, where the flow
+    between frames 12.5 cells apart loses it (docs/experiments/2026-12-21-earning-its-place-diagnoses.md)."""
+    prev, last = (past_grids[-2], past_grids[-1]) if recent is None else (recent, past_grids[-1])
+    if not recent_gap_frames > 0:
+        raise ValueError(f"recent_gap_frames={recent_gap_frames!r} must be > 0")
     h, w = last.shape
     back = backward_flow(prev, last, flow)  # last -> prev, at last's cells
     rows, cols = np.nonzero(last > 0.5)
     out = np.zeros((k, h, w), np.uint8)
     if len(rows) == 0:
         return out
-    vel = -back[rows, cols]  # (N, 2) cells per frame, (du, dv)
+    vel = -back[rows, cols] / (1.0 if recent is None else recent_gap_frames)  # (N, 2) cells per frame, (du, dv)
     j = np.arange(1, k + 1)[:, None]
     u = np.rint(cols[None] + j * vel[None, :, 0]).astype(np.int64)
     v = np.rint(rows[None] + j * vel[None, :, 1]).astype(np.int64)
@@ -95,11 +104,14 @@ def constant_velocity(past_grids: np.ndarray, k: int, flow: str = "farneback") -
     return out
 
 
-def constant_velocity_batch(past_grids: torch.Tensor, k: int, flow: str = "farneback") -> torch.Tensor:
-    """(B, T, H, W) -> (B, K, H, W) float."""
+def constant_velocity_batch(past_grids: torch.Tensor, k: int, flow: str = "farneback", *,
+                            recent: torch.Tensor | None = None, recent_gap_frames: float = 1.0) -> torch.Tensor:
+    """(B, T, H, W) [and recent (B, H, W)] -> (B, K, H, W) float."""
     import torch
 
     g = past_grids.float().cpu().numpy()
-    return torch.from_numpy(np.stack([constant_velocity(x, k, flow) for x in g]).astype(np.float32))
+    r = [None] * len(g) if recent is None else recent.float().cpu().numpy()
+    return torch.from_numpy(np.stack([constant_velocity(x, k, flow, recent=rx, recent_gap_frames=recent_gap_frames)
+                                      for x, rx in zip(g, r)]).astype(np.float32))
 
 

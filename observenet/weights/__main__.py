@@ -62,7 +62,8 @@ def _test_metrics(module, data_dir: Path, batch_size: int = 32) -> dict:
     hp = module.hparams
     splits = open_splits(data_dir, grid=module.grid, tau_i=hp.tau_i, horizon_s=hp.horizon_s,
                          frame_dt_s=hp.frame_dt_s, split_seed=0, with_moving=True,
-                         motion_prior=hp.motion_prior and not hp.next_state_only, prior_flow=hp.prior_flow)
+                         motion_prior=hp.motion_prior and not hp.next_state_only, prior_flow=hp.prior_flow,
+                         prior_gap_s=module.net_config.prior_gap_s)
     loader = DataLoader(splits["test"], batch_size=batch_size, num_workers=2)
     L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False).test(module, loader, verbose=False)
     return module.prediction_metrics
@@ -102,7 +103,8 @@ def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None 
         "model": {"horizon_s": hp["horizon_s"], "K": module.k, "tau_i": hp["tau_i"], "frame_dt_s": hp["frame_dt_s"],
                   "grid": {"size_m": module.grid.size_m, "resolution_m": module.grid.resolution_m,
                            "forward_offset_m": module.grid.forward_offset_m, "cells": module.grid.cells},
-                  "core": hp["core"], "prior_flow": hp["prior_flow"], "motion_prior": hp["motion_prior"]},
+                  "core": hp["core"], "prior_flow": hp["prior_flow"], "prior_gap_s": hp.get("prior_gap_s"),
+                  "motion_prior": hp["motion_prior"]},
         "data_digest": info.get("data_digest"),
         "on_policy_data": info.get("on_policy_data", []),  # datasets joined to its training and validation splits
         "commit": info.get("commit"),
