@@ -217,6 +217,7 @@ class LBCModelConfig:
     lr: float = 1e-3
     max_shift_m: float = 1.0  # augmentation: the ego moved by up to this ...
     max_rotation_deg: float = 5.0  # ... and turned by up to this
+    prior_sigma_m: Optional[float] = 4.0  # the heatmaps' straight-on prior (lbc/network.py); null: none
 
 
 @dataclass

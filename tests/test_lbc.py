@@ -131,6 +131,7 @@ def test_the_teacher_learns_the_expert_waypoints_and_supervises_the_student():
     (["lbc.role=student", "lbc.supervision=teacher"], "lbc.teacher", "needs the teacher's checkpoint"),
     (["lbc.waypoints=0"], "lbc.waypoints", "an integer >= 1"),
     (["lbc.max_shift_m=-1"], "lbc.max_shift_m", "must be >= 0"),
+    (["lbc.prior_sigma_m=0"], "lbc.prior_sigma_m", "must be > 0 m, or null"),
     (["tau_i=2"], "tau_i", "must be >= 3"),
     (["data.drop_before_collision_s=-1"], "data.drop_before_collision_s", "must be >= 0 s"),
     (["lbc.role=student", "data.on_policy_data=[d]"], "data.on_policy_data", "the teacher labels them"),
@@ -241,3 +242,34 @@ def test_the_three_phases_run_end_to_end(tiny_dataset, tmp_path):
     student2 = run("student2", "lbc.role=student", "lbc.supervision=teacher", f"lbc.teacher={teacher}",
                    f"lbc.init_from={student0}", f"data.on_policy_data=[{on_policy}]")
     assert LBCModule.load(student2).hparams.supervision == "teacher"
+
+
+def test_the_lbc_config_and_the_module_share_their_defaults():
+    """LBCModelConfig (train's schema) repeats LBCModule's defaults; they must not drift apart."""
+    import dataclasses
+    import inspect
+
+    from observenet.config import LBCModelConfig
+
+    params = inspect.signature(LBCModule.__init__).parameters
+    shared = [f for f in dataclasses.fields(LBCModelConfig) if f.name in params]
+    assert len(shared) >= 8
+    defaults = LBCModelConfig()
+    for f in shared:
+        value = getattr(defaults, f.name)
+        assert (tuple(value) if isinstance(value, list) else value) == params[f.name].default, f.name
+
+
+def test_the_straight_on_prior_starts_an_untrained_net_at_the_baseline():
+    """An untrained WaypointNet with the prior predicts about straight on at the present speed;
+    without it, about the grid's centre."""
+    torch.manual_seed(0)
+    image = torch.zeros(4, 5, 128, 128)
+    speed = torch.tensor([0.0, 5.0, 10.0, 12.0])
+    t = torch.arange(1, 6) * 0.5
+    straight = torch.stack([speed[:, None] * t, torch.zeros(4, 5)], -1)
+    with_prior = LBCModule(role="teacher").eval()
+    err = (with_prior(image, speed) - straight).norm(dim=-1)
+    assert err.max() < 1.0, err
+    plain = LBCModule(role="teacher", prior_sigma_m=None).eval()
+    assert (plain(image, speed) - straight).norm(dim=-1)[2:, -1].min() > 10.0  # 25-30 m short at 2.5 s

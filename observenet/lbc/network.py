@@ -10,6 +10,13 @@ with one head per command; the route raster carries that here, so there is one h
 
 Shapes: image (B, C, H, W), speed (B,) m/s -> waypoints (B, W, 2) ``[x, y]`` m in the ego frame,
 heatmaps (B, W, H/2, W/2) logits.
+
+The straight-on prior (``prior_sigma_m``): each heatmap's logits get a Gaussian log-prior centred
+where driving straight on at the present speed would be at that waypoint's time, ``sigma`` wide.
+An untrained network's soft-argmax then starts at that baseline instead of at the grid's centre
+(the mean of a near-uniform softmax over the whole 102 m grid), and learns the corrections: the
+first teachers without it ended far worse than the baseline they had to beat
+(docs/experiments/2026-12-21-lbc-first-pieces.md). None: no prior (LBC's plain heatmaps).
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from torch import nn
 from ..perception import GridSpec
 
 SPEED_SCALE_MPS = 10.0  # the speed channel is v / this
+STRAIGHT_PRIOR_SIGMA_M = 4.0  # the straight-on prior's width: a lane change is 3.5 m
 
 
 @dataclass(frozen=True)
@@ -30,6 +38,8 @@ class WaypointNetConfig:
     waypoints: int = 5
     channels: tuple[int, ...] = (32, 64, 96)  # encoder widths, each a stride-2 stage
     grid: GridSpec = GridSpec()
+    frame_dt_s: float = 0.5  # waypoint k is (k + 1) frame_dt_s ahead
+    prior_sigma_m: float | None = STRAIGHT_PRIOR_SIGMA_M
 
 
 def _stage(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -83,7 +93,19 @@ class WaypointNet(nn.Module):
         f = self.encoder(torch.cat([image, v.expand(b, 1, h, w)], 1))
         f = torch.cat([f, v.expand(b, 1, *f.shape[2:])], 1)
         logits = self.decoder(f)
+        if self.config.prior_sigma_m is not None:
+            logits = logits + self.straight_prior(speed_mps)
         return self.softargmax(logits), logits
 
+    def straight_prior(self, speed_mps: torch.Tensor) -> torch.Tensor:
+        """(B,) -> (B, W, h, w) log-prior: -d^2 / (2 sigma^2), d the distance of each heatmap cell
+        from straight on at the present speed at each waypoint's time."""
+        sm = self.softargmax
+        t = torch.arange(1, self.config.waypoints + 1, device=speed_mps.device) * self.config.frame_dt_s
+        ahead = speed_mps[:, None] * t  # (B, W) m along +x
+        dx2 = (sm.x[None, None, :] - ahead[..., None]) ** 2  # (B, W, h)
+        d2 = dx2[..., None] + (sm.y ** 2)[None, None, None, :]  # (B, W, h, w)
+        return -d2 / (2 * self.config.prior_sigma_m ** 2)
 
-__all__ = ["SPEED_SCALE_MPS", "SpatialSoftArgmax", "WaypointNet", "WaypointNetConfig"]
+
+__all__ = ["SPEED_SCALE_MPS", "STRAIGHT_PRIOR_SIGMA_M", "SpatialSoftArgmax", "WaypointNet", "WaypointNetConfig"]

@@ -41,6 +41,8 @@ def check_lbc_config(c: dict) -> None:
     need(len(m["channels"]) >= 2, "lbc.channels", m["channels"], "at least two encoder stages")
     for key in ("max_shift_m", "max_rotation_deg"):
         need(is_number(m[key]) and m[key] >= 0, f"lbc.{key}", m[key], "must be >= 0")
+    need(m["prior_sigma_m"] is None or (is_number(m["prior_sigma_m"]) and m["prior_sigma_m"] > 0), "lbc.prior_sigma_m",
+         m["prior_sigma_m"], "must be > 0 m, or null (no straight-on prior)")
     need(c["tau_i"] >= 3, "tau_i", c["tau_i"], "must be >= 3 (the teacher's view reaches 1 s back)")
     d = c["data"]
     need(not d["on_policy_data"] or m["supervision"] == "teacher", "data.on_policy_data", d["on_policy_data"],
@@ -63,7 +65,8 @@ def train_lbc(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
     module = LBCModule(role=m["role"], supervision=m["supervision"], waypoints=m["waypoints"],
                        frame_dt_s=c["frame_dt_s"], tau_i=c["tau_i"], grid_size_m=grid.size_m,
                        grid_resolution_m=grid.resolution_m, channels=tuple(m["channels"]), lr=m["lr"],
-                       max_shift_m=m["max_shift_m"], max_rotation_deg=m["max_rotation_deg"])
+                       max_shift_m=m["max_shift_m"], max_rotation_deg=m["max_rotation_deg"],
+                       prior_sigma_m=m["prior_sigma_m"])
     if m["init_from"] and c["ckpt_path"] is None:
         module.net.load_state_dict(LBCModule.load(m["init_from"]).net.state_dict())
         print(f"lbc: weights from {m['init_from']}", file=sys.stderr)
