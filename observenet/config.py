@@ -23,6 +23,8 @@ from .errors import ConfigError, fail, is_int, is_number
 from .data.windows import WINDOW  # the window's defaults
 from .model.hparams import ModelConfig  # the model schema, defined beside the model
 from .perception.grid import GridSpec
+from .wor.config import VALUES_BACKUP as _WORBackup, EgoFitConfig as _WOREgoFit  # the WOR defaults
+from .wor.config import PolicyConfig as _WORPolicy, TransitionSpec as _WORTransitions, ValuesConfig as _WORValues
 
 
 @dataclass
@@ -143,6 +145,10 @@ class EvaluateConfig:
     ckpt: Optional[str] = None  # a checkpoint or a shipped name; null: the default shipped model
     seeds: int = 20  # per scenario: first_seed, first_seed + 1, ...
     first_seed: int = 0
+    # scenario=town (suite=town): episodes per route, each repeat k = first_seed ... its own
+    # traffic seed (takes the place of seeds); null: seeds
+    repeats: Optional[int] = None
+    routes: Optional[List[str]] = None  # scenario=town: these routes of conf/town/routes.yaml (r00 ...); null: all
     out_dir: Optional[str] = None  # null: Hydra's run dir
     workers: int = 1  # episodes in parallel processes
     video: bool = False  # an MP4 per episode
@@ -157,6 +163,8 @@ class EvaluateConfig:
     temporal: Dict[str, Any] = field(default_factory=dict)  # TemporalConfig overrides (checked by EvalSpec)
     ckpt_lbc: Optional[str] = None  # LBC's student checkpoint (drivers lbc, lbc_pid); null: the shipped lbc_student
     ckpt_lbc_teacher: Optional[str] = None  # LBC's teacher checkpoint (lbc_teacher); null: the shipped lbc_teacher
+    ckpt_wor: Optional[str] = None  # World on Rails' policy checkpoint (wor); null: the shipped wor
+    wor_ego_params: Optional[str] = None  # wor_values' fitted ego_params.json (python -m observenet.wor.train); null: nominal eq. 2
     # ablation: the paper's ablation study from the shipped models, one out_dir/<model>/ per point
     # and out_dir/summary.md with Fig. 10; the study picks its own drivers and models
     study: Optional[str] = None
@@ -231,6 +239,112 @@ class LBCTrainConfig:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     frame_dt_s: float = WINDOW.frame_dt_s
     tau_i: int = WINDOW.tau_i  # the student's past frames (the teacher's view needs 3)
+    seed: int = 0
+    ckpt_path: Optional[str] = None  # "last": resume from <run_dir>/checkpoints/last.ckpt
+    run_dir: Optional[str] = None  # null: Hydra's output directory
+
+
+# -- World on Rails: python -m observenet.wor.train ----------------------------------------------
+
+@dataclass
+class WORTransitionsConfig:
+    """``observenet.wor.config.TransitionSpec``'s fields (it documents each; the defaults are its)."""
+
+    episodes: int = _WORTransitions.episodes
+    steps_per_episode: int = _WORTransitions.steps_per_episode
+    dt_s: float = _WORTransitions.dt_s
+    max_hold_steps: int = _WORTransitions.max_hold_steps
+    max_speed_mps: float = _WORTransitions.max_speed_mps
+    seed: int = _WORTransitions.seed
+
+
+@dataclass
+class WOREgoFitConfig:
+    """``observenet.wor.config.EgoFitConfig``'s fields (it documents each; the defaults are its)."""
+
+    rollout_steps: int = _WOREgoFit.rollout_steps
+    steps: int = _WOREgoFit.steps
+    lr: float = _WOREgoFit.lr
+    batch_size: Optional[int] = _WOREgoFit.batch_size
+    seed: int = _WOREgoFit.seed
+    frozen: List[str] = field(default_factory=lambda: list(_WOREgoFit.frozen))
+    speed_weight: float = _WOREgoFit.speed_weight
+    holdout_fraction: float = _WOREgoFit.holdout_fraction
+
+
+@dataclass
+class WORBackupConfig:
+    """``observenet.wor.config.BackupConfig``'s fields; the defaults are ``VALUES_BACKUP``: the
+    greedy driver's bins and actions (``DRIVER_BACKUP``) on 1.6 m cells."""
+
+    dt_s: float = _WORBackup.dt_s
+    discount: float = _WORBackup.discount
+    stride: int = _WORBackup.stride
+    rows: Optional[List[int]] = field(default_factory=lambda: None if _WORBackup.rows is None else list(_WORBackup.rows))
+    cols: Optional[List[int]] = field(default_factory=lambda: None if _WORBackup.cols is None else list(_WORBackup.cols))
+    n_speeds: int = _WORBackup.n_speeds
+    max_speed_mps: float = _WORBackup.max_speed_mps
+    n_headings: int = _WORBackup.n_headings
+    max_heading_rad: float = _WORBackup.max_heading_rad
+    n_steer: int = _WORBackup.n_steer
+    max_steer_cmd: float = _WORBackup.max_steer_cmd
+    target_speeds_mps: List[float] = field(default_factory=lambda: list(_WORBackup.target_speeds_mps))
+    lane_half_width_m: float = _WORBackup.lane_half_width_m
+    lane_weight: float = _WORBackup.lane_weight
+    n_body_circles: int = _WORBackup.n_body_circles
+    collision_margin_m: float = _WORBackup.collision_margin_m
+
+
+@dataclass
+class WORValuesConfig:
+    """``observenet.wor.config.ValuesConfig``'s fields (it documents each; the defaults are its)."""
+
+    steps: int = _WORValues.steps
+    train_samples: int = _WORValues.train_samples
+    val_samples: int = _WORValues.val_samples
+    seed: int = _WORValues.seed
+    shard_samples: int = _WORValues.shard_samples
+    ref_speed_mps: Optional[float] = _WORValues.ref_speed_mps
+    torch_threads: Optional[int] = _WORValues.torch_threads
+
+
+@dataclass
+class WORPolicyConfig:
+    """``observenet.wor.config.PolicyConfig``'s fields (it documents each; the defaults are its)."""
+
+    channels: List[int] = field(default_factory=lambda: list(_WORPolicy.channels))
+    hidden: int = _WORPolicy.hidden
+    lr: float = _WORPolicy.lr
+    temperature: float = _WORPolicy.temperature
+    brake_probability: float = _WORPolicy.brake_probability
+
+
+@dataclass
+class WORTrainConfig:
+    """``python -m observenet.wor.train``: a stage of World on Rails (``observenet.wor.training``)."""
+
+    # ego_model: random-action transitions and the ego model's fit; values: the backup's action
+    # values for dataset windows; policy: the distilled policy trained on them
+    stage: str = "ego_model"
+    transitions: WORTransitionsConfig = field(default_factory=WORTransitionsConfig)
+    fit: WOREgoFitConfig = field(default_factory=WOREgoFitConfig)
+    out_dir: Optional[str] = None  # ego_model's / values' output; null: $OBSERVENET_CACHE/wor/<stage>/<digest>
+    transitions_dir: Optional[str] = None  # null: $OBSERVENET_CACHE/wor/transitions/<digest of transitions>
+    progress_bar: bool = True
+    # values and policy: the dataset (format 2) and its windows
+    data: DataConfig = field(default_factory=DataConfig)
+    frame_dt_s: float = WINDOW.frame_dt_s  # the windows' frame spacing = the backup's step
+    tau_i: int = WINDOW.tau_i  # the policy's past lidar frames
+    backup: WORBackupConfig = field(default_factory=WORBackupConfig)
+    values: WORValuesConfig = field(default_factory=WORValuesConfig)
+    ego_params: Optional[str] = None  # values: a fitted ego_params.json (or its directory); null: nominal eq. 2
+    # policy: the values it distils (null: the values stage's cache of the same settings), the
+    # network, and its Lightning training in run_dir (ckpt_path=last resumes it)
+    values_dir: Optional[str] = None
+    policy: WORPolicyConfig = field(default_factory=WORPolicyConfig)
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(max_epochs=20, limit_train_batches=1.0,
+                                                                         limit_val_batches=1.0))
+    callbacks: CallbacksConfig = field(default_factory=CallbacksConfig)
     seed: int = 0
     ckpt_path: Optional[str] = None  # "last": resume from <run_dir>/checkpoints/last.ckpt
     run_dir: Optional[str] = None  # null: Hydra's output directory
@@ -476,6 +590,7 @@ def register_configs() -> None:
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
     cs.store(name="lbc_schema", node=LBCTrainConfig)
+    cs.store(name="wor_schema", node=WORTrainConfig)
 
 
 register_configs()

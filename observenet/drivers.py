@@ -157,6 +157,9 @@ class _ClosedLoopDriver:
     implements ``_tick(obs) -> (Command, TickDiagnostics)``."""
 
     needs_lidar = True
+    # The paper's drivers sense range only: the runner leaves ``Observation.signal`` (the town's
+    # lights and stop signs) None for them, so ObserveNet Control and DWA never see a signal.
+    reads_signals = False
 
     def __init__(self, name: str, *, grid: GridSpec = GridSpec(), perception: PerceptionConfig = PerceptionConfig(),
                  dwa: DWAConfig = DWAConfig(), nmpc: NMPCConfig = NMPCConfig(),

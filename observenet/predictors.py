@@ -200,24 +200,38 @@ class GroundTruthFuture(_Frames):
         t_now, pose = float(times[-1]), np.asarray(states[-1], np.float64)[[0, 1, 3]]
         ahead_s = self.frame_dt_s * np.arange(1, self.k + 1)
         taus = t_now + ahead_s
+        if not self.causal:
+            corners = scripted_footprints(self.scenario.traffic, t_now, taus)
+            out = np.stack([rasterise_footprints(c, pose, self.grid) for c in corners]).astype(np.float32)
+            return Prediction(out, None)
         corners = np.zeros((self.k, 0, 4, 2))  # (K, agents, 4, 2) world-frame footprints
         for agent in self.scenario.traffic:  # a handful of agents
             st = agent.vehicle.state()
             footprint = agent.vehicle.params.footprint
-            if self.causal:
-                if not rasterise_footprints(footprint(st.x_m, st.y_m, st.phi_rad)[None], pose, self.grid).any():
-                    continue  # out of view
-                pts = np.array([st.x_m, st.y_m]) + np.outer(st.v_mps * ahead_s, [np.cos(st.phi_rad), np.sin(st.phi_rad)])
-                heads = np.full(self.k, st.phi_rad)
-            else:
-                shift = agent.route.project(np.array([st.x_m, st.y_m])).s_m - float(agent.profile.distance(t_now))
-                pts = agent.planned_xy(taus, s0_m=shift)
-                heads = agent.route.heading_at(shift + agent.profile.distance(taus))
-            fp = np.stack([footprint(x, y, float(h)) for (x, y), h in zip(pts, heads)])
+            if not rasterise_footprints(footprint(st.x_m, st.y_m, st.phi_rad)[None], pose, self.grid).any():
+                continue  # out of view
+            pts = np.array([st.x_m, st.y_m]) + np.outer(st.v_mps * ahead_s, [np.cos(st.phi_rad), np.sin(st.phi_rad)])
+            fp = np.stack([footprint(x, y, st.phi_rad) for x, y in pts])
             corners = np.concatenate([corners, fp[:, None]], 1)
         out = np.stack([rasterise_footprints(c, pose, self.grid) for c in corners]).astype(np.float32)
         return Prediction(out, None)
 
 
+def scripted_footprints(traffic, t_now_s: float, times_s: np.ndarray) -> np.ndarray:
+    """(K, M, 4, 2) world-frame footprints of the M scripted ``traffic`` agents at the K
+    ``times_s``: each where its script puts it, shifted along its route so that it starts from
+    where it is at ``t_now_s`` (the oracle's ground truth, and World on Rails' logged future)."""
+    times_s = np.asarray(times_s, np.float64)
+    corners = np.zeros((len(times_s), 0, 4, 2))
+    for agent in traffic:  # a handful of agents
+        st = agent.vehicle.state()
+        shift = agent.route.project(np.array([st.x_m, st.y_m])).s_m - float(agent.profile.distance(t_now_s))
+        pts = agent.planned_xy(times_s, s0_m=shift)
+        heads = agent.route.heading_at(shift + agent.profile.distance(times_s))
+        fp = np.stack([agent.vehicle.params.footprint(x, y, float(h)) for (x, y), h in zip(pts, heads)])
+        corners = np.concatenate([corners, fp[:, None]], 1)
+    return corners
+
+
 __all__ = ["ConstantVelocity", "GroundTruthFuture", "NetworkPredictor", "Prediction", "Predictor", "Union",
-           "frames_for"]
+           "frames_for", "scripted_footprints"]

@@ -57,6 +57,8 @@ class DriverOptions:
     temporal: TemporalConfig | None = None
     ckpt_lbc: str | None = None  # LBC's student (lbc, lbc_pid); None: the shipped LBC_STUDENT
     ckpt_lbc_teacher: str | None = None  # LBC's teacher (lbc_teacher); None: the shipped LBC_TEACHER
+    wor_ego_params: str | None = None  # World on Rails' fitted ego_params.json (wor_values); None: nominal eq. 2
+    ckpt_wor: str | None = None  # World on Rails' distilled policy (wor); None: the shipped WOR_POLICY
 
 
 Factory = Callable[[Any, DriverOptions], "Driver"]
@@ -72,6 +74,9 @@ class DriverEntry:
     ablation: str | None = None  # the training ablation whose closed-loop driver this is
     plans_on_network_grids: bool = False  # plans on the network's predicted grids (not a next-state-only net's)
     own_model: str | None = None  # a model of another system: the DriverOptions key naming it (ckpt_lbc, ...)
+    # reads the traffic's scripted future (``TrafficAgent.planned_xy``), which the town's cars
+    # lack: such a driver cannot run in the town suite (``EvalSpec.check`` refuses it)
+    reads_traffic_plans: bool = False
 
 
 DRIVERS: dict[str, DriverEntry] = {}  # in registration order: the order of the CLI's choices and reports
@@ -79,7 +84,7 @@ DRIVERS: dict[str, DriverEntry] = {}  # in registration order: the order of the 
 
 def register(name: str, *, summary: str, needs_model: bool = False, takes_model_spec: bool = False,
              ablation: str | None = None, plans_on_network_grids: bool = False,
-             own_model: str | None = None) -> Callable[[Factory], Factory]:
+             own_model: str | None = None, reads_traffic_plans: bool = False) -> Callable[[Factory], Factory]:
     """Decorator: ``factory`` builds the driver ``name``."""
     def add(factory: Factory) -> Factory:
         if name in DRIVERS:
@@ -91,7 +96,7 @@ def register(name: str, *, summary: str, needs_model: bool = False, takes_model_
         if own_model is not None and (needs_model or takes_model_spec):
             raise ValueError(f"driver {name!r}: a model of its own excludes ObserveNet's")
         DRIVERS[name] = DriverEntry(name, factory, summary, needs_model, takes_model_spec, ablation,
-                                    plans_on_network_grids, own_model)
+                                    plans_on_network_grids, own_model, reads_traffic_plans)
         return factory
     return add
 
@@ -108,6 +113,11 @@ def needing_model() -> tuple[str, ...]:
 def taking_model_spec() -> tuple[str, ...]:
     """The drivers without weights of their own that take a checkpoint's horizon, history and grid."""
     return tuple(n for n, e in DRIVERS.items() if e.takes_model_spec)
+
+
+def reading_traffic_plans() -> tuple[str, ...]:
+    """The drivers that read the traffic's scripted future (not runnable in the town)."""
+    return tuple(n for n, e in DRIVERS.items() if e.reads_traffic_plans)
 
 
 def ablation_drivers() -> dict[str, str]:
@@ -230,12 +240,18 @@ def _oracle(causal: bool) -> Factory:
 
 register("oracle_cv", takes_model_spec=True, summary="the temporal planner on the traffic in view now (true "
          "bodies) carried on at constant velocity")(_oracle(causal=True))
-register("oracle", takes_model_spec=True, summary="the temporal planner on the scripted traffic's true future "
-         "grids (an upper bound)")(_oracle(causal=False))
+register("oracle", takes_model_spec=True, reads_traffic_plans=True, summary="the temporal planner on the "
+         "scripted traffic's true future grids (an upper bound)")(_oracle(causal=False))
 
 
 LBC_STUDENT, LBC_TEACHER = "lbc_student", "lbc_teacher"  # the shipped names the LBC drivers default to
-OWN_MODEL_DEFAULTS = {"ckpt_lbc": LBC_STUDENT, "ckpt_lbc_teacher": LBC_TEACHER}
+WOR_POLICY = "wor"  # the shipped name the wor driver defaults to
+OWN_MODEL_DEFAULTS = {"ckpt_lbc": LBC_STUDENT, "ckpt_lbc_teacher": LBC_TEACHER, "ckpt_wor": WOR_POLICY}
+# how to train each own model, for the error that finds none
+OWN_MODEL_TRAINING = {"ckpt_lbc": "python -m observenet.lbc.train lbc.role=student",
+                      "ckpt_lbc_teacher": "python -m observenet.lbc.train",
+                      "ckpt_wor": "python -m observenet.wor.train stage=ego_model, then stage=values and "
+                                  "stage=policy ego_params=<its out_dir> (docs/wor.md)"}
 
 
 def own_model_ckpt(key: str, given: str | None) -> str:
@@ -264,15 +280,38 @@ register("lbc_teacher", own_model="ckpt_lbc_teacher", summary="LBC's privileged 
          "true road and traffic (an upper bound, as the oracle)")(_lbc("teacher", "nmpc"))
 
 
+@register("wor_values", reads_traffic_plans=True,
+          summary="World on Rails' action values, the backup on the true road, route and the "
+          "traffic's scripted future each tick (the world on rails), acted on greedily (an upper bound)")
+def _wor_values(module, options: DriverOptions):
+    from .wor.driver import wor_values_driver
+    try:
+        return wor_values_driver(options.wor_ego_params)
+    except (FileNotFoundError, ValueError) as exc:
+        raise DriverError(f"wor_ego_params={options.wor_ego_params!r}: {exc}") from exc
+
+
+@register("wor", own_model="ckpt_wor", summary="World on Rails' distilled policy: a distribution over the "
+          "backup's actions from the lidar grid history and the route, driven by its expected steering and speed")
+def _wor(module, options: DriverOptions):
+    from .wor.driver import wor_driver
+    ckpt = own_model_ckpt("ckpt_wor", options.ckpt_wor)
+    try:
+        return wor_driver(ckpt, **_back_end(options))  # the NMPC tracks the warm-up's DWA
+    except (FileNotFoundError, ValueError) as exc:
+        raise DriverError(f"ckpt_wor={ckpt!r}: {exc}; train one with {OWN_MODEL_TRAINING['ckpt_wor']}") from exc
+
+
 @register("reference", summary="tracks the reference route at the reference speed, blind to the traffic")
 def _reference(module, options: DriverOptions):
     from sim_pybullet.runner import ReferenceDriver
     return ReferenceDriver()
 
 
-__all__ = ["DRIVERS", "DriverEntry", "DriverError", "DriverOptions", "LBC_STUDENT", "LBC_TEACHER", "own_model_ckpt",
+__all__ = ["DRIVERS", "DriverEntry", "DriverError", "DriverOptions", "LBC_STUDENT", "LBC_TEACHER", "OWN_MODEL_TRAINING",
+           "WOR_POLICY", "own_model_ckpt",
            "ablation_drivers", "build", "get",
-           "markdown_table", "names", "needing_model", "register", "taking_model_spec"]
+           "markdown_table", "names", "needing_model", "reading_traffic_plans", "register", "taking_model_spec"]
 
 
 if __name__ == "__main__":

@@ -114,24 +114,41 @@ class Polyline:
         y = np.interp(sc, self.s, self.points[:, 1]) + extra * np.sin(h)
         return x, y, h
 
-    def _closest(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For points xy (B, 2) (the polyline has a segment): each one's closest segment i (B,),
-        the fraction t (B,) along it and the closest point (B, 2), over all segments at once."""
-        a = self.points[:-1]
-        ab = self.segments
+    def _closest(self, xy: np.ndarray, first: int = 0,
+                 stop: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For points xy (B, 2) (the polyline has a segment): each one's closest segment i (B,)
+        among segments ``first:stop``, the fraction t (B,) along it and the closest point (B, 2),
+        over those segments at once."""
+        a = self.points[:-1][first:stop]
+        ab = self.segments[first:stop]
         t = np.clip(np.einsum("bij,ij->bi", xy[:, None, :] - a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
         closest = a + t[..., None] * ab  # (B, M, 2)
         d2 = np.sum((closest - xy[:, None, :]) ** 2, axis=2)
         i = np.argmin(d2, axis=1)
         rows = np.arange(len(xy))
-        return i, t[rows, i], closest[rows, i]
+        return i + first, t[rows, i], closest[rows, i]
 
     def project(self, xy: np.ndarray) -> Projection:
         """Closest point to ``xy`` (2,), searched over all segments at once."""
         xy = np.asarray(xy, dtype=float).reshape(2)
         if len(self.segments) == 0:  # one point: no direction, no side
             return Projection(0.0, float(np.hypot(*(xy - self.points[0]))), 0.0, 0.0)
-        i, t, closest = (x[0] for x in self._closest(xy[None]))
+        return self._projection(xy, *(x[0] for x in self._closest(xy[None])))
+
+    def project_near(self, xy: np.ndarray, s_m: float, behind_m: float = 5.0,
+                     ahead_m: float = 20.0) -> Projection:
+        """Closest point to ``xy`` (2,) among the segments within ``[s_m - behind_m, s_m +
+        ahead_m]`` of arc length: the projection of something that tracks its progress along a
+        polyline that passes the same place twice (a loop, a crossing), where the global
+        closest point may belong to the other pass."""
+        xy = np.asarray(xy, dtype=float).reshape(2)
+        if len(self.segments) == 0:
+            return self.project(xy)
+        first = min(len(self.segments) - 1, max(0, int(np.searchsorted(self.s, s_m - behind_m, side="right")) - 1))
+        stop = min(len(self.segments), max(first + 1, int(np.searchsorted(self.s, s_m + ahead_m, side="left"))))
+        return self._projection(xy, *(x[0] for x in self._closest(xy[None], first, stop)))
+
+    def _projection(self, xy: np.ndarray, i: int, t: float, closest: np.ndarray) -> Projection:
         s = self.s[i] + t * (self.s[i + 1] - self.s[i])
         h = self.heading[i]
         rel = xy - closest
@@ -190,3 +207,35 @@ class Route(Polyline):
         x = origin[0] + s_m * c - lateral_m * s
         y = origin[1] + s_m * s + lateral_m * c
         return cls(np.stack([x, y], 1))
+
+
+class PolylineBundle:
+    """K polylines evaluated together, one arc length (or a row of them) per polyline, with
+    one ``np.interp`` for all: the polylines are laid end to end on one arc-length axis, each
+    shifted past the previous one's end, and queries are clamped to their own polyline.
+
+    lengths_m: (K,) each polyline's length.
+    """
+
+    def __init__(self, polylines: list[Polyline]):
+        if not polylines:
+            raise ValueError("PolylineBundle needs at least one polyline")
+        self.lengths_m = np.array([pl.length_m for pl in polylines])
+        self.offsets_m = np.concatenate([[0.0], np.cumsum(self.lengths_m[:-1] + 1.0)])  # 1 m apart
+        self._s = np.concatenate([pl.s + o for pl, o in zip(polylines, self.offsets_m)])
+        self._xy = np.concatenate([pl.points for pl in polylines])
+        self._heading = np.concatenate([pl.heading_unwrapped for pl in polylines])
+
+    def _global(self, s_m: np.ndarray) -> np.ndarray:
+        s_m = np.asarray(s_m, dtype=float)
+        shape = (len(self.lengths_m),) + (1,) * (s_m.ndim - 1)
+        return self.offsets_m.reshape(shape) + np.clip(s_m, 0.0, self.lengths_m.reshape(shape))
+
+    def point_at(self, s_m: np.ndarray) -> np.ndarray:
+        """s_m (K, ...) -> (K, ..., 2) points, each on its own polyline (clamped to its ends)."""
+        g = self._global(s_m)
+        return np.stack([np.interp(g, self._s, self._xy[:, 0]), np.interp(g, self._s, self._xy[:, 1])], -1)
+
+    def heading_at(self, s_m: np.ndarray) -> np.ndarray:
+        """s_m (K, ...) -> (K, ...) unwrapped headings, linearly interpolated."""
+        return np.interp(self._global(s_m), self._s, self._heading)

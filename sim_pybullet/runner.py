@@ -11,6 +11,7 @@ import numpy as np
 
 from .lidar import Lidar, LidarConfig, LidarScan
 from .route import Route
+from .signals import SignalAhead
 from .state import Command, EgoState
 from .traffic import LqrPathFollower
 
@@ -28,11 +29,17 @@ class Observation:
     route: Route  # reference route, world frame
     ref_speed_mps: float
     scan: LidarScan | None  # None unless the driver asks for lidar
+    # the next stop line on the route and its light or sign (``signals.SignalAhead``), in the
+    # town for drivers that declare ``reads_signals = True``; None for every other driver,
+    # elsewhere and after the last stop line
+    signal: SignalAhead | None = None
 
 
 @runtime_checkable
 class Driver(Protocol):
-    """Anything that turns observations into commands."""
+    """Anything that turns observations into commands. A driver that may use the town's lights
+    and stop signs says so with ``reads_signals = True``; without it ``Observation.signal`` is
+    None (the attribute is optional, so it is not a protocol member)."""
 
     name: str
     needs_lidar: bool
@@ -48,6 +55,7 @@ class ReferenceDriver:
 
     name = "reference"
     needs_lidar = False
+    reads_signals = False  # blind to lights and signs as to the traffic
 
     def __init__(self) -> None:
         self._follower: LqrPathFollower | None = None
@@ -65,8 +73,8 @@ class Contact:
 
     t_s: float
     body_id: int
-    name: str  # vehicle name, or the static box's kind
-    kind: str  # "vehicle" | "static"
+    name: str  # vehicle or pedestrian name, or the static box's kind
+    kind: str  # "vehicle" | "static" | "pedestrian"
     x_m: float  # a contact point on the ego, world frame
     y_m: float
 
@@ -101,8 +109,9 @@ class EpisodeLog:
     stage_s: dict[str, float] = field(default_factory=lambda: {"lidar": 0.0, "driver": 0.0,
                                                                  "traffic": 0.0, "physics": 0.0})
     completion: float = 0.0
-    end_reason: str = "running"  # route_completed | collision | timeout | error
+    end_reason: str = "running"  # route_completed | collision | timeout | error (| blocked | route_deviation: town)
     error: str | None = None
+    infractions: list = field(default_factory=list)  # the scenario monitor's events (infractions.Infraction)
 
     def arrays(self) -> dict[str, np.ndarray]:
         n, m = len(self.t_s), len(self.agent_names)
@@ -119,6 +128,10 @@ class EpisodeLog:
     @property
     def static_collisions(self) -> int:
         return sum(c.kind == "static" for c in self.contacts)
+
+    @property
+    def pedestrian_collisions(self) -> int:
+        return sum(c.kind == "pedestrian" for c in self.contacts)
 
     @property
     def min_gap_m(self) -> float:
@@ -138,11 +151,15 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
     episode with ``end_reason='error'`` and the message recorded."""
     world, ego = scenario.world, scenario.ego
     others = [a.vehicle for a in scenario.traffic]
-    names = {v.body_id: v.name for v in others}
-    static_kinds = dict(zip(world.static_ids, (b.kind for b in world.layout.boxes)))
+    # body id -> (name, contact kind): the traffic's vehicles, the layout's boxes, the actors' bodies
+    bodies = {b: (kind, "static") for b, kind in world.static_kinds.items()}
+    bodies.update({v.body_id: (v.name, "vehicle") for v in others})
+    for actor in scenario.actors:
+        bodies.update(actor.bodies())
     log = EpisodeLog(scenario.name, scenario.seed, driver.name, world.control_dt_s,
                      scenario.route.points.copy(), scenario.ref_speed_mps, scenario.safe_gap_m,
                      [v.name for v in others])
+    signals = scenario.signals if getattr(driver, "reads_signals", False) else None
     lidar = None
     if driver.needs_lidar or snapshot_times_s:
         lidar = Lidar(ego, lidar_config, rng=lidar_rng)
@@ -164,13 +181,16 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
                 snapshots.pop(0)
                 log.lidar_snapshots.append((t, scan.points_world()))
             obs = Observation(t, state, ego.steering_rad(), scenario.route, scenario.ref_speed_mps,
-                              scan if driver.needs_lidar else None)
+                              scan if driver.needs_lidar else None,
+                              None if signals is None else signals.ahead(t, state))
             t0 = time.perf_counter()
             command = driver.act(obs)
             t1 = time.perf_counter()
             log.tick_s.append(t1 - t0)
             log.stage_s["driver"] += t1 - t0
             ego.set_command(command)
+            for actor in scenario.actors:
+                actor.update(t)
             for agent in scenario.traffic:
                 agent.update(t)
             log.stage_s["traffic"] += time.perf_counter() - t1
@@ -186,10 +206,9 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
             log.gap_m.append(min((world.gap_m(ego.body_id, v.body_id) for v in others),
                                  default=float("inf")))
             now = world.contacts(ego.body_id)
-            for body in sorted(now.keys() - touching):
-                kind = "vehicle" if body in names else "static"
-                log.contacts.append(Contact(world.time_s, body, names.get(body, static_kinds.get(body, "?")),
-                                            kind, *now[body]))
+            started = [Contact(world.time_s, body, *bodies.get(body, ("?", "static")), *now[body])
+                       for body in sorted(now.keys() - touching)]
+            log.contacts.extend(started)
             touching = set(now)
             after = ego.state()
             s_now = scenario.route.project(np.array([after.x_m, after.y_m])).s_m
@@ -197,6 +216,12 @@ def run_episode(scenario: "Scenario", driver: Driver, *, lidar_config: LidarConf
             if log.contacts and scenario.stop_on_collision:
                 log.end_reason = "collision"
                 break
+            if scenario.monitor is not None:
+                ended = scenario.monitor.observe(world.time_s, after, started)
+                log.infractions = list(scenario.monitor.events)
+                if ended is not None:
+                    log.end_reason = ended
+                    break
             if s_now >= goal_s:
                 log.end_reason = "route_completed"
                 break

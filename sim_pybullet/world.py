@@ -9,6 +9,7 @@ from .state import EgoState
 from .vehicle import Vehicle, VehicleParams
 
 GROUND_FRICTION = 1.0
+MERGED_BOXES = 100  # boxes per compound body with merge_static
 
 
 class World:
@@ -21,7 +22,11 @@ class World:
     client: int = -1  # class default, so that close() works on a half-built World
 
     def __init__(self, layout: Layout, *, physics_dt_s: float = 1.0 / 240.0,
-                 control_dt_s: float = 0.1):
+                 control_dt_s: float = 0.1, merge_static: bool = False):
+        """merge_static: build the layout's boxes as compound bodies, one per kind and
+        ``MERGED_BOXES`` boxes, instead of one body per box. Bullet steps every body, static
+        ones too: the town's ~900 boxes cost ~8 ms per tick as bodies, 0.1 ms as compounds.
+        Contacts and lidar hits then name the compound (its kind in ``static_kinds``)."""
         if not (physics_dt_s > 0 and control_dt_s > 0):
             raise ValueError(f"control_dt_s={control_dt_s} and physics_dt_s={physics_dt_s} must be > 0")
         substeps = control_dt_s / physics_dt_s
@@ -41,13 +46,31 @@ class World:
         self.ground_id = p.createMultiBody(0, plane, physicsClientId=c)
         p.changeDynamics(self.ground_id, -1, lateralFriction=GROUND_FRICTION, physicsClientId=c)
         self.static_ids: list[int] = []
-        for box in layout.boxes:
-            shape = p.createCollisionShape(
-                p.GEOM_BOX, halfExtents=[box.length_m / 2, box.width_m / 2, box.height_m / 2],
-                physicsClientId=c)
-            self.static_ids.append(p.createMultiBody(
-                0, shape, basePosition=[box.x_m, box.y_m, box.height_m / 2],
-                baseOrientation=p.getQuaternionFromEuler([0, 0, box.yaw_rad]), physicsClientId=c))
+        self.static_kinds: dict[int, str] = {}  # static body id -> its boxes' kind
+        if merge_static:
+            for kind in dict.fromkeys(b.kind for b in layout.boxes):
+                boxes = [b for b in layout.boxes if b.kind == kind]
+                for k in range(0, len(boxes), MERGED_BOXES):
+                    part = boxes[k:k + MERGED_BOXES]
+                    shape = p.createCollisionShapeArray(
+                        [p.GEOM_BOX] * len(part),
+                        halfExtents=[[b.length_m / 2, b.width_m / 2, b.height_m / 2] for b in part],
+                        collisionFramePositions=[[b.x_m, b.y_m, b.height_m / 2] for b in part],
+                        collisionFrameOrientations=[p.getQuaternionFromEuler([0, 0, b.yaw_rad]) for b in part],
+                        physicsClientId=c)
+                    body = p.createMultiBody(0, shape, physicsClientId=c)
+                    self.static_ids.append(body)
+                    self.static_kinds[body] = kind
+        else:
+            for box in layout.boxes:
+                shape = p.createCollisionShape(
+                    p.GEOM_BOX, halfExtents=[box.length_m / 2, box.width_m / 2, box.height_m / 2],
+                    physicsClientId=c)
+                body = p.createMultiBody(
+                    0, shape, basePosition=[box.x_m, box.y_m, box.height_m / 2],
+                    baseOrientation=p.getQuaternionFromEuler([0, 0, box.yaw_rad]), physicsClientId=c)
+                self.static_ids.append(body)
+                self.static_kinds[body] = box.kind
         self.vehicles: list[Vehicle] = []
 
     def add_vehicle(self, state: EgoState, params: VehicleParams | None = None,

@@ -28,7 +28,10 @@ def compose_rollout(overrides: list[str], hydra_config: bool = False):
 
 
 def test_scenario_group_matches_the_scenarios():
-    assert sorted(p.stem for p in (CONF_DIR / "scenario").glob("*.yaml")) == sorted(OPTIONS)
+    # plus the town's routes, the evaluation's suite=town (docs/town.md), which rollouts refuse by name
+    assert sorted(p.stem for p in (CONF_DIR / "scenario").glob("*.yaml")) == sorted((*OPTIONS, "town"))
+    with pytest.raises(ConfigError, match=r"^scenario='town' \(scenario.name\) is unknown; valid scenarios: all, "):
+        validate(compose_rollout(["scenario=town"]), DRIVERS)
 
 
 def test_defaults():

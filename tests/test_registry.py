@@ -53,15 +53,32 @@ def lbc_checkpoints(tmp_path_factory) -> dict[str, str]:
     return out
 
 
-def test_every_registered_name_builds_its_driver(module, lbc_checkpoints):
+@pytest.fixture(scope="module")
+def wor_checkpoint(tmp_path_factory) -> str:
+    """An untrained World on Rails policy checkpoint, as Lightning writes it."""
+    import lightning as L
+
+    from observenet.wor.config import DRIVER_BACKUP
+    from observenet.wor.policy import WORPolicyModule
+
+    m = WORPolicyModule(actions=DRIVER_BACKUP.actions().tolist())
+    path = tmp_path_factory.mktemp("wor") / "policy.ckpt"
+    torch.save({"state_dict": m.state_dict(), "hyper_parameters": dict(m.hparams),
+                "pytorch-lightning_version": L.__version__}, path)
+    return str(path)
+
+
+def test_every_registered_name_builds_its_driver(module, lbc_checkpoints, wor_checkpoint):
     assert registry.names() == ("dwa", "observenet", "no_kalman", "observenet_union", "next_state_only",
-                                "const_vel", "oracle_cv", "oracle", "lbc", "lbc_pid", "lbc_teacher", "reference")
-    options = registry.DriverOptions(ckpt_lbc=lbc_checkpoints["student"], ckpt_lbc_teacher=lbc_checkpoints["teacher"])
+                                "const_vel", "oracle_cv", "oracle", "lbc", "lbc_pid", "lbc_teacher", "wor_values",
+                                "wor", "reference")
+    options = registry.DriverOptions(ckpt_lbc=lbc_checkpoints["student"], ckpt_lbc_teacher=lbc_checkpoints["teacher"],
+                                     ckpt_wor=wor_checkpoint)
     for name in registry.names():
         entry = registry.get(name)
         driver = registry.build(name, module if entry.needs_model else None, options)
         assert isinstance(driver, Driver) and driver.name == name, name
-        if name != "reference":  # the one that needs no lidar and films no diagnostics
+        if name not in ("wor_values", "reference"):  # the privileged ones: no lidar, no filmed diagnostics
             assert driver.needs_lidar and hasattr(driver, "act_with_diagnostics"), name
             assert driver.nmpc.config.max_solve_time_s is None, name  # DriverOptions().real_time is False
 
@@ -104,11 +121,12 @@ def test_the_evaluation_and_training_read_the_registry():
 
 def test_an_unknown_name_fails_listing_the_names():
     with pytest.raises(registry.DriverError) as err:
-        registry.build("wor")
-    assert str(err.value) == ("driver='wor' is unknown; valid drivers: dwa, observenet, no_kalman, observenet_union, "
-                              "next_state_only, const_vel, oracle_cv, oracle, lbc, lbc_pid, lbc_teacher, reference")
+        registry.build("wor_policy")
+    assert str(err.value) == ("driver='wor_policy' is unknown; valid drivers: dwa, observenet, no_kalman, "
+                              "observenet_union, next_state_only, const_vel, oracle_cv, oracle, lbc, lbc_pid, "
+                              "lbc_teacher, wor_values, wor, reference")
     with pytest.raises(EvalConfigError, match="valid drivers: dwa, observenet"):
-        closed_loop.make_driver("wor")
+        closed_loop.make_driver("wor_policy")
 
 
 def test_a_learned_driver_without_a_model_names_the_checkpoint():

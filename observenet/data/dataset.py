@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..dynamics import VehicleLimits
 from ..malloc import keep_freed_memory
 from ..perception import GridSpec, rasterise_route, warp_grids
 from ..perception.motion import constant_velocity
@@ -112,6 +113,28 @@ def split_episodes(refs: list[EpisodeRef], seed: int = 0,
     n_train = n - n_val - n_test
     idx = {"train": order[:n_train], "val": order[n_train:n_train + n_val], "test": order[n_train + n_val:]}
     return {k: [refs[i] for i in sorted(v)] for k, v in idx.items()}
+
+
+@dataclass(frozen=True)
+class LoggedScene:
+    """A window's logged world around its anchor (``WindowDataset.logged_scene``), world frame.
+
+    ego (4,) the ego's ``[x, y, v, phi]`` at the anchor; agents (F, M, 4) every other vehicle's
+    ``[x, y, v, phi]`` at the asked frames (NaN rows: no vehicle); body: their shared rectangle;
+    roads (R, 4, 2) the road outlines; route_xy_m (P, 2) the reference route; episode: the
+    episode's record in its shard's meta.json (scenario, seed, info, ...)."""
+
+    ego: np.ndarray
+    agents: np.ndarray
+    body: VehicleLimits
+    roads: np.ndarray
+    route_xy_m: np.ndarray
+    episode: dict
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(3,) the anchor's ``[x, y, phi]``."""
+        return self.ego[[0, 1, 3]]
 
 
 class WindowDataset(Dataset):
@@ -228,14 +251,24 @@ class WindowDataset(Dataset):
 
     def privileged(self, item: int) -> np.ndarray:
         """(5, H, W) uint8: window ``item``'s privileged bird's-eye view at its anchor."""
+        scene = self.logged_scene(item, [-back for back in VEHICLE_FRAMES_BACK])
+        return privileged_bev(scene.agents, scene.body, scene.roads, scene.route_xy_m, scene.pose, self.grid)
+
+    def logged_scene(self, item: int, frames: list[int] | np.ndarray) -> "LoggedScene":
+        """What the privileged layer logged around window ``item``'s anchor: the other vehicles'
+        states at ``frames`` (frame offsets of ``frame_dt_s`` from the anchor, within the window:
+        ``-(tau_i - 1) .. K``), the roads, the route and the episode (format-2 datasets)."""
         shard_i, t, ep = (int(v) for v in self.index[item])
+        frames = np.asarray(frames, np.int64)
+        if frames.size and (frames.min() < -(self.tau_i - 1) or frames.max() > self.k):
+            raise ValueError(f"frames {frames.tolist()} reach outside the window (-{self.tau_i - 1} .. {self.k})")
         shard = self._shard(shard_i)
         a, e = shard.arrays, shard.meta["episodes"][ep]
-        anchor = np.asarray(a["states"][t], np.float64)[[0, 1, 3]]
-        frames = [t - back * self.stride for back in VEHICLE_FRAMES_BACK]
         route = np.asarray(a["routes"][e["route_start"]:e["route_start"] + e["route_length"]], np.float64)
-        return privileged_bev(np.asarray(a["agents"][frames]), shard_body(shard.meta),
-                              np.asarray(e.get("roads", []), np.float64), route, anchor, self.grid)
+        return LoggedScene(ego=np.asarray(a["states"][t], np.float64),
+                           agents=np.asarray(a["agents"][t + frames * self.stride], np.float64),
+                           body=shard_body(shard.meta), roads=np.asarray(e.get("roads", []), np.float64).reshape(-1, 4, 2),
+                           route_xy_m=route, episode=dict(e))
 
     def compute(self, item: int) -> dict[str, torch.Tensor]:
         """Window ``item`` computed from the shards (what the window cache holds)."""
@@ -320,5 +353,5 @@ def open_splits(root: str | Path, *, grid: GridSpec, tau_i: int, horizon_s: floa
             for name, eps in splits.items()}
 
 
-__all__ = ["WindowDataset", "EpisodeRef", "frame_stride", "horizon_frames", "list_episodes", "open_splits", "prior_gap_ticks",
+__all__ = ["WindowDataset", "EpisodeRef", "LoggedScene", "frame_stride", "horizon_frames", "list_episodes", "open_splits", "prior_gap_ticks",
            "split_episodes", "to_frame", "shard_name"]

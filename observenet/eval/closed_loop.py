@@ -93,23 +93,35 @@ class EvalSpec:
     temporal: dict[str, Any] = field(default_factory=dict)
     ckpt_lbc: str | None = None  # LBC's student (lbc, lbc_pid); None: the shipped registry.LBC_STUDENT
     ckpt_lbc_teacher: str | None = None  # LBC's teacher (lbc_teacher); None: the shipped registry.LBC_TEACHER
+    ckpt_wor: str | None = None  # World on Rails' distilled policy (wor); None: the shipped registry.WOR_POLICY
+    wor_ego_params: str | None = None  # wor_values' fitted ego_params.json (or its directory); None: nominal eq. 2
     module: Any = None
 
     def check(self, *, need_model: bool = True) -> None:
         """Every value, before any episode; ``need_model=False`` skips the checkpoint check (the
         training callback checks its settings before the model exists)."""
         from sim_pybullet.scenarios import SCENARIOS
+        from sim_pybullet.scenarios import town
 
         def need(ok: bool, key: str, value, allowed: str) -> None:
             if not ok:
                 raise EvalConfigError(f"{key}={value!r}: {allowed}")
 
-        bad = [s for s in self.scenarios if s not in SCENARIOS]
+        routes = town.names()
+        bad = [s for s in self.scenarios if s not in SCENARIOS and s not in routes]
         need(bool(self.scenarios) and not bad, "scenario", list(self.scenarios),
-             f"choose 'all' or one of {', '.join(SCENARIOS)}")
+             f"choose 'all' or one of {', '.join(SCENARIOS)}; or 'town' (suite=town), or a town route "
+             f"{routes[0]} ... {routes[-1]} ({town.ROUTES_FILE})")
         bad = [d for d in self.drivers if d not in DRIVERS]
         need(bool(self.drivers) and not bad, "drivers", list(self.drivers), f"choose from {', '.join(DRIVERS)}")
         need(len(set(self.drivers)) == len(self.drivers), "drivers", list(self.drivers), "each driver once")
+        if any(is_town(s) for s in self.scenarios):
+            blind = [d for d in self.drivers if registry.DRIVERS[d].reads_traffic_plans]
+            need(not blind, "drivers", list(self.drivers),
+                 f"driver {blind[0] if blind else ''!r} cannot run in the town: it reads the traffic's scripted "
+                 f"future (planned_xy), which the town's cars lack; drop {', '.join(blind)} from the town suite")
+            need(not self.scenario_params, "scenario.params", self.scenario_params,
+                 "the town routes take no builder overrides (their town and routes are conf/town/routes.yaml's)")
         need(isinstance(self.seeds, int) and self.seeds >= 1, "seeds", self.seeds, "an integer >= 1")
         need(isinstance(self.first_seed, int) and self.first_seed >= 0, "first_seed", self.first_seed, "an integer >= 0")
         need(isinstance(self.workers, int) and self.workers >= 1, "workers", self.workers, "an integer >= 1")
@@ -160,7 +172,13 @@ class EvalSpec:
 
             need(Path(path).is_file() or (weights.looks_like_name(path) and path in weights.shipped()), key, path,
                  f"no such checkpoint or shipped model (shipped: {', '.join(weights.shipped())}; train one with "
-                 f"python -m observenet.lbc.train)")
+                 f"{registry.OWN_MODEL_TRAINING[key]})")
+        if self.wor_ego_params is not None:  # a bad file fails here, not as an error row in every episode
+            from observenet.wor.training import load_ego_params
+            try:
+                load_ego_params(self.wor_ego_params)
+            except (FileNotFoundError, ValueError) as exc:
+                raise EvalConfigError(f"wor_ego_params={self.wor_ego_params!r}: {exc}") from exc
 
 
 def with_default_model(spec: EvalSpec, log=print) -> EvalSpec:
@@ -216,7 +234,8 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
                 predict_precision: str = "32", predict_prior_flow: str | None = None,
                 predict_prior_gap_s: float | None = None,
                 predict_backend: str = "torch", temporal: dict[str, Any] | None = None,
-                ckpt_lbc: str | None = None, ckpt_lbc_teacher: str | None = None):
+                ckpt_lbc: str | None = None, ckpt_lbc_teacher: str | None = None, ckpt_wor: str | None = None,
+                wor_ego_params: str | None = None):
     """A fresh driver by registry name (``observenet.registry``); ``module`` is the trained
     ObserveNetModule (its grid, history and frame spacing set the drivers' own); ``real_time``,
     ``predict_precision``, ``predict_prior_flow``, ``predict_backend`` and ``temporal``: see
@@ -225,16 +244,30 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
                                      predict_precision=predict_precision, predict_prior_flow=predict_prior_flow,
                                      predict_prior_gap_s=predict_prior_gap_s, predict_backend=predict_backend,
                                      temporal=temporal_config(temporal) if temporal else None,
-                                     ckpt_lbc=ckpt_lbc, ckpt_lbc_teacher=ckpt_lbc_teacher)
+                                     ckpt_lbc=ckpt_lbc, ckpt_lbc_teacher=ckpt_lbc_teacher, ckpt_wor=ckpt_wor,
+                                     wor_ego_params=wor_ego_params)
     try:
         return registry.build(name, module, options)
     except registry.DriverError as exc:
         raise EvalConfigError(str(exc)) from exc
 
 
+def is_town(scenario: str) -> bool:
+    """Whether ``scenario`` names a town route (``town_r07``): ``sim_pybullet.scenarios.town.is_town``."""
+    from sim_pybullet.scenarios import town
+
+    return town.is_town(scenario)
+
+
 def _episode_seed_rng(scenario: str, seed: int) -> np.random.Generator:
     # The lidar noise depends on the episode, not on the driver or the worker: every driver
-    # sees the same noise stream for the same (scenario, seed).
+    # sees the same noise stream for the same (scenario, seed). A town route's stream is
+    # [seed, 30, the route's index in conf/town/routes.yaml, 7]; its traffic is
+    # scenarios.town.build(route, seed)'s, so repeat k of a route is (route, seed=first_seed + k).
+    if is_town(scenario):
+        from sim_pybullet.scenarios import town
+
+        return np.random.default_rng([seed, 30, town.names().index(scenario), 7])
     from sim_pybullet.scenarios import SCENARIOS
 
     return np.random.default_rng([seed, list(SCENARIOS).index(scenario), 7])
@@ -248,7 +281,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
     from sim_pybullet.lidar import LidarConfig
     from sim_pybullet.runner import run_episode
 
-    from .metrics import episode_metrics, series
+    from .metrics import episode_metrics, series, town_metrics
 
     out = Path(spec.out_dir)
     stem = episode_stem(scenario_name, driver_name, seed)
@@ -264,7 +297,8 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
                              predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow,
                              predict_prior_gap_s=spec.predict_prior_gap_s,
                              predict_backend=spec.predict_backend, temporal=spec.temporal,
-                             ckpt_lbc=spec.ckpt_lbc, ckpt_lbc_teacher=spec.ckpt_lbc_teacher)
+                             ckpt_lbc=spec.ckpt_lbc, ckpt_lbc_teacher=spec.ckpt_lbc_teacher, ckpt_wor=spec.ckpt_wor,
+                             wor_ego_params=spec.wor_ego_params)
         own = registry.DRIVERS[driver_name].own_model
         if own:
             row["model"] = registry.own_model_ckpt(own, getattr(spec, own))
@@ -276,7 +310,13 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
 
             (out / "videos").mkdir(parents=True, exist_ok=True)
             video = EpisodeVideo(driver, out / "videos" / f"{stem}.mp4", driver.grid)
-        with scenarios.build(scenario_name, seed, **spec.scenario_params) as sc:
+        if is_town(scenario_name):
+            from sim_pybullet.scenarios import town
+
+            built = town.build(scenario_name, seed)
+        else:
+            built = scenarios.build(scenario_name, seed, **spec.scenario_params)
+        with built as sc:
             try:
                 log = run_episode(sc, video or driver, lidar_config=lidar,
                                   lidar_rng=_episode_seed_rng(scenario_name, seed), max_ticks=spec.max_ticks)
@@ -287,6 +327,8 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         stats = driver.stats.summary() if hasattr(driver, "stats") else {}
         ticks = driver.stats.tick_series() if hasattr(driver, "stats") else {}
         row.update(episode_metrics(log, stats))
+        if sc.monitor is not None:  # the town's infractions and driving score
+            row.update(town_metrics(log))
         # the driver's own tick time: the runner's includes a video frame's rendering
         row.update({k: stats[k] for k in ("tick_ms_median", "tick_ms_p95") if k in stats})
         row.update(end_reason=log.end_reason, duration_s=round(log.duration_s, 2))
@@ -351,13 +393,19 @@ def evaluate(spec: EvalSpec, *, progress: bool = True,
     from tqdm import tqdm
 
     from . import report
-    from .metrics import METRIC_KEYS
+    from .metrics import METRIC_KEYS, TOWN_KEYS
 
     spec = with_default_model(spec, log=lambda msg: print(msg, file=sys.stderr))
     spec.check()
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    table = EpisodeCsv(out / "episodes.csv", columns=CSV_COLUMNS_LEAD + tuple(METRIC_KEYS) + CSV_COLUMNS_TAIL)
+    town_keys = TOWN_KEYS if any(is_town(s) for s in spec.scenarios) else ()
+    table = EpisodeCsv(out / "episodes.csv",
+                       columns=CSV_COLUMNS_LEAD + tuple(METRIC_KEYS) + town_keys + CSV_COLUMNS_TAIL)
+    missing = [k for k in town_keys if k not in table.columns]
+    if missing:  # an episodes.csv begun without the town's columns would drop them from every row
+        raise EvalConfigError(f"out_dir={str(out)!r}: {table.path.name} has no town column(s) {missing}; "
+                              f"use another out_dir for the town suite")
     wanted = _episodes(spec)
     todo = [e for e in wanted if e not in table.done]
     if len(todo) < len(wanted):
@@ -405,14 +453,39 @@ def _rss_line(rss0: float, rss1: float, rows: list[dict[str, Any]], workers: int
 
 
 def scenario_list(name_or_names: str | Sequence[str]) -> tuple[str, ...]:
-    """'all', one name, or a list of names -> the scenario names."""
+    """'all', 'town' (every route of conf/town/routes.yaml), one name, or a list of names ->
+    the scenario names."""
     from sim_pybullet.scenarios import SCENARIOS
 
     if isinstance(name_or_names, str):
-        return tuple(SCENARIOS) if name_or_names == "all" else (name_or_names,)
+        name_or_names = [name_or_names]
     names = list(name_or_names)
-    return tuple(SCENARIOS) if names == ["all"] else tuple(names)
+    if names == ["all"]:
+        return tuple(SCENARIOS)
+    if names == ["town"]:
+        from sim_pybullet.scenarios import town
+
+        return town.names()
+    return tuple(names)
+
+
+def town_routes(routes: Sequence[str] | None) -> tuple[str, ...]:
+    """The town scenarios of ``routes`` (route names of conf/town/routes.yaml, ``r00`` ...,
+    in the file's order); None: all of them. An unknown route fails naming it and the file."""
+    from sim_pybullet.scenarios import town
+
+    every = town.names()
+    if routes is None:
+        return every
+    wanted = [town.PREFIX + str(r) for r in routes]
+    bad = [r for r, w in zip(routes, wanted) if w not in every]
+    if bad or not wanted or len(set(wanted)) != len(wanted):
+        first, last = every[0][len(town.PREFIX):], every[-1][len(town.PREFIX):]
+        what = f"route {bad[0]!r} is not a route of {town.ROUTES_FILE}; choose" if bad else \
+            f"choose routes of {town.ROUTES_FILE}"
+        raise EvalConfigError(f"routes={list(routes)!r}: {what} from {first} ... {last}, each once")
+    return tuple(w for w in every if w in wanted)
 
 
 __all__ = ["DRIVERS", "EvalConfigError", "EvalSpec", "LEARNED_DRIVERS", "REFERENCE_DRIVERS", "evaluate", "make_driver",
-           "release_memory", "run_one", "scenario_list"]
+           "is_town", "release_memory", "run_one", "scenario_list", "town_routes"]

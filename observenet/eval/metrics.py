@@ -13,6 +13,8 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.polynomial import polynomial as P
 
+from sim_pybullet.infractions import KINDS as INFRACTION_KINDS
+from sim_pybullet.infractions import route_score
 from sim_pybullet.route import wrap_angle
 from sim_pybullet.runner import EpisodeLog
 from sim_pybullet.vehicle import VehicleParams
@@ -38,6 +40,10 @@ METRIC_KEYS = ("collisions", "static_collisions", "e_ct_m", "e_phi_rad", "e_head
 SERIES_KEYS = ("e_ct", "e_phi", "e_a", "e_delta")
 FALLBACK_KEYS = ("nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks")
 PASS_KEYS = ("passes_completed", "passes_aborted")  # the pass decision's (observenet.planning.overtake)
+# The town's columns (``town_metrics``): the infraction counts per kind of
+# ``sim_pybullet.infractions.KINDS``, the leaderboard's route completion R in [0, 1], the
+# infraction penalty P and the driving score R * P.
+TOWN_KEYS = INFRACTION_KINDS + ("route_completion", "infraction_penalty", "driving_score")
 
 # Projection works on (ticks x segments) arrays; blocks of ticks bound their memory (~16 MB per
 # (B, S, 2) array) for long episodes on long routes without a per-tick Python loop.
@@ -259,7 +265,15 @@ def episode_metrics(log: EpisodeLog, stats: Mapping[str, float] | None = None, *
     return {k: out[k] for k in METRIC_KEYS}
 
 
-__all__ = ["METRIC_KEYS", "SERIES_KEYS", "FALLBACK_KEYS", "PASS_KEYS", "DEFAULT_WHEELBASE_M",
+def town_metrics(log: EpisodeLog) -> dict[str, float | int]:
+    """Every key of ``TOWN_KEYS`` for one town episode: its events (``log.infractions``)
+    counted per kind and scored as the leaderboard scores a route (``infractions.route_score``)."""
+    score = route_score(float(log.completion), log.infractions)
+    return {**{k: int(score.counts[k]) for k in INFRACTION_KINDS}, "route_completion": score.completion,
+            "infraction_penalty": score.infraction_penalty, "driving_score": score.driving_score}
+
+
+__all__ = ["METRIC_KEYS", "SERIES_KEYS", "TOWN_KEYS", "town_metrics", "FALLBACK_KEYS", "PASS_KEYS", "DEFAULT_WHEELBASE_M",
            "DEFAULT_TTC_RADIUS_M", "DEFAULT_CENTRE_OFFSET_M", "project_polyline",
            "polynomial_cross_track", "series", "time_to_collision_s", "min_time_to_collision_s",
            "episode_metrics"]

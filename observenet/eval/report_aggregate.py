@@ -22,7 +22,8 @@ TICK_KEYS = ("tick_ms_median", "tick_ms_p95")  # aggregated as a median over epi
 DRIVER_ORDER = names()
 
 
-def _values(rows: Iterable[dict], key: str) -> list[float]:
+def finite_values(rows: Iterable[dict], key: str) -> list[float]:
+    """The numbers under ``key`` in ``rows``, leaving out None, text and NaN."""
     out = []
     for r in rows:
         v = r.get(key)
@@ -112,15 +113,15 @@ def aggregate(rows: Sequence[dict]) -> list[dict[str, Any]]:
         agg: dict[str, Any] = {"scenario": sc, "driver": dr, "episodes": len(grp),
                                "errors": len(grp) - len(ok), "valid": len(ok),
                                "seeds": _seed_text(r["seed"] for r in grp if isinstance(r.get("seed"), int))}
-        coll = _values(ok, "collisions")
+        coll = finite_values(ok, "collisions")
         agg["collisions"] = int(sum(coll))
         agg["episodes_with_collision"] = int(sum(1 for c in coll if c > 0))
         if "static_collisions" in metrics:  # an episodes.csv of an older version has no such column
-            agg["static_collisions"] = int(sum(_values(ok, "static_collisions")))
+            agg["static_collisions"] = int(sum(finite_values(ok, "static_collisions")))
         for key in metrics:
             if key in ("collisions", "static_collisions"):
                 continue
-            vals = _values(ok, key)
+            vals = finite_values(ok, key)
             if key in TICK_KEYS:
                 agg[key] = float(np.median(vals)) if vals else math.nan
                 continue
@@ -135,10 +136,10 @@ def aggregate(rows: Sequence[dict]) -> list[dict[str, Any]]:
             agg[f"{key}_mean"], agg[f"{key}_std"] = _mean_std(vals)
         fb = [k for k in FALLBACK_KEYS if k in metrics]
         if fb:
-            agg["fallbacks_total"] = int(sum(sum(_values(ok, k)) for k in fb))
+            agg["fallbacks_total"] = int(sum(sum(finite_values(ok, k)) for k in fb))
         for k in PASS_KEYS:
             if k in metrics:
-                agg[f"{k}_total"] = int(sum(_values(ok, k)))
+                agg[f"{k}_total"] = int(sum(finite_values(ok, k)))
         out.append(agg)
     return out
 

@@ -16,12 +16,16 @@ import re
 from pathlib import Path
 from typing import Any, Sequence
 
+from sim_pybullet.infractions import KINDS as INFRACTION_KINDS
+
 INT_COLUMNS = frozenset({"seed", "collisions", "static_collisions", "nmpc_fallbacks", "planner_fallbacks", "profile_fallbacks"})
+INT_COLUMNS = INT_COLUMNS | frozenset(INFRACTION_KINDS)  # the town's infraction counts
 BOOL_COLUMNS = frozenset({"route_completed"})
 STR_COLUMNS = frozenset({"scenario", "driver", "end_reason", "model", "video", "error", "job", "job_dir", "status",
                          "overrides", "ablation", "horizon", "weights", "seeds", "source"})
 FLOAT_COLUMNS = frozenset({"e_ct_m", "e_phi_rad", "e_heading_rad", "e_a_mps2", "e_delta_rad", "completion_pct",
-                           "min_gap_m", "min_ttc_s", "tick_ms_median", "tick_ms_p95", "duration_s", "wall_s"})
+                           "min_gap_m", "min_ttc_s", "tick_ms_median", "tick_ms_p95", "duration_s", "wall_s",
+                           "route_completion", "infraction_penalty", "driving_score"})
 META_COLUMNS = ("scenario", "seed", "driver", "end_reason", "model", "video", "error")
 
 

@@ -37,13 +37,15 @@ def outcome_counts(rows: Sequence[dict]) -> dict[tuple[str, str], dict[str, int]
 
 
 def plot_outcomes(dir: str | Path) -> Path:
-    """One panel per scenario, a stacked bar per driver: collided, timed out, completed.
-    Writes ``DIR/outcomes.png``."""
+    """One panel per scenario, a stacked bar per driver: collided, timed out, completed (the
+    six scenarios; the town's routes have fig9_town.png). Writes ``DIR/outcomes.png``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
     from matplotlib.figure import Figure  # noqa: PLC0415
 
+    from sim_pybullet.scenarios.town import is_town
+
     d = Path(dir)
-    counts = outcome_counts(read_episodes(d))
+    counts = outcome_counts([r for r in read_episodes(d) if not is_town(str(r.get("scenario") or ""))])
     if not counts:
         raise FileNotFoundError(f"no episodes without an error in {d / 'episodes.csv'}")
     scenarios = list(dict.fromkeys(s for s, _ in counts))

@@ -143,12 +143,22 @@ def results_markdown(agg: Sequence[dict]) -> str:
 
 
 def write_results(dir: str | Path) -> list[dict[str, Any]]:
-    """Aggregate ``DIR/episodes.csv``; write ``DIR/results.csv`` (every aggregate column) and
-    ``DIR/results.md`` (Table I layout). Returns the aggregate rows."""
+    """Aggregate ``DIR/episodes.csv``; write ``DIR/results.csv`` (every aggregate column, one row
+    per scenario or town route and driver) and ``DIR/results.md`` (Table I layout of the six
+    scenarios; the town suite's section of report_town when town routes ran). Returns the
+    aggregate rows."""
+    from sim_pybullet.scenarios.town import is_town
+
+    from .report_town import town_aggregate, town_markdown  # report_town formats with this module's numbers
+
     d = Path(dir)
-    agg = aggregate(read_episodes(d))
+    rows = read_episodes(d)
+    agg = aggregate(rows)
     write_csv(d / "results.csv", agg)
-    (d / "results.md").write_text(results_markdown(agg), encoding="utf-8")
+    town = town_aggregate(rows)
+    six = [a for a in agg if not is_town(a["scenario"])]
+    parts = ([results_markdown(six)] if six or not town else []) + ([town_markdown(town)] if town else [])
+    (d / "results.md").write_text("\n".join(parts), encoding="utf-8")
     return agg
 
 

@@ -31,6 +31,18 @@ from .system import LBCModule
 CONTROLS = ("nmpc", "pid")
 
 
+def student_input(history: _History, obs, grid: np.ndarray, spec) -> tuple[np.ndarray, float] | None:
+    """A student's input this tick (``observenet.lbc.system.student_image`` of the closed loop):
+    ``grid`` pushed into ``history``, then ((tau_i + 1, H, W) float32 the warped lidar history and
+    the route raster on ``spec``, the ego's speed), or None while the history fills."""
+    ego = obs.ego
+    memory = history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
+    if memory is None:
+        return None
+    grids, states, route = network_inputs(memory, obs.route.points, spec)
+    return np.concatenate([grids, route[None]]), float(states[-1, 2])
+
+
 class LBCDriver(_ClosedLoopDriver):
     """``module``'s waypoints each tick (a student, or with ``role="teacher"`` the teacher)."""
 
@@ -74,11 +86,7 @@ class LBCDriver(_ClosedLoopDriver):
             bev = privileged_bev(frames, self.body, self.roads, obs.route.points,
                                  (ego.x_m, ego.y_m, ego.phi_rad), self.grid)
             return bev.astype(np.float32), ego.v_mps
-        memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
-        if memory is None:
-            return None
-        grids, states, route = network_inputs(memory, obs.route.points, self.grid)
-        return np.concatenate([grids, route[None]]), float(states[-1, 2])
+        return student_input(self.history, obs, grid, self.grid)
 
     def waypoints(self, image: np.ndarray, speed_mps: float) -> np.ndarray:
         """(W, 2) ego-frame waypoints of one input."""
@@ -117,4 +125,4 @@ def lbc_driver(ckpt: str, *, role: str, control: str = "nmpc", **kwargs) -> LBCD
                                                                                else "lbc"), **kwargs)
 
 
-__all__ = ["CONTROLS", "LBCDriver", "lbc_driver"]
+__all__ = ["CONTROLS", "LBCDriver", "lbc_driver", "student_input"]

@@ -246,8 +246,8 @@ class ObserveNetModule(L.LightningModule):
             moving_sum = moving.flatten(1).sum(1)
             i = int(moving_sum.argmax())  # the window with the most moving cells: shows motion
             self._example = {k: v[i].detach().cpu() for k, v in batch.items()}
-            self._example["prob"] = prob[i].detach().cpu()
-            self._example["pred_states"] = out["_states"][i].detach().cpu()
+            self._example["prob"] = prob[i].detach().float().cpu()  # float32 for the plots under bf16-mixed
+            self._example["pred_states"] = out["_states"][i].detach().float().cpu()
 
     def on_test_epoch_end(self) -> None:
         self.prediction_metrics = result = {"steps_s": self.steps_s}

@@ -1,6 +1,7 @@
 """Shipped weights: ``<name>.pt`` (the module's ``state_dict``, float32) and ``<name>.json`` (its
 card) in this package's directory; ObserveNet's models, and the baselines' (a card with
-``"system": "lbc"`` builds an ``observenet.lbc.LBCModule``).
+``"system": "lbc"`` builds an ``observenet.lbc.LBCModule``, ``"system": "wor"`` an
+``observenet.wor.policy.WORPolicyModule``).
 
 Anything that takes a checkpoint path also takes a shipped name::
 
@@ -76,7 +77,7 @@ class Card:
     train_wall_s: float | None
     prediction_metrics: dict[str, Any] | None
     raw: dict[str, Any]
-    system: str = "observenet"  # which module the weights build: observenet | lbc (observenet.lbc)
+    system: str = "observenet"  # which module the weights build: observenet | lbc (observenet.lbc) | wor (observenet.wor)
 
     @property
     def horizon_s(self) -> float:
@@ -138,6 +139,8 @@ def load(name: str, map_location: str = "cpu"):
     sd = read_state_dict(pt)
     if card.system == "lbc":
         from ..lbc.system import LBCModule as cls
+    elif card.system == "wor":
+        from ..wor.policy import WORPolicyModule as cls
     else:
         cls = ObserveNetModule
     try:

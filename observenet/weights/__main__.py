@@ -18,6 +18,7 @@ import csv
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -85,6 +86,8 @@ def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None 
     info = _read_json(run_dir / "run_info.json") or {}
     if "role" in (ck.get("hyper_parameters") or {}):  # an LBC teacher or student (observenet.lbc)
         return _export_lbc(ck, Path(ckpt), run_dir, info, pt, card_path, out_dir, name)
+    if "actions" in (ck.get("hyper_parameters") or {}):  # a World on Rails policy (observenet.wor)
+        return _export_wor(ck, Path(ckpt), run_dir, info, pt, card_path, out_dir, name)
     module = ObserveNetModule.load_from_checkpoint(str(ckpt), map_location="cpu")
     metrics = _read_json(run_dir / "prediction_metrics.json")
     if metrics is None:
@@ -126,14 +129,37 @@ def _val_loss(ck: dict) -> float | None:
     return None
 
 
-def _logged_test_metrics(run_dir: Path) -> dict[str, float]:
-    """The last value of every ``test/`` column of the run's CSV logs (the training's test)."""
+def _logged_metrics(run_dir: Path, prefix: str) -> dict[str, float]:
+    """The last value of every ``<prefix>`` column of the run's CSV logs."""
     out: dict[str, float] = {}
     for path in sorted((run_dir / "logs").glob("version_*/metrics.csv")):
         with path.open(newline="") as f:
             for row in csv.DictReader(f):
-                out.update({k: float(v) for k, v in row.items() if k.startswith("test/") and v not in ("", None)})
+                out.update({k: float(v) for k, v in row.items() if k.startswith(prefix) and v not in ("", None)})
     return out
+
+
+def _logged_test_metrics(run_dir: Path) -> dict[str, float]:
+    """The last value of every ``test/`` column of the run's CSV logs (the training's test)."""
+    return _logged_metrics(run_dir, "test/")
+
+
+def _learned_card(system: str, module, ck: dict, ckpt: Path, run_dir: Path, info: dict, name: str,
+                  **training: Any) -> dict:
+    """The card fields a baseline's checkpoint shares (``system`` ``lbc`` or ``wor``): its
+    hyper-parameters, data, commit and the training's cost; ``training`` adds to its block."""
+    timing = _read_json(run_dir / "timing.json") or []
+    return {
+        "name": name, "format": CARD_FORMAT, "system": system,
+        "hparams": dict(module.hparams), "n_parameters": module.n_parameters,
+        "data_digest": info.get("data_digest"), "commit": info.get("commit"),
+        "train_wall_s": info.get("train_wall_s", sum(r.get("epoch_s", 0.0) for r in timing) or None),
+        "training": {"command": info.get("command"), "epochs": int(ck.get("epoch", -1)) + 1,
+                     "steps": int(ck.get("global_step", -1)), "val_loss": _val_loss(ck), "cpu": info.get("cpu"),
+                     "threads": info.get("threads"), "samples_per_s": [r.get("samples_per_s") for r in timing],
+                     **training, "checkpoint": str(ckpt)},
+        "screen": None,
+    }
 
 
 def _export_lbc(ck: dict, ckpt: Path, run_dir: Path, info: dict, pt: Path, card_path: Path, out_dir: Path,
@@ -144,19 +170,21 @@ def _export_lbc(ck: dict, ckpt: Path, run_dir: Path, info: dict, pt: Path, card_
     from ..lbc.system import LBCModule
 
     module = LBCModule.load(str(ckpt))
-    timing = _read_json(run_dir / "timing.json") or []
-    card = {
-        "name": name, "format": CARD_FORMAT, "system": "lbc",
-        "hparams": dict(module.hparams), "n_parameters": module.n_parameters,
-        "data_digest": info.get("data_digest"), "commit": info.get("commit"),
-        "train_wall_s": info.get("train_wall_s", sum(r.get("epoch_s", 0.0) for r in timing) or None),
-        "training": {"command": info.get("command"), "epochs": int(ck.get("epoch", -1)) + 1,
-                     "steps": int(ck.get("global_step", -1)), "val_loss": _val_loss(ck), "cpu": info.get("cpu"),
-                     "threads": info.get("threads"), "samples_per_s": [r.get("samples_per_s") for r in timing],
-                     "checkpoint": str(ckpt)},
-        "waypoint_metrics": _logged_test_metrics(run_dir),
-        "screen": None,
-    }
+    card = _learned_card("lbc", module, ck, ckpt, run_dir, info, name)
+    card["waypoint_metrics"] = _logged_test_metrics(run_dir)
+    return _write(module, card, pt, card_path, out_dir, name)
+
+
+def _export_wor(ck: dict, ckpt: Path, run_dir: Path, info: dict, pt: Path, card_path: Path, out_dir: Path,
+                name: str) -> tuple[Path, Path]:
+    """A World on Rails policy's weights and card: ``"system": "wor"``, the values it distilled
+    and the validation split's last logged metrics (KL, best-action agreement, regret)."""
+    from ..wor.policy import WORPolicyModule
+
+    module = WORPolicyModule.load(str(ckpt))
+    card = _learned_card("wor", module, ck, ckpt, run_dir, info, name, values=info.get("wor_values"),
+                         values_digest=info.get("wor_values_digest"))
+    card["policy_metrics"] = _logged_metrics(run_dir, "val/")
     return _write(module, card, pt, card_path, out_dir, name)
 
 

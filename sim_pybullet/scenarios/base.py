@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,15 @@ class Scenario:
     goal_margin_m: float = 5.0  # route completed within this of the route's end
     stop_on_collision: bool = True
     info: dict[str, float] = field(default_factory=dict)  # the seed's draws, for reports
+    # The town's extras (``scenarios.town``); the six scenarios have none:
+    # actors: updated every tick before the traffic (``update(t_s)``), naming their bodies for
+    #   the contacts (``bodies() -> {body_id: (name, contact kind)}``): pedestrians, the town cars' fleet;
+    # monitor: ``observe(t_s, ego_state, new_contacts) -> end reason | None`` after every step,
+    #   its ``events`` recorded in the log (``infractions.InfractionMonitor``);
+    # signals: ``ahead(t_s, ego_state)``, the observation's ``signal`` (``signals.RouteSignals``).
+    actors: tuple = ()
+    monitor: Any = None
+    signals: Any = None
 
     def close(self) -> None:
         self.world.close()
