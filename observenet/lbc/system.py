@@ -125,17 +125,8 @@ class LBCModule(L.LightningModule):
         """A trained LBCModule from its Lightning checkpoint or a shipped name (``lbc_student``,
         ``lbc_teacher``: ``observenet.weights``), in eval mode."""
         from .. import weights
-        from ..model.system import read_checkpoint
 
-        if weights.looks_like_name(path):
-            module = weights.load(str(path), map_location=map_location)
-            if not isinstance(module, cls):
-                raise ValueError(f"the shipped model {path} is not an LBC model")
-            return module
-        ckpt = read_checkpoint(path)  # names the file when it is missing or corrupt
-        if "role" not in ckpt.get("hyper_parameters", {}):
-            raise ValueError(f"{path} is not a checkpoint of LBCModule (no role among its hyper-parameters)")
-        return cls.load_from_checkpoint(str(path), map_location=map_location).eval()
+        return weights.load_system(cls, path, "role", "an LBC model", map_location)
 
 
 __all__ = ["LBCModule", "ROLES", "SUPERVISIONS", "student_image"]

@@ -128,6 +128,23 @@ def observenet_models() -> list[str]:
     return [n for n in shipped() if read_card(n).system == "observenet"]
 
 
+def load_system(cls, path: str, marker: str, what: str, map_location: str = "cpu"):
+    """A baseline's module (``LBCModule``, ``WORPolicyModule``: ``cls``) from a shipped name or a
+    Lightning checkpoint whose hyper-parameters hold ``marker``, in eval mode; ValueError naming
+    ``path`` when it is another system's (``what`` names this one in the message)."""
+    from ..model.system import read_checkpoint
+
+    if looks_like_name(path):
+        module = load(str(path), map_location=map_location)
+        if not isinstance(module, cls):
+            raise ValueError(f"the shipped model {path} is not {what}")
+        return module
+    ckpt = read_checkpoint(path)  # names the file when it is missing or corrupt
+    if marker not in ckpt.get("hyper_parameters", {}):
+        raise ValueError(f"{path} is not a checkpoint of {cls.__name__} (no {marker} among its hyper-parameters)")
+    return cls.load_from_checkpoint(str(path), map_location=map_location).eval()
+
+
 def load(name: str, map_location: str = "cpu"):
     """The module of a shipped model (``ObserveNetModule``, or ``LBCModule`` for an LBC card), in
     eval mode, after checking that its card agrees with its tensors (names, shapes, parameter

@@ -118,17 +118,8 @@ class WORPolicyModule(L.LightningModule):
     def load(cls, path: str, map_location: str = "cpu") -> "WORPolicyModule":
         """A trained policy from its Lightning checkpoint or a shipped name (``observenet.weights``), in eval mode."""
         from .. import weights
-        from ..model.system import read_checkpoint
 
-        if weights.looks_like_name(path):
-            module = weights.load(str(path), map_location=map_location)
-            if not isinstance(module, cls):
-                raise ValueError(f"the shipped model {path} is not a World on Rails policy")
-            return module
-        ckpt = read_checkpoint(path)  # names the file when it is missing or corrupt
-        if "actions" not in ckpt.get("hyper_parameters", {}):
-            raise ValueError(f"{path} is not a checkpoint of WORPolicyModule (no actions among its hyper-parameters)")
-        return cls.load_from_checkpoint(str(path), map_location=map_location).eval()
+        return weights.load_system(cls, path, "actions", "a World on Rails policy", map_location)
 
 
 def command(probs: np.ndarray, actions: np.ndarray, brake_probability: float) -> tuple[float, float, float]:
