@@ -57,6 +57,7 @@ from .malloc import keep_freed_memory as _keep_freed_memory
 from .dynamics import VehicleLimits
 from .memory import AugmentedMemory
 from .perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego, world_to_ego
+from .perception.grid import ego_to_world
 from .planning import DWAConfig, DWAPlanner, EKFConfig, AckermannEKF, ReferencePath, TemporalConfig, TemporalPlanner, Trajectory
 from .planning import overtake
 from .predictors import ConstantVelocity, GroundTruthFuture, NetworkPredictor, Prediction, Predictor, Union
@@ -234,9 +235,30 @@ class DWADriver(_ClosedLoopDriver):
         return self.track(obs, plan), TickDiagnostics(grid, path, candidates, plan, None, "dwa")
 
 
+@dataclass(frozen=True)
+class _WorldPlan:
+    """A tick's z_d in the world: times ``t_s`` (N,) absolute, positions ``xy`` (N, 2)."""
+
+    t_s: np.ndarray
+    xy: np.ndarray
+
+    @staticmethod
+    def of(plan: Trajectory, t_s: float, pose) -> "_WorldPlan":
+        return _WorldPlan(t_s + np.asarray(plan.t_s, np.float64), ego_to_world(plan.states[:, :2], pose))
+
+    def at(self, times_s: np.ndarray, pose) -> np.ndarray:
+        """(len(times_s), 2) the plan's positions at ``times_s`` in the ego frame at ``pose``,
+        linearly interpolated; NaN outside its span."""
+        x = np.interp(times_s, self.t_s, self.xy[:, 0], left=np.nan, right=np.nan)
+        y = np.interp(times_s, self.t_s, self.xy[:, 1], left=np.nan, right=np.nan)
+        return world_to_ego(np.stack([x, y], -1), pose)
+
+
 class _History:
     """The last ``(tau_i - 1) * stride + 1`` ticks; ``push`` refills an AugmentedMemory with
-    every ``stride``-th of them, the newest being the current tick."""
+    all of them, oldest first, so that it keeps every ``stride``-th as a frame (the newest being
+    the current tick) and the ticks before the newest frame for a short-gap motion prior
+    (``AugmentedMemory.recent_in``)."""
 
     def __init__(self, tau_i: int, frame_dt_s: float, tick_dt_s: float = 0.1):
         self.memory_ = AugmentedMemory(tau_i, frame_dt_s, tick_dt_s)
@@ -251,7 +273,7 @@ class _History:
         if len(self.ticks) < self.ticks.maxlen:
             return None
         self.memory_.reset()
-        for t, g, s in list(self.ticks)[::self.stride]:
+        for t, g, s in self.ticks:
             self.memory_.push(t, g, s)
         return self.memory_
 
@@ -338,10 +360,12 @@ class TemporalDriver(_PredictingDriver):
         self.ekf = AckermannEKF(ekf, self.limits)
         self.profiler = SpeedProfiler(profile, self.limits)
         self.pass_state = overtake.PassState()
+        self.previous_plan: _WorldPlan | None = None  # the last tick's z_d, for consistency_weight_per_m
 
     def reset(self, scenario) -> None:
         super().reset(scenario)
         self.pass_state = overtake.PassState()
+        self.previous_plan = None
 
     def _idle_pass_phase(self) -> str:
         return self.pass_state.phase if self.temporal.config.overtake.enabled else ""
@@ -400,11 +424,17 @@ class TemporalDriver(_PredictingDriver):
         reference, target_speed, view = path, obs.ref_speed_mps, None
         if self.temporal.config.overtake.enabled:
             reference, target_speed, view = self._decide_pass(obs, path, past_grids, times - obs.t_s, pred_grids)
+        n_pred = 0 if pred_grids is None else len(pred_grids)
+        previous = None
+        if self.previous_plan is not None and self.temporal.config.consistency_weight_per_m > 0 and n_pred:
+            previous = self.previous_plan.at(obs.t_s + (np.arange(n_pred) + 1) * frame_dt_s, ego_pose(ego))
         with _Timer(self.stats, "temporal"):
             res = self.temporal.plan(pred_grids, reference, frame_dt_s, state=start, delta_rad=obs.steering_rad,
                                      past_grids=past_grids, past_states=past_states,
                                      past_times_s=times - obs.t_s, predicted_states=pred_states,
+                                     previous_xy=previous,
                                      target_speed_mps=target_speed, left_kerb_m=self._left_kerb_m())
+        self.previous_plan = _WorldPlan.of(res.desired, obs.t_s, ego_pose(ego))
         self.stats.counters["planner_fallbacks"] += int(res.n_fallback)
         candidates = res.steps[0].candidates if res.steps else None
         desired = res.desired

@@ -156,6 +156,36 @@ def test_the_prior_gap_reaches_predict_and_const_vel_takes_its_models():
     assert make_driver("const_vel", gap_model, predict_prior_gap_s=0.2).predictor.prior_gap_s == 0.2
 
 
+def test_the_closed_loop_memory_holds_the_ticks_between_frames_for_a_short_gap_prior():
+    """The driver's history refills its AugmentedMemory with every tick, so the frame 0.2 s
+    before the newest is there (recent_in) and a const_vel driver with prior_gap_s=0.2 takes
+    its flow over 0.2 s, not over the 0.5 s between frames: its prediction at the tick equals
+    motion_prior's with the gap (a memory of the frames alone has no recent_in, and the prior
+    falls back to the two newest frames without a word)."""
+    from observenet.drivers import _History
+    from observenet.memory import motion_prior
+    from observenet.perception import GridSpec
+
+    spec = GridSpec()
+    history = _History(tau_i=5, frame_dt_s=0.5)
+    for i in range(21):  # 0.0 .. 2.0 s standing still, a marker cell moving a row a tick
+        g = np.zeros(spec.shape, np.uint8)
+        g[10 + i, 20] = 1
+        memory = history.push(0.1 * i, g, np.zeros(4))
+    assert memory is not None and memory.ready
+    assert memory.frames()[2].tolist() == pytest.approx([0.0, 0.5, 1.0, 1.5, 2.0])
+    recent = memory.recent_in(2, spec)  # the tick at 1.8 s
+    assert recent is not None and np.argwhere(recent).tolist() == [[28, 20]]
+
+    driver = const_vel_driver(prior_gap_s=0.2, **UNTIMED)
+    _, _, ticks = drive(scenarios.build("opposite", 0), driver, 21)
+    held = driver.history.memory_
+    assert held.recent_in(2, driver.grid) is not None
+    frames = held.frames_in(spec=driver.grid)
+    np.testing.assert_array_equal(ticks[-1].prediction.grids,
+                                  motion_prior(held, frames, driver.predictor.k, "farneback", 0.2, driver.grid))
+
+
 @pytest.mark.parametrize("keep", [True, False])
 def test_observenet_driver_keeps_freed_memory_unless_told_not_to(monkeypatch, keep):
     import observenet.drivers as drivers

@@ -480,6 +480,51 @@ def test_predicted_states_decide_which_side_to_pass(side):
     assert np.all(side * res.frames[:, 1] > -0.1)  # never on the other side
 
 
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_the_previous_plan_holds_the_side_a_swerve_began_on(side):
+    """consistency_weight_per_m: with a car ahead and no predicted states, both sides are equally
+    good; the previous tick's plan (passing on ``side``) decides, and without the weight the
+    plan does not depend on it."""
+    from observenet.planning.temporal import TemporalConfig
+
+    obstacle = box(20.0, 0.0, 0.0)
+    seen = rasterise_footprints(obstacle[None], (0, 0, 0), SPEC)
+    predicted = np.stack([seen] * 10).astype(np.float32)
+    k = np.arange(1, 11)
+    previous = np.column_stack([5.0 * k, side * np.minimum(3.5, 3.5 * k / 3)])
+    plans = {}
+    for w in (0.0, 2.0):
+        planner = TemporalPlanner(TemporalConfig(consistency_weight_per_m=w), dwa=DWAPlanner(NO_ROAD))
+        plans[w] = [planner.plan(predicted, straight_path(), 0.5, state=10.0, delta_rad=0.0,
+                                 past_grids=np.stack([seen, seen]), previous_xy=prev)
+                    for prev in (previous, previous * [1, -1])]
+    a, b = plans[2.0]
+    assert not any(overlap(box_, obstacle) for box_ in ego_boxes(a.desired))
+    assert (side * a.frames[:, 1]).max() > 2.0 and np.all(side * a.frames[:, 1] > -0.1)
+    assert (-side * b.frames[:, 1]).max() > 2.0  # the mirrored previous plan: the other side
+    np.testing.assert_array_equal(plans[0.0][0].frames, plans[0.0][1].frames)
+    with pytest.raises(ValueError, match="previous_xy must be"):
+        TemporalPlanner(TemporalConfig(consistency_weight_per_m=1.0)).plan(
+            predicted, straight_path(), 0.5, state=10.0, past_grids=np.stack([seen, seen]), previous_xy=previous[:3])
+    with pytest.raises(ValueError, match="consistency_weight_per_m"):
+        TemporalConfig(consistency_weight_per_m=-1.0)
+
+
+def test_a_world_plan_is_read_back_in_the_ego_frame_of_a_later_tick():
+    """The driver keeps each tick's z_d in the world and reads it at the next tick's frame times
+    in that tick's ego frame: straight on at 10 m/s from (0, 0) heading +y, read 0.1 s later
+    from (0, 1) heading +y, is 5 m ahead at +0.5 s; NaN past the plan's end."""
+    from observenet.drivers import _WorldPlan
+
+    t = np.arange(0.0, 5.01, 0.1)
+    plan = Trajectory(t_s=t, states=np.column_stack([10.0 * t, np.zeros_like(t), np.full_like(t, 10.0),
+                                                     np.zeros_like(t)]))
+    world = _WorldPlan.of(plan, 2.0, (0.0, 0.0, math.pi / 2))
+    got = world.at(np.array([2.1 + 0.5, 2.1 + 4.9, 2.1 + 5.0]), (0.0, 1.0, math.pi / 2))
+    np.testing.assert_allclose(got[:2], [[5.0, 0.0], [49.0, 0.0]], atol=1e-9)
+    assert np.isnan(got[2]).all()
+
+
 def test_reachable_keeps_a_moving_car_and_the_border_and_nothing_else():
     from observenet.planning.temporal import reachable
 

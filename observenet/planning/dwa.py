@@ -23,7 +23,8 @@ left, metres):
 4. **Costs** (weights in ``DWAConfig``, natural units): mean distance to the reference path,
    distance of the end point to the local goal (``lookahead_m`` ahead along the path),
    clearance (obstacle proximity below ``clearance_scale_m``), speed preference (mean
-   ``|v - v_target|``), steering change and, for the temporal planner, an optional prior.
+   ``|v - v_target|``), steering change and, for the temporal planner, optional priors
+   (``StatePrior``: the predicted states, the previous tick's plan; their weighted costs add).
    The cheapest feasible sample wins. If none is feasible the fallback is braking at
    ``max_decel_mps2`` with the steering held; ``DWAResult.fallback`` flags it.
 """
@@ -423,7 +424,7 @@ class DWAPlanner:
 
     def plan_in_time(self, state, obstacle_distance: np.ndarray, frame_times_s, path_xy, *,
                      delta_rad: float = 0.0, t0_s: float = 0.0, target_speed_mps: float | None = None,
-                     prior: StatePrior | None = None, fallback: str = "brake",
+                     prior: StatePrior | tuple[StatePrior, ...] | None = None, fallback: str = "brake",
                      check_time_s: float | None = None, left_kerb_m: float | None = None) -> DWAResult:
         """Plan against a time-varying obstacle field (space-time checking).
 
@@ -448,7 +449,8 @@ class DWAPlanner:
                                left_kerb_m=None if left_kerb_m is None else [left_kerb_m])[0]
 
     def plan_batch(self, states, obstacle_distance: np.ndarray, frame_times_s, paths, *, delta_rad,
-                   t0_s: float = 0.0, target_speed_mps: float | None = None, prior: StatePrior | None = None,
+                   t0_s: float = 0.0, target_speed_mps: float | None = None,
+                   prior: StatePrior | tuple[StatePrior, ...] | None = None,
                    fallback: str = "brake", check_time_s: float | None = None,
                    left_kerb_m=None) -> list[DWAResult]:
         """``plan_in_time`` from B starts at once: ``states[b]`` with steering ``delta_rad[b]`` on
@@ -527,7 +529,7 @@ class DWAPlanner:
         weights = {"path": cfg.path_weight_per_m, "goal": cfg.goal_weight_per_m,
                    "speed": cfg.speed_weight_per_mps, "obstacle": cfg.obstacle_weight,
                    "steer": cfg.steer_change_weight_per_rad,
-                   "prior": prior.weight_per_m if prior is not None else 0.0}
+                   "prior": 1.0}  # the priors' term carries their own weights
         total = sum(weights[k] * terms[k] for k in terms)
         if check_time_s is not None:
             total = total + cfg.late_contact_cost * late
@@ -713,7 +715,7 @@ class DWAPlanner:
 
     def _cost_terms(self, starts: np.ndarray, counts: np.ndarray, delta0: np.ndarray, samples: np.ndarray,
                     states: np.ndarray, by_path: list, v_pref: float, min_clear: np.ndarray,
-                    t0_s: float, prior: StatePrior | None) -> tuple[dict, np.ndarray]:
+                    t0_s: float, prior: StatePrior | tuple[StatePrior, ...] | None) -> tuple[dict, np.ndarray]:
         """Each candidate's unweighted cost terms, (S,) each, and its signed path offsets at the
         path-cost steps (S, steps). The candidates come in groups of ``counts[b]``, from
         ``starts[b]``; ``by_path``: each distinct path with the indices of its starts; delta0
@@ -749,14 +751,14 @@ class DWAPlanner:
             "steer": np.abs(samples[:, 1] - delta0),
         }
         if prior is not None:
-            tp = np.asarray(prior.t_s, dtype=np.float64).reshape(-1)
-            xy = np.asarray(prior.xy, dtype=np.float64).reshape(-1, 2)
-            k = np.round((tp - t0_s) / cfg.dt_s)
-            use = (k >= 0) & (k <= n_t) & np.all(np.isfinite(xy), axis=1)
-            if use.any():
-                k = k[use].astype(np.int64)
-                d = np.hypot(states[:, k, 0] - xy[use, 0], states[:, k, 1] - xy[use, 1])
-                terms["prior"] = d.sum(axis=1) / d.shape[1]
-            else:
-                terms["prior"] = np.zeros(len(samples))
+            terms["prior"] = np.zeros(len(samples))
+            for one in (prior if isinstance(prior, tuple) else (prior,)):
+                tp = np.asarray(one.t_s, dtype=np.float64).reshape(-1)
+                xy = np.asarray(one.xy, dtype=np.float64).reshape(-1, 2)
+                k = np.round((tp - t0_s) / cfg.dt_s)
+                use = (k >= 0) & (k <= n_t) & np.all(np.isfinite(xy), axis=1)
+                if use.any():
+                    k = k[use].astype(np.int64)
+                    d = np.hypot(states[:, k, 0] - xy[use, 0], states[:, k, 1] - xy[use, 1])
+                    terms["prior"] = terms["prior"] + one.weight_per_m * d.sum(axis=1) / d.shape[1]
         return terms, lateral

@@ -68,6 +68,10 @@ class TemporalConfig:
     # Weight of ẑ, half the path's: in free space the route wins and ẑ decides between
     # near-equal options; obstacles are never traded against it (infeasible is discarded first).
     prior_weight_per_m: float = 0.5
+    # Weight of the previous tick's plan (``plan(previous_xy=)``), as a soft target of the same
+    # kind: a plan re-made every 0.1 s on predictions that flicker from tick to tick swerves left,
+    # then right, then brakes, and the car goes straight on between them. 0: off.
+    consistency_weight_per_m: float = 0.0
     # Nothing feasible: the candidate whose first contact comes latest ("latest"); the classic
     # held-steering stop ("brake") is often the earliest contact with an oncoming car.
     fallback: str = "latest"
@@ -105,6 +109,9 @@ class TemporalConfig:
             raise ValueError(f"TemporalConfig.static_min_frames must be an integer >= 1, got {self.static_min_frames!r}")
         if not (math.isfinite(self.prior_weight_per_m) and self.prior_weight_per_m >= 0):
             raise ValueError(f"TemporalConfig.prior_weight_per_m must be >= 0, got {self.prior_weight_per_m!r}")
+        if not (math.isfinite(self.consistency_weight_per_m) and self.consistency_weight_per_m >= 0):
+            raise ValueError(f"TemporalConfig.consistency_weight_per_m must be >= 0, got "
+                             f"{self.consistency_weight_per_m!r}")
         if self.fallback not in ("brake", "latest"):
             raise ValueError(f"TemporalConfig.fallback must be 'brake' or 'latest', got {self.fallback!r}")
         if self.step_check_s is not None and not (math.isfinite(self.step_check_s) and self.step_check_s > 0):
@@ -195,7 +202,7 @@ class TemporalPlanner:
     def plan(self, predicted_grids: np.ndarray, path_xy, frame_dt_s: float, *,
              state=None, delta_rad: float | None = None, past_grids: np.ndarray | None = None,
              past_states: np.ndarray | None = None, past_times_s=None,
-             predicted_states: np.ndarray | None = None,
+             predicted_states: np.ndarray | None = None, previous_xy: np.ndarray | None = None,
              target_speed_mps: float | None = None, left_kerb_m: float | None = None) -> TemporalResult:
         """Plan z_d^{<t+1 .. t+K>}.
 
@@ -210,6 +217,9 @@ class TemporalPlanner:
         past_states: (P, 4) the states at those frames, ego frame at t.
         past_times_s: (P,) their times (s, <= 0); default ``-(P-1-i) * frame_dt_s``.
         predicted_states: (K, 4) ẑ^{<t+k>} in the ego frame at t (NaN rows are ignored).
+        previous_xy: (K, 2) where the previous tick's plan puts the ego at ``k * frame_dt_s``, in
+          the ego frame at t (NaN rows: beyond that plan), a soft target weighted by
+          ``consistency_weight_per_m``.
         left_kerb_m: a left kerb (m left of ``path_xy``) closer than the DWA's ``road_left_m``:
           the pass decision's lane keeping (``planning.overtake``); the shifted paths a body on
           them would cross it from are not tried.
@@ -285,6 +295,11 @@ class TemporalPlanner:
         if zhat is not None and len(zhat) != n_pred:
             raise ValueError(f"predicted_states must be ({n_pred}, 4), got {zhat.shape}")
         prior_t = (np.arange(n_pred) + 1) * dt_f
+        prev = None
+        if previous_xy is not None and cfg.consistency_weight_per_m > 0:
+            prev = np.asarray(previous_xy, dtype=np.float64).reshape(-1, 2)
+            if len(prev) != n_pred:
+                raise ValueError(f"previous_xy must be ({n_pred}, 2), got {np.shape(previous_xy)}")
 
         # Eq. 7: step k from the state step k-1 reached, at time (k-1) dt_f.
         n_steps = max(n_pred, 1)
@@ -294,9 +309,12 @@ class TemporalPlanner:
         path_offset = {id(path): 0.0}  # each chain's path -> its shift (m, left)
 
         def plan_steps(k: int, zs: np.ndarray, deltas: np.ndarray, paths: list) -> list[DWAResult]:
-            prior = None
+            priors = []
             if zhat is not None and cfg.prior_weight_per_m > 0:  # ẑ^{<t+k..t+K>}
-                prior = StatePrior(prior_t[k:], zhat[k:, :2], cfg.prior_weight_per_m)
+                priors.append(StatePrior(prior_t[k:], zhat[k:, :2], cfg.prior_weight_per_m))
+            if prev is not None:  # the previous plan's z_d^{<t+k..t+K>}
+                priors.append(StatePrior(prior_t[k:], prev[k:], cfg.consistency_weight_per_m))
+            prior = tuple(priors) or None
             kerbs = None if left_kerb_m is None else [left_kerb_m - path_offset[id(p)] for p in paths]
             return dwa.plan_batch(zs, fields, times, paths, delta_rad=deltas, t0_s=k * dt_f,
                                   target_speed_mps=target_speed_mps, prior=prior, fallback=cfg.fallback,
