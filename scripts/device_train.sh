@@ -5,8 +5,8 @@
 # python-control. Nothing can be fetched there, and at most 64 MiB travel with the working tree.
 # pybullet's wheel alone is 103 MB and has no cp312 build, so the dataset cannot be generated
 # there. It is generated here and travels packed instead: the 90K dataset's bit-packed grids
-# compress 31 times (362 MB to 11.5 MB, 73 s). The pure-Python wheels travel too, and a stand-in pybullet module
-# lets the training import the scenario code without using it.
+# compress 31 times (362 MB to 11.5 MB, 73 s). The pure-Python wheels travel too, and a
+# stand-in pybullet module lets the training import the scenario code without using it.
 #
 #   bash scripts/device_train.sh pack [DATA_DIR]      # here, once: .carry/dataset.tar.zst + .carry/whl/
 #   run(command="bash scripts/device_train.sh train h2s_scratch h5s_gap02", carry=[".carry"], timeout_s=580)
