@@ -34,7 +34,9 @@ from ..model.system import CheckpointMismatch
 WEIGHTS_DIR = Path(__file__).resolve().parent
 DEFAULT_MODEL = "h5s"  # what drivers=[observenet] uses without ckpt=
 CARD_FORMAT = 1
-MAX_WEIGHTS_BYTES = 2 * 1024 * 1024
+# A shipped model stays small enough to commit: h20s, with its 40 per-frame branches (the paper's
+# one branch per future frame), takes 3.1 MiB as float32; the other study points 0.4-1.8 MiB.
+MAX_WEIGHTS_BYTES = 4 * 1024 * 1024
 
 
 class WeightsError(CheckpointMismatch):
