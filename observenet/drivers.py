@@ -424,17 +424,18 @@ class TemporalDriver(_PredictingDriver):
         reference, target_speed, view = path, obs.ref_speed_mps, None
         if self.temporal.config.overtake.enabled:
             reference, target_speed, view = self._decide_pass(obs, path, past_grids, times - obs.t_s, pred_grids)
-        n_pred = 0 if pred_grids is None else len(pred_grids)
+        consistent = self.temporal.config.consistency_weight_per_m > 0
         previous = None
-        if self.previous_plan is not None and self.temporal.config.consistency_weight_per_m > 0 and n_pred:
-            previous = self.previous_plan.at(obs.t_s + (np.arange(n_pred) + 1) * frame_dt_s, ego_pose(ego))
+        if consistent and self.previous_plan is not None and pred_grids is not None and len(pred_grids):
+            previous = self.previous_plan.at(obs.t_s + (np.arange(len(pred_grids)) + 1) * frame_dt_s, ego_pose(ego))
         with _Timer(self.stats, "temporal"):
             res = self.temporal.plan(pred_grids, reference, frame_dt_s, state=start, delta_rad=obs.steering_rad,
                                      past_grids=past_grids, past_states=past_states,
                                      past_times_s=times - obs.t_s, predicted_states=pred_states,
                                      previous_xy=previous,
                                      target_speed_mps=target_speed, left_kerb_m=self._left_kerb_m())
-        self.previous_plan = _WorldPlan.of(res.desired, obs.t_s, ego_pose(ego))
+        if consistent:  # kept only where the next tick reads it
+            self.previous_plan = _WorldPlan.of(res.desired, obs.t_s, ego_pose(ego))
         self.stats.counters["planner_fallbacks"] += int(res.n_fallback)
         candidates = res.steps[0].candidates if res.steps else None
         desired = res.desired
