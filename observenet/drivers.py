@@ -426,8 +426,9 @@ class TemporalDriver(_PredictingDriver):
             reference, target_speed, view = self._decide_pass(obs, path, past_grids, times - obs.t_s, pred_grids)
         consistent = self.temporal.config.consistency_weight_per_m > 0
         previous = None
-        if consistent and self.previous_plan is not None and pred_grids is not None and len(pred_grids):
-            previous = self.previous_plan.at(obs.t_s + (np.arange(len(pred_grids)) + 1) * frame_dt_s, ego_pose(ego))
+        n_pred = 0 if pred_grids is None else len(pred_grids)
+        if consistent and self.previous_plan is not None and n_pred:
+            previous = self.previous_plan.at(obs.t_s + (np.arange(n_pred) + 1) * frame_dt_s, ego_pose(ego))
         with _Timer(self.stats, "temporal"):
             res = self.temporal.plan(pred_grids, reference, frame_dt_s, state=start, delta_rad=obs.steering_rad,
                                      past_grids=past_grids, past_states=past_states,
