@@ -1,7 +1,8 @@
 """``python -m observenet.evaluate``: the closed-loop evaluation from the command line.
 
 Hydra stays here: ``main`` composes ``conf/evaluate.yaml`` and calls
-``observenet.eval.closed_loop.evaluate`` with a typed ``EvalSpec``.
+``observenet.eval.closed_loop.evaluate`` with a typed ``EvalSpec``. ``out_dir/run_info.json`` keeps
+the command, commit and CPU of each (re)start.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from . import config  # noqa: F401 - registers evaluate_schema
 from .eval.closed_loop import (EvalConfigError, EvalSpec, evaluate, is_town, scenario_list, town_routes,
                                with_default_model)
 from .eval.study import REFERENCE_DRIVERS, STUDIES, run_study
+from .provenance import RunInfo
 
 
 def spec_from_config(cfg) -> EvalSpec:
@@ -64,6 +66,7 @@ def main(cfg: DictConfig) -> None:
         else:
             spec = with_default_model(spec, log=log)
             spec.check()
+    RunInfo(spec.out_dir).start()  # the command and commit: `python -m observenet.weights screen` reads them
     if cfg.study is not None:
         run_study(spec, points, log=log)
     else:

@@ -29,6 +29,7 @@ from .errors import is_number, need
 from .model.network import ObserveNetConfig
 from .model.system import ObserveNetModule, check_training_args
 from .perception import GridSpec, PerceptionConfig
+from .provenance import RunInfo
 from .registry import DRIVERS, ablation_drivers
 
 # The closed-loop driver that stands for "observenet" under each ablation (``observenet.registry``).
@@ -320,35 +321,6 @@ def _resolve_ckpt(ckpt_path: str | None, ckpt_dir: Path) -> str | None:
     return ckpt_path
 
 
-def _git_commit() -> str | None:
-    """HEAD of the checkout this package runs from, ``-dirty`` when tracked files differ."""
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
-                              timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--"], cwd=root, timeout=10).returncode != 0
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return head + ("-dirty" if dirty else "")
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), with the core count torch sees."""
-    import platform
-
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{name}, {os.cpu_count()} cores"
-
-
 def _spec_digest(data_dir: str | Path) -> str | None:
     """The generation spec digest a dataset's ``spec.json`` records (None without one)."""
     try:
@@ -360,37 +332,6 @@ def _spec_digest(data_dir: str | Path) -> str | None:
 def _data_digest(datamodule) -> str:
     """The generation spec digest of the dataset the run reads (its ``spec.json`` when present)."""
     return _spec_digest(datamodule.data_dir) or datamodule.spec.digest()
-
-
-class RunInfo:
-    """``<run_dir>/run_info.json``: the command, commit, CPU, dataset digest and the fit's wall
-    time, summed over the run's (re)starts; ``python -m observenet.weights export`` reads it."""
-
-    def __init__(self, run_dir: Path):
-        self.path = run_dir / "run_info.json"
-        try:
-            self.data = json.loads(self.path.read_text()) if self.path.is_file() else {}
-        except (OSError, ValueError):
-            self.data = {}
-
-    def start(self, **fields) -> None:
-        import shlex
-
-        starts = self.data.setdefault("starts", [])
-        starts.append({"command": "python " + " ".join(shlex.quote(a) for a in sys.argv), "commit": _git_commit(),
-                       "cpu": cpu_model(), "threads": torch.get_num_threads(),
-                       "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **fields})
-        self.data.update({k: starts[0][k] for k in ("command", "commit")})  # the run's first start
-        self.data.update({k: starts[-1][k] for k in ("cpu", "threads")} | fields)
-        self.write()
-
-    def add_fit_wall(self, seconds: float) -> None:
-        self.data["train_wall_s"] = float(self.data.get("train_wall_s", 0.0)) + seconds
-        self.write()
-
-    def write(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.path.write_text(json.dumps(self.data, indent=1))
 
 
 def train(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:

@@ -25,7 +25,7 @@ SPEC = GenerationSpec(("overtake", "side_cutoff_left", "rear_passby"), n_samples
 
 def _digests(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and p.name != "spec.json"}
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name not in ("spec.json", "run_info.json")}
 
 
 @pytest.fixture(scope="module")
@@ -304,6 +304,10 @@ def test_launcher_fan_out_equals_one_process(dataset, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "sweep" / "0").is_dir() and (tmp_path / "sweep" / "1").is_dir()  # two jobs
     assert _digests(out) == _digests(dataset)
+    # the provenance a card copies: the job's command, as typed (the jobs may overwrite each other's start)
+    info = json.loads((out / "run_info.json").read_text())
+    assert info["command"].startswith("python -m observenet.data.generate") and "num_shards=2" in info["command"]
+    assert info["num_shards"] == 2 and info["commit"]
 
 
 def test_a_changed_scenario_changes_the_dataset_digest(monkeypatch):

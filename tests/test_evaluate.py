@@ -3,6 +3,7 @@ failures, worker processes, the command line and its errors, the training callba
 two-run local multirun with its summary."""
 
 import csv
+import json
 import math
 import os
 import subprocess
@@ -152,6 +153,8 @@ def test_the_command_line_writes_the_table_and_rejects_bad_input(tmp_path):
     r = run_cli("scenario=overtake", "drivers=[dwa]", "seeds=1", "max_ticks=10", f"out_dir={tmp_path}")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| overtake" in (tmp_path / "results.md").read_text()
+    info = json.loads((tmp_path / "run_info.json").read_text())  # what `observenet.weights screen` reads
+    assert info["command"] == f"python -m observenet.evaluate scenario=overtake 'drivers=[dwa]' seeds=1 max_ticks=10 out_dir={tmp_path}"
     # without ckpt ObserveNet drives the default shipped model; an unknown name lists the shipped ones
     r = run_cli("drivers=[observenet]", "ckpt=no_such_model", f"out_dir={tmp_path / 'b'}")
     assert r.returncode == 2 and "no shipped model named 'no_such_model'" in r.stderr and "h5s" in r.stderr

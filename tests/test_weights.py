@@ -199,6 +199,59 @@ def test_bad_names_and_files_fail_naming_the_file(run, tmp_weights):
     assert weights_main(["list"]) == 0
 
 
+def test_export_names_the_on_policy_data_and_the_shipped_model_it_started_from(run, tmp_weights, tmp_path):
+    """A DAgger round's card says, without hand edits, which command generated each on-policy
+    dataset, how many episodes it holds, and which shipped model drove it and was fine-tuned."""
+    ckpt, _ = run
+    export(ckpt, "round0", out_dir=tmp_weights)  # its card's training.checkpoint is ckpt
+    data = tmp_path / "onpolicy"
+    data.mkdir()
+    (data / "spec.json").write_text(json.dumps({"spec_digest": "c277086b102c", "driver": "observenet",
+                                                "ckpt": str(ckpt), "seed": 1}))
+    (data / "meta.json").write_text(json.dumps({"n_episodes": 37, "n_samples": 12000}))
+    (data / "run_info.json").write_text(json.dumps({"command": "python -m observenet.data.generate seed=1",
+                                                    "commit": "ffd0567"}))
+    run_dir = tmp_path / "round1"
+    shutil.copytree(Path(ckpt).parent.parent, run_dir)
+    info = json.loads((run_dir / "run_info.json").read_text())
+    info["on_policy_data"] = [{"data_dir": str(data), "digest": "c277086b102c"},
+                              {"data_dir": str(tmp_path / "gone"), "digest": "3d8929d8e871"}]
+    info["init_from"] = {"source": str(ckpt), "loaded": 25, "fresh": []}
+    (run_dir / "run_info.json").write_text(json.dumps(info))
+    _, card_path = export(run_dir / "checkpoints" / "model.ckpt", "round1", out_dir=tmp_weights)
+    card = json.loads(card_path.read_text())
+    first, gone = card["on_policy_data"]
+    assert first == {"data_dir": str(data), "digest": "c277086b102c", "command": "python -m observenet.data.generate seed=1",
+                     "commit": "ffd0567", "driver": "observenet", "ckpt": str(ckpt), "driven_by": "round0",
+                     "seed": 1, "episodes": 37}
+    assert gone == {"data_dir": str(tmp_path / "gone"), "digest": "3d8929d8e871"}  # no directory: as recorded
+    assert card["training"]["init_from"]["shipped_as"] == "round0"
+
+
+def test_screen_records_from_a_committed_csv_or_an_eval_dir_with_its_commit(run, tmp_weights, tmp_path, capsys):
+    ckpt, _ = run
+    export(ckpt, "scr", out_dir=tmp_weights)
+    csv_path = tmp_path / "ev" / "episodes.csv"
+    csv_path.parent.mkdir()
+    lines = ["scenario,seed,driver,completion_pct,tick_ms_p95,end_reason",
+             "overtake,0,observenet,40.0,50.0,collision", "overtake,1,observenet,100.0,70.0,route_completed",
+             "opposite,0,observenet,20.0,,timeout", "opposite,0,dwa,100.0,10.0,route_completed"]
+    csv_path.write_text("\n".join(lines) + "\n")
+    assert weights_main(["screen", "scr", str(csv_path), "--commit", "abc1234"]) == 0
+    screen = json.loads((tmp_weights / "scr.json").read_text())["screen"]
+    assert screen["commit"] == "abc1234" and screen["source"] == str(csv_path.resolve())
+    assert screen["scenarios"]["overtake"] == {"episodes": 2, "seeds": [0, 1], "collided": 1, "timeout": 0,
+                                               "completion_pct_mean": 70.0, "tick_ms_p95_max": 70.0}
+    assert screen["scenarios"]["opposite"]["timeout"] == 1 and screen["scenarios"]["opposite"]["tick_ms_p95_max"] is None
+    # an evaluation's directory: the commit is the one its run_info.json records, shortened
+    (csv_path.parent / "run_info.json").write_text(json.dumps({"commit": "ad394b8f00d" + "0" * 29}))
+    assert weights_main(["screen", "scr", str(csv_path.parent), "--driver", "dwa"]) == 0
+    screen = json.loads((tmp_weights / "scr.json").read_text())["screen"]
+    assert screen["commit"] == "ad394b8" and screen["driver"] == "dwa" and list(screen["scenarios"]) == ["opposite"]
+    assert weights_main(["screen", "scr", str(csv_path), "--driver", "lbc"]) == 2
+    assert "holds no episode of driver 'lbc'" in capsys.readouterr().err
+
+
 def test_init_from_loads_matching_tensors_and_leaves_the_rest_fresh(run, tmp_weights):
     ckpt, trained = run
     export(ckpt, "src", out_dir=tmp_weights)

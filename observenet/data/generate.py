@@ -46,6 +46,7 @@ from ..config import GenerateConfig, check_grid, check_keys  # importing registe
 from ..errors import is_int, is_number, need
 from .expert import ExpertDriver
 from ..perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego
+from ..provenance import RunInfo
 from .format import (ARRAYS, FORMAT_VERSION, DatasetError, EpisodeRecord, pack_grids, read_shard, shard_name,
                      write_shard)
 
@@ -490,6 +491,9 @@ def _main(cfg) -> dict[str, Any]:
     spec = spec_from_config(cfg)
     out = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(spec)
     summary = generate(spec, out, workers=cfg.workers, shard_index=cfg.shard_index, num_shards=cfg.num_shards)
+    # the command and commit of each job that ends: `python -m observenet.weights export` copies
+    # them into the card of a model trained on these data
+    RunInfo(out).start(shard_index=cfg.shard_index, num_shards=cfg.num_shards)
     summary.pop("timings")
     print(json.dumps(summary), file=sys.stderr)
     return summary

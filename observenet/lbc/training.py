@@ -19,8 +19,8 @@ import torch
 
 from ..config import LBCTrainConfig, check_grid, check_keys, check_on_policy, check_trainer
 from ..errors import is_number, need
-from ..training import (RunInfo, Throughput, _container, _data_digest, _generation_spec, _resolve_ckpt,
-                        run_checkpoints)
+from ..provenance import RunInfo
+from ..training import Throughput, _container, _data_digest, _generation_spec, _resolve_ckpt, run_checkpoints
 from .system import ROLES, SUPERVISIONS, LBCModule
 
 

@@ -2,13 +2,17 @@
 
   python -m observenet.weights list
   python -m observenet.weights export <run>/checkpoints/best-....ckpt --name h5s [--force]
-  python -m observenet.weights screen h5s <evaluate out_dir> [--driver observenet]
+  python -m observenet.weights screen h5s <evaluate out_dir | episodes.csv> [--driver observenet] [--commit C]
 
 ``export`` writes ``<name>.pt`` (the ``state_dict``, float32) and ``<name>.json`` (the card). It
 reads the run's ``prediction_metrics.json``, ``run_info.json`` and ``timing.json`` from the run
 directory (the checkpoint's grandparent); with no ``prediction_metrics.json`` there it computes
-the metrics on the test split of ``--data-dir`` (default: the run's dataset). ``screen`` records a
-closed-loop screen's per-scenario outcome (from its ``episodes.csv``) in a card.
+the metrics on the test split of ``--data-dir`` (default: the run's dataset). Each on-policy
+dataset the run read adds its generation command, driver, checkpoint and episode count (its
+``run_info.json``, ``spec.json`` and ``meta.json``), and a checkpoint that a shipped model was
+exported from is named by that model. ``screen`` records a closed-loop screen's per-scenario
+outcome in a card, from an evaluation's directory (its commit from its ``run_info.json``) or
+from an ``episodes.csv`` such as one committed under ``docs/experiments/`` (``--commit``).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from typing import Any
 
 import torch
 
+from ..provenance import read_run_info, short_commit
 from . import CARD_FORMAT, MAX_WEIGHTS_BYTES, WEIGHTS_DIR, WeightsError, paths, read_card, shipped
 
 
@@ -109,17 +114,50 @@ def export(ckpt: Path, name: str, *, force: bool = False, data_dir: Path | None 
                   "core": hp["core"], "prior_flow": hp["prior_flow"], "prior_gap_s": hp.get("prior_gap_s"),
                   "motion_prior": hp["motion_prior"]},
         "data_digest": info.get("data_digest"),
-        "on_policy_data": info.get("on_policy_data", []),  # datasets joined to its training and validation splits
+        "on_policy_data": _on_policy_provenance(info.get("on_policy_data", [])),  # joined to its train/val splits
         "commit": info.get("commit"),
         "train_wall_s": info.get("train_wall_s", sum(r.get("epoch_s", 0.0) for r in timing) or None),
         "training": {"command": info.get("command"), "epochs": int(ck.get("epoch", -1)) + 1,
                      "steps": int(ck.get("global_step", -1)), "val_loss": val_loss, "cpu": info.get("cpu"),
                      "threads": info.get("threads"), "samples_per_s": [r.get("samples_per_s") for r in timing],
-                     "init_from": info.get("init_from"), "checkpoint": str(ckpt)},
+                     "init_from": _init_provenance(info.get("init_from")), "checkpoint": str(ckpt)},
         "prediction_metrics": metrics,
         "screen": None,
     }
     return _write(module, card, pt, card_path, out_dir, name)
+
+
+def _shipped_name_of(ckpt: str | None) -> str | None:
+    """The shipped model that ``ckpt`` names or was exported from (its card's training checkpoint)."""
+    if not ckpt:
+        return None
+    for name in shipped():
+        if name == ckpt or (read_card(name).raw.get("training") or {}).get("checkpoint") == str(ckpt):
+            return name
+    return None
+
+
+def _init_provenance(init_from: dict | None) -> dict | None:
+    """The run's ``init_from`` record, with ``shipped_as`` where its source is a shipped model's."""
+    if not init_from:
+        return init_from
+    name = _shipped_name_of(init_from.get("source"))
+    return init_from | ({"shipped_as": name} if name else {})
+
+
+def _on_policy_provenance(entries: list[dict]) -> list[dict]:
+    """Each on-policy dataset's ``{data_dir, digest}`` with what made it, where its directory is
+    still there: the generation command and commit, the driver, its checkpoint (``driven_by``: the
+    shipped model exported from it), the seed and the episode count."""
+    out = []
+    for entry in entries:
+        root = Path(entry["data_dir"])
+        spec, meta, info = _read_json(root / "spec.json") or {}, _read_json(root / "meta.json") or {}, read_run_info(root)
+        found = {"command": info.get("command"), "commit": info.get("commit"), "driver": spec.get("driver"),
+                 "ckpt": spec.get("ckpt"), "driven_by": _shipped_name_of(spec.get("ckpt")),
+                 "seed": spec.get("seed"), "episodes": meta.get("n_episodes")}
+        out.append(entry | {k: v for k, v in found.items() if v is not None and k not in entry})
+    return out
 
 
 def _val_loss(ck: dict) -> float | None:
@@ -199,10 +237,11 @@ def _write(module, card: dict, pt: Path, card_path: Path, out_dir: Path, name: s
     return pt, card_path
 
 
-def screen_summary(out_dir: Path, driver: str) -> dict:
+def screen_summary(source: Path, driver: str) -> dict:
     """Per scenario: episodes, collided, timed out, route completion and ``tick_ms`` p95 of
-    ``driver`` in ``<out_dir>/episodes.csv``."""
-    path = Path(out_dir) / "episodes.csv"
+    ``driver`` in ``source``: an ``episodes.csv``, or an evaluation's directory holding one."""
+    source = Path(source)
+    path = source if source.suffix == ".csv" else source / "episodes.csv"
     if not path.is_file():
         raise WeightsError(f"{path} does not exist: run `python -m observenet.evaluate suite=screen ...` first")
     with path.open() as f:
@@ -225,13 +264,24 @@ def screen_summary(out_dir: Path, driver: str) -> dict:
                          "timeout": sum(r.get("end_reason") == "timeout" for r in mine),
                          "completion_pct_mean": sum(num(r, "completion_pct") for r in mine) / len(mine),
                          "tick_ms_p95_max": max(ticks) if ticks else None}
-    return {"driver": driver, "source": str(path), "scenarios": out}
+    return {"driver": driver, "source": _shown_path(path), "scenarios": out}
 
 
-def record_screen(name: str, out_dir: Path, driver: str = "observenet") -> dict:
+def _shown_path(path: Path) -> str:
+    """``path`` relative to the repository when it lies inside it (a committed CSV), else absolute."""
+    path, repo = path.resolve(), WEIGHTS_DIR.resolve().parents[1]
+    return str(path.relative_to(repo)) if path.is_relative_to(repo) else str(path)
+
+
+def record_screen(name: str, source: Path, driver: str = "observenet", commit: str | None = None) -> dict:
+    """Writes the screen of ``driver`` in ``source`` into the card of ``name``, with the commit the
+    evaluation ran at: ``commit``, else the one its directory's ``run_info.json`` records."""
     _, card_path = paths(name)
     card = json.loads(card_path.read_text())
-    card["screen"] = screen_summary(out_dir, driver)
+    source = Path(source)
+    screen = screen_summary(source, driver)
+    commit = commit or short_commit(read_run_info(source.parent if source.suffix == ".csv" else source).get("commit"))
+    card["screen"] = screen | {"commit": commit}
     card_path.write_text(json.dumps(card, indent=1) + "\n")
     return card["screen"]
 
@@ -248,8 +298,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--out-dir", type=Path, default=WEIGHTS_DIR)
     s = sub.add_parser("screen", help="record a closed-loop screen in a card")
     s.add_argument("name")
-    s.add_argument("eval_dir", type=Path)
+    s.add_argument("source", type=Path, help="an evaluation's out_dir, or an episodes.csv")
     s.add_argument("--driver", default="observenet")
+    s.add_argument("--commit", default=None, help="the commit the episodes ran at (default: the out_dir's run_info.json)")
     args = p.parse_args(argv)
     try:
         if args.cmd == "list":
@@ -258,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             pt, card = export(args.ckpt, args.name, force=args.force, data_dir=args.data_dir, out_dir=args.out_dir)
             print(f"wrote {pt} ({pt.stat().st_size / 1024:.0f} KiB) and {card}")
         else:
-            print(json.dumps(record_screen(args.name, args.eval_dir, args.driver), indent=1))
+            print(json.dumps(record_screen(args.name, args.source, args.driver, args.commit), indent=1))
     except (WeightsError, FileNotFoundError) as exc:
         print(f"observenet.weights: {exc}", file=sys.stderr)
         return 2

@@ -155,7 +155,8 @@ def run_policy(c: dict, run_dir: str | Path | None = None) -> dict[str, Any]:
 
     from ..config import check_grid, check_trainer
     from ..precision import training_precision
-    from ..training import RunInfo, Throughput, _resolve_ckpt, run_checkpoints
+    from ..provenance import RunInfo
+    from ..training import Throughput, _resolve_ckpt, run_checkpoints
     from .labels import load_values, open_windows, run_values
     from .policy import PolicyWindows, WORPolicyModule
 
