@@ -259,10 +259,12 @@ def test_voxel_and_octomap_backends_agree_on_a_real_sweep(sweep, tmp_path):
     g_v, g_o = vox.occupancy(pts), octo.occupancy(pts)
     assert g_v.sum() > 50
     np.testing.assert_array_equal(g_v, g_o)  # exactly: same voxel arithmetic, hits only
-    assert vox.last_tree is None and octo.last_tree is not None
+    with pytest.raises(ValueError, match="the voxel backend keeps no tree"):
+        vox.octree(pts)
+    tree = octo.octree(pts)
     kept = pts[filter_points(pts, CFG)]
     want = occupied_voxel_centres(kept, RES)
-    got = occupied_leaf_centres(octo.last_tree)
+    got = occupied_leaf_centres(tree)
     np.testing.assert_allclose(np.unique(np.round(got / RES - 0.5).astype(int), axis=0),
                                np.round(want / RES - 0.5).astype(int))
     # Ray casting from the sensor adds free space but, within one sweep, hits win: same voxels.
@@ -271,7 +273,7 @@ def test_voxel_and_octomap_backends_agree_on_a_real_sweep(sweep, tmp_path):
     np.testing.assert_allclose(np.sort(pack_keys(np.round(rays / RES - 0.5).astype(np.int64))),
                                pack_keys(np.round(want / RES - 0.5).astype(np.int64)))
     path = tmp_path / "sweep.bt"
-    octo.last_tree.writeBinary(str(path))
+    tree.writeBinary(str(path))
     assert path.stat().st_size > 100
 
 

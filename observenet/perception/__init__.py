@@ -36,9 +36,9 @@ OCTOMAP_MAX_KEY = 1 << 15  # OctoMap's 16-bit keys: +-32768 voxels around the or
 class Perception:
     """Lidar points in the ego frame -> (H, W) uint8 occupancy grid of ``grid``.
 
-    last_tree: with the octomap backend, the OcTree of the last call, in the ego frame at
-    that sweep, filtered points inserted as hits (``.writeBinary('x.bt')`` saves it; note that OctoMap's writeBinary converts the tree to maximum likelihood and
-    prunes it first); None with the voxel backend.
+    ``octree(points_ego)`` gives, with the octomap backend, the sweep's OcTree in the ego frame
+    (filtered points inserted as hits; ``.writeBinary('x.bt')`` saves it, converted to maximum
+    likelihood and pruned first, as OctoMap's writeBinary does).
     """
 
     def __init__(self, grid: GridSpec = GridSpec(), config: PerceptionConfig = PerceptionConfig()):
@@ -57,7 +57,6 @@ class Perception:
                              f"holds at most {limit} voxels either side of the ego")
         if config.backend == "octomap":
             require_pyoctomap()
-        self.last_tree = None
 
     def filter(self, points_ego: np.ndarray) -> np.ndarray:
         """Boolean mask (N,) of eqs. 3-5."""
@@ -67,9 +66,16 @@ class Perception:
         """(M, 3) centres of the occupied voxels of already filtered points, by the backend."""
         pts = np.asarray(points_filtered, dtype=np.float64).reshape(-1, 3)
         if self.config.backend == "octomap":
-            self.last_tree = build_octree(pts, self.voxel_m)
-            return occupied_leaf_centres(self.last_tree)
+            return occupied_leaf_centres(build_octree(pts, self.voxel_m))
         return occupied_voxel_centres(pts, self.voxel_m)
+
+    def octree(self, points_ego: np.ndarray):
+        """The OcTree of the filtered cloud of one sweep (octomap backend; ``ValueError`` with the
+        voxel backend, which keeps no tree): what ``AugmentedMemory.push(tree=)`` rings."""
+        if self.config.backend != "octomap":
+            raise ValueError("Perception.octree: the voxel backend keeps no tree; use PerceptionConfig(backend='octomap')")
+        pts = _points(points_ego)
+        return build_octree(pts[self.filter(pts)], self.voxel_m)
 
     def occupancy(self, points_ego: np.ndarray) -> np.ndarray:
         """(H, W) uint8 in {0, 1}: cells holding an occupied voxel of the filtered cloud."""
