@@ -93,7 +93,8 @@ def trace(scenario: str, seed: int, driver_name: str, *, ckpt: str | None = None
     module = None
     if registry.get(driver_name).needs_model or ckpt is not None:
         from ..model import ObserveNetModule
-        module = ObserveNetModule.load(ckpt or "h5s")
+        from ..weights import DEFAULT_MODEL
+        module = ObserveNetModule.load(ckpt or DEFAULT_MODEL)
     driver = make_driver(driver_name, module, temporal={"overtake": {"enabled": True}} if pass_on else None)
     rec = _Recorder(driver)
     lidar = LidarConfig(range_noise_std_m=lidar_noise_std_m, region=perception_ray_region(PerceptionConfig()))
@@ -163,7 +164,7 @@ def main(argv=None) -> dict:
     p.add_argument("--scenario", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--driver", default="observenet")
-    p.add_argument("--ckpt", default=None, help="a shipped name or a checkpoint (default: h5s for learned drivers)")
+    p.add_argument("--ckpt", default=None, help="a shipped name or a checkpoint (default: the default shipped model for learned drivers)")
     p.add_argument("--pass", dest="pass_on", action="store_true", help="the pass decision on")
     p.add_argument("--out", type=Path, default=Path("outputs/trace"))
     a = p.parse_args(argv)

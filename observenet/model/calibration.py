@@ -170,10 +170,11 @@ def plot(result: dict, path: Path, steps_shown_s=(1.0, 2.0, 3.0, 5.0)) -> Path:
 def main(argv=None) -> dict:
     from ..data.generate import cache_root
     from ..planning import TemporalConfig
+    from ..weights import DEFAULT_MODEL
     from .system import ObserveNetModule
 
     p = argparse.ArgumentParser(prog="python -m observenet.model.calibration", description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", default="h5s", help="a shipped name or a Lightning checkpoint (default h5s)")
+    p.add_argument("--model", default=DEFAULT_MODEL, help=f"a shipped name or a Lightning checkpoint (default {DEFAULT_MODEL})")
     p.add_argument("--data-dir", type=Path, default=None,
                    help="the dataset (default: $OBSERVENET_CACHE/datasets/<the model card's data digest>)")
     p.add_argument("--windows", type=int, default=400, help="windows drawn (default 400)")

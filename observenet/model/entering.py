@@ -265,10 +265,11 @@ def main(argv=None) -> dict:
     from ..data.dataset import open_splits
     from ..data.generate import cache_root
     from ..planning import TemporalConfig
+    from ..weights import DEFAULT_MODEL
     from .system import ObserveNetModule
 
     p = argparse.ArgumentParser(prog="python -m observenet.model.entering", description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", default="h5s", help="a shipped name or a Lightning checkpoint (default h5s)")
+    p.add_argument("--model", default=DEFAULT_MODEL, help=f"a shipped name or a Lightning checkpoint (default {DEFAULT_MODEL})")
     p.add_argument("--data-dir", type=Path, default=None,
                    help="a format-2 dataset (default: the dataset digest 'ccde223a5366' of the default config)")
     p.add_argument("--per-bin", type=int, default=150, help="vehicles drawn per age bin (default 150)")

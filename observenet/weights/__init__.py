@@ -32,7 +32,7 @@ import torch
 from ..model.system import CheckpointMismatch
 
 WEIGHTS_DIR = Path(__file__).resolve().parent
-DEFAULT_MODEL = "h5s"  # what drivers=[observenet] uses without ckpt=
+DEFAULT_MODEL = "h5s_dagger2"  # what drivers=[observenet] uses without ckpt= (chosen on the screen: README)
 CARD_FORMAT = 1
 # A shipped model stays small enough to commit: h20s, with its 40 per-frame branches (the paper's
 # one branch per future frame), takes 3.1 MiB as float32; the other study points 0.4-1.8 MiB.
