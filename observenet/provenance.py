@@ -94,9 +94,10 @@ class RunInfo:
         self.write()
 
     def write(self) -> None:
-        """Atomically: shard jobs of one dataset may start side by side."""
+        """Through ``run_info.json.<pid>.partial`` and a rename, as the dataset's own text files:
+        shard jobs of one dataset may end side by side, and a kill leaves no half-written file."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.partial")
         tmp.write_text(json.dumps(self.data, indent=1))
         os.replace(tmp, self.path)
 

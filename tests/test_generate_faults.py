@@ -27,8 +27,10 @@ TEXT_TMP = re.compile(r"\.\d+\.partial$")  # meta.json.<pid>.partial of a job ki
 
 
 def _digests(root: Path) -> dict[str, str]:
+    """The data's files: not a killed write's temporary, nor run_info.json (the commands that ran)."""
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and not TEXT_TMP.search(p.name)}
+            for p in sorted(root.rglob("*")) if p.is_file() and not TEXT_TMP.search(p.name)
+            and p.name != "run_info.json"}
 
 
 @pytest.fixture(scope="module")
