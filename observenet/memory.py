@@ -75,7 +75,7 @@ class AugmentedMemory:
         """Offer the tick at time ``t_s``; returns True when it was kept as a frame.
 
         grid: (H, W) occupancy (values cast to uint8); state: ``[x, y, v, phi]`` (an
-        ``EgoState`` works too); tree: optionally the frame's OcTree (``Perception.octree(points)``),
+        ``EgoState`` works too); tree: optionally the frame's OcTree (``Perception.occupancy_with_octree``),
         kept alongside (for ``save_trees``). Times must increase from push to push.
         """
         t = float(t_s)

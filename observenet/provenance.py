@@ -54,14 +54,13 @@ def command_line(argv: list[str] | None = None) -> str:
     import shlex
 
     argv = list(sys.argv if argv is None else argv)
-    head = argv[0] if argv else ""
-    path = Path(head).resolve() if head.endswith(".py") else None
-    if path is not None and path.is_relative_to(PACKAGE_ROOT):
+    if not argv:
+        return "python"
+    head, path = shlex.quote(argv[0]), Path(argv[0]).resolve()
+    if path.suffix == ".py" and path.is_relative_to(PACKAGE_ROOT):
         parts = path.relative_to(PACKAGE_ROOT.parent).with_suffix("").parts
-        if parts[-1] == "__main__":
-            parts = parts[:-1]
-        head = "-m " + ".".join(parts)
-    return " ".join(["python", head] + [shlex.quote(a) for a in argv[1:]]).replace("  ", " ").strip()
+        head = "-m " + ".".join(parts[:-1] if parts[-1] == "__main__" else parts)
+    return " ".join(["python", head] + [shlex.quote(a) for a in argv[1:]])
 
 
 def short_commit(commit: str | None) -> str | None:

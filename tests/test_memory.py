@@ -134,8 +134,9 @@ def test_trees_ring_and_save(tmp_path):
     rng = np.random.default_rng(0)
     for i in range(3):
         pts = np.c_[rng.uniform(5, 30, (50, 2)), np.full(50, 1.0)]
-        tree = per.octree(pts)
-        mem.push(0.1 * i, per.occupancy(pts), [i, 0, 0, 0], tree=tree)
+        grid, tree = per.occupancy_with_octree(pts)
+        np.testing.assert_array_equal(grid, per.occupancy(pts))
+        mem.push(0.1 * i, grid, [i, 0, 0, 0], tree=tree)
     assert len(mem.trees) == 2 and mem.trees[-1] is tree
     paths = mem.save_trees(str(tmp_path / "trees"))
     assert [p.rsplit("/", 1)[1] for p in paths] == ["frame_000.bt", "frame_001.bt"]

@@ -259,9 +259,10 @@ def test_voxel_and_octomap_backends_agree_on_a_real_sweep(sweep, tmp_path):
     g_v, g_o = vox.occupancy(pts), octo.occupancy(pts)
     assert g_v.sum() > 50
     np.testing.assert_array_equal(g_v, g_o)  # exactly: same voxel arithmetic, hits only
-    with pytest.raises(ValueError, match="the voxel backend keeps no tree"):
-        vox.octree(pts)
-    tree = octo.octree(pts)
+    with pytest.raises(ValueError, match="the voxel backend builds no tree"):
+        vox.occupancy_with_octree(pts)
+    g_t, tree = octo.occupancy_with_octree(pts)
+    np.testing.assert_array_equal(g_t, g_o)
     kept = pts[filter_points(pts, CFG)]
     want = occupied_voxel_centres(kept, RES)
     got = occupied_leaf_centres(tree)

@@ -36,8 +36,8 @@ OCTOMAP_MAX_KEY = 1 << 15  # OctoMap's 16-bit keys: +-32768 voxels around the or
 class Perception:
     """Lidar points in the ego frame -> (H, W) uint8 occupancy grid of ``grid``.
 
-    ``octree(points_ego)`` gives, with the octomap backend, the sweep's OcTree in the ego frame
-    (filtered points inserted as hits; ``.writeBinary('x.bt')`` saves it, converted to maximum
+    ``occupancy_with_octree(points_ego)`` gives, with the octomap backend, the grid and the sweep's
+    OcTree in the ego frame, built once (filtered points inserted as hits; ``.writeBinary('x.bt')`` saves it, converted to maximum
     likelihood and pruned first, as OctoMap's writeBinary does).
     """
 
@@ -69,13 +69,16 @@ class Perception:
             return occupied_leaf_centres(build_octree(pts, self.voxel_m))
         return occupied_voxel_centres(pts, self.voxel_m)
 
-    def octree(self, points_ego: np.ndarray):
-        """The OcTree of the filtered cloud of one sweep (octomap backend; ``ValueError`` with the
-        voxel backend, which keeps no tree): what ``AugmentedMemory.push(tree=)`` rings."""
+    def occupancy_with_octree(self, points_ego: np.ndarray):
+        """(``occupancy(points_ego)``, the OcTree it was read from): the tree is what
+        ``AugmentedMemory.push(tree=)`` rings. Octomap backend only (``ValueError`` with the voxel
+        backend, which builds no tree)."""
         if self.config.backend != "octomap":
-            raise ValueError("Perception.octree: the voxel backend keeps no tree; use PerceptionConfig(backend='octomap')")
+            raise ValueError("Perception.occupancy_with_octree: the voxel backend builds no tree; "
+                             "use PerceptionConfig(backend='octomap')")
         pts = _points(points_ego)
-        return build_octree(pts[self.filter(pts)], self.voxel_m)
+        tree = build_octree(pts[self.filter(pts)], self.voxel_m)
+        return rasterise_points(occupied_leaf_centres(tree)[:, :2], self.grid), tree
 
     def occupancy(self, points_ego: np.ndarray) -> np.ndarray:
         """(H, W) uint8 in {0, 1}: cells holding an occupied voxel of the filtered cloud."""

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from ..provenance import read_run_info, short_commit
+from ..provenance import PACKAGE_ROOT, read_run_info, short_commit
 from . import CARD_FORMAT, MAX_WEIGHTS_BYTES, WEIGHTS_DIR, WeightsError, paths, read_card, shipped
 
 
@@ -240,8 +240,7 @@ def _write(module, card: dict, pt: Path, card_path: Path, out_dir: Path, name: s
 def screen_summary(source: Path, driver: str) -> dict:
     """Per scenario: episodes, collided, timed out, route completion and ``tick_ms`` p95 of
     ``driver`` in ``source``: an ``episodes.csv``, or an evaluation's directory holding one."""
-    source = Path(source)
-    path = source if source.suffix == ".csv" else source / "episodes.csv"
+    path = _episodes_csv(source)
     if not path.is_file():
         raise WeightsError(f"{path} does not exist: run `python -m observenet.evaluate suite=screen ...` first")
     with path.open() as f:
@@ -267,9 +266,15 @@ def screen_summary(source: Path, driver: str) -> dict:
     return {"driver": driver, "source": _shown_path(path), "scenarios": out}
 
 
+def _episodes_csv(source: Path) -> Path:
+    """``source`` itself when it is a CSV file's path, else ``<source>/episodes.csv``."""
+    source = Path(source)
+    return source if source.suffix == ".csv" else source / "episodes.csv"
+
+
 def _shown_path(path: Path) -> str:
     """``path`` relative to the repository when it lies inside it (a committed CSV), else absolute."""
-    path, repo = path.resolve(), WEIGHTS_DIR.resolve().parents[1]
+    path, repo = path.resolve(), PACKAGE_ROOT.parent
     return str(path.relative_to(repo)) if path.is_relative_to(repo) else str(path)
 
 
@@ -278,9 +283,8 @@ def record_screen(name: str, source: Path, driver: str = "observenet", commit: s
     evaluation ran at: ``commit``, else the one its directory's ``run_info.json`` records."""
     _, card_path = paths(name)
     card = json.loads(card_path.read_text())
-    source = Path(source)
     screen = screen_summary(source, driver)
-    commit = commit or short_commit(read_run_info(source.parent if source.suffix == ".csv" else source).get("commit"))
+    commit = commit or short_commit(read_run_info(_episodes_csv(source).parent).get("commit"))
     card["screen"] = screen | {"commit": commit}
     card_path.write_text(json.dumps(card, indent=1) + "\n")
     return card["screen"]
