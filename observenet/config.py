@@ -161,6 +161,7 @@ class EvaluateConfig:
     predict_prior_gap_s: Optional[float] = None  # null: the checkpoint's prior gap (const_vel: its model's); 0.1-0.4 s (docs/model.md)
     predict_backend: str = "torch"  # onnxruntime: the forward by ONNX Runtime, about half its time (float32; docs/model.md)
     temporal: Dict[str, Any] = field(default_factory=dict)  # TemporalConfig overrides (checked by EvalSpec)
+    nmpc: Dict[str, Any] = field(default_factory=dict)  # NMPCConfig overrides for every driver (checked by EvalSpec)
     ckpt_lbc: Optional[str] = None  # LBC's student checkpoint (drivers lbc, lbc_pid); null: the shipped lbc_student
     ckpt_lbc_teacher: Optional[str] = None  # LBC's teacher checkpoint (lbc_teacher); null: the shipped lbc_teacher
     ckpt_wor: Optional[str] = None  # World on Rails' policy checkpoint (wor); null: the shipped wor

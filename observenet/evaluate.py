@@ -33,7 +33,7 @@ def spec_from_config(cfg) -> EvalSpec:
                     real_time=c["real_time"], predict_precision=c["predict_precision"],
                     predict_prior_flow=c["predict_prior_flow"], predict_prior_gap_s=c["predict_prior_gap_s"],
                     predict_backend=c["predict_backend"],
-                    temporal=dict(c.get("temporal") or {}), ckpt_lbc=c["ckpt_lbc"],
+                    temporal=dict(c.get("temporal") or {}), nmpc=dict(c.get("nmpc") or {}), ckpt_lbc=c["ckpt_lbc"],
                     ckpt_lbc_teacher=c["ckpt_lbc_teacher"], ckpt_wor=c["ckpt_wor"], wor_ego_params=c["wor_ego_params"])
 
 

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from sim_pybullet.runner import Driver
 
+    from .control import NMPCConfig
     from .planning import TemporalConfig
 
 DEFAULT_HORIZON_S = 5.0  # the weightless predictors' horizon without a checkpoint to take it from
@@ -46,6 +47,7 @@ class DriverOptions:
     module's, else ``DEFAULT_HORIZON_S``). predict_precision, predict_prior_flow,
     predict_prior_gap_s, predict_backend: ``NetworkPredictor``'s (``predict_prior_flow`` and
     ``predict_prior_gap_s`` also set ``const_vel``'s flow and gap). temporal: the temporal planner's settings (None: ``TemporalConfig()``).
+    nmpc: every driver's NMPC settings (None: ``NMPCConfig()``; its time bound per ``real_time``).
     """
 
     real_time: bool = False
@@ -55,6 +57,7 @@ class DriverOptions:
     predict_prior_gap_s: float | None = None
     predict_backend: str = "torch"
     temporal: TemporalConfig | None = None
+    nmpc: NMPCConfig | None = None
     ckpt_lbc: str | None = None  # LBC's student (lbc, lbc_pid); None: the shipped LBC_STUDENT
     ckpt_lbc_teacher: str | None = None  # LBC's teacher (lbc_teacher); None: the shipped LBC_TEACHER
     wor_ego_params: str | None = None  # World on Rails' fitted ego_params.json (wor_values); None: nominal eq. 2
@@ -153,11 +156,12 @@ def markdown_table() -> str:
 # -- what the factories share ----------------------------------------------------------------------
 
 def _back_end(options: DriverOptions) -> dict[str, Any]:
-    """The NMPC: bounded by iterations only unless ``real_time``."""
-    if options.real_time:
-        return {}
+    """The NMPC (``options.nmpc`` or the defaults): bounded by iterations only unless ``real_time``."""
+    from dataclasses import replace
+
     from .control import NMPCConfig
-    return {"nmpc": NMPCConfig(max_solve_time_s=None)}
+    config = options.nmpc or NMPCConfig()
+    return {"nmpc": config if options.real_time else replace(config, max_solve_time_s=None)}
 
 
 def _temporal(options: DriverOptions) -> dict[str, Any]:

@@ -138,7 +138,9 @@ VALUE_ROWS = [
     ("evaluate", ["lidar_noise_std_m=-1"], "lidar_noise_std_m", -1.0, "must be >= 0 m"),
     ("evaluate", ["+temporal.offset_slow_fraction=2"], "temporal.offset_slow_fraction", 2, "must lie in [0, 1]"),
     ("evaluate", ["+temporal.offset_slow=0.5"], "temporal.offset_slow", 0.5,
-     "not a TemporalConfig field; choose from alternatives, consistency_weight_per_m, fallback,"),
+     "not a field of TemporalConfig; choose from alternatives, consistency_weight_per_m, fallback,"),
+    ("evaluate", ["+nmpc.horizon_steps=1"], "nmpc.horizon_steps", 1, "must be an integer >= 2"),
+    ("evaluate", ["+nmpc.w_jerk=0.2"], "nmpc.w_jerk", 0.2, "not a field of NMPCConfig; choose from acceptable_tol,"),
     # python -m sim_pybullet.rollout
     ("rollout", ["scenario.name=nope"], "scenario", "nope", f"valid scenarios: all, {ALL_SCENARIOS}"),
     ("rollout", ["seeds=-4"], "seeds", -4, "an integer >= 1"),

@@ -230,6 +230,18 @@ def test_temporal_overrides_reach_every_planning_driver():
     assert closed_loop.make_driver("oracle").temporal.config == TemporalConfig()
 
 
+def test_nmpc_overrides_reach_every_driver_and_keep_the_time_bound_off_unless_real_time():
+    from observenet.control import NMPCConfig
+
+    for name in ("dwa", "oracle", "const_vel"):
+        driver = closed_loop.make_driver(name, nmpc={"w_jerk_per_mps3_2": 0.2, "w_steer_rate_per_radps2": 4.0})
+        assert driver.nmpc.config == NMPCConfig(w_jerk_per_mps3_2=0.2, w_steer_rate_per_radps2=4.0,
+                                                max_solve_time_s=None)
+    assert closed_loop.make_driver("dwa").nmpc.config == NMPCConfig(max_solve_time_s=None)
+    real = closed_loop.make_driver("dwa", real_time=True, nmpc={"horizon_steps": 10})
+    assert real.nmpc.config == NMPCConfig(horizon_steps=10)  # the 0.05 s bound of a car's controller
+
+
 # -- the ablation study without training: python -m observenet.evaluate study=ablation ----------
 
 def test_the_study_points_are_the_training_sweeps_and_name_their_models():

@@ -526,7 +526,7 @@ def test_a_world_plan_is_read_back_in_the_ego_frame_of_a_later_tick():
 
 
 def test_reachable_keeps_a_moving_car_and_the_border_and_nothing_else():
-    from observenet.planning.temporal import reachable
+    from observenet.planning.reach import reachable
 
     oldest = rasterise_footprints(box(30.0, 2.0, math.pi)[None], (0, 0, 0), SPEC) == 0  # free masks
     newest = rasterise_footprints(box(26.0, 2.0, math.pi)[None], (0, 0, 0), SPEC) == 0  # 2 m/s over 2 s

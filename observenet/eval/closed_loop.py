@@ -91,6 +91,9 @@ class EvalSpec:
     # TemporalConfig fields for every driver that plans with the temporal planner (all but dwa,
     # next_state_only and reference), e.g. {"offset_slow_fraction": 0.7}; {}: its defaults
     temporal: dict[str, Any] = field(default_factory=dict)
+    # NMPCConfig fields for every driver's NMPC (the same tracking controller behind all of
+    # them), e.g. {"w_jerk_per_mps3_2": 0.2}; {}: its defaults
+    nmpc: dict[str, Any] = field(default_factory=dict)
     ckpt_lbc: str | None = None  # LBC's student (lbc, lbc_pid); None: the shipped registry.LBC_STUDENT
     ckpt_lbc_teacher: str | None = None  # LBC's teacher (lbc_teacher); None: the shipped registry.LBC_TEACHER
     ckpt_wor: str | None = None  # World on Rails' distilled policy (wor); None: the shipped registry.WOR_POLICY
@@ -148,6 +151,7 @@ class EvalSpec:
                 need(False, "predict_prior_gap_s", self.predict_prior_gap_s,
                      "null (the checkpoint's) or a multiple of the 0.1 s tick shorter than the model's frame_dt_s")
         temporal_config(self.temporal)
+        nmpc_config(self.nmpc)
         learned = [d for d in self.drivers if d in LEARNED_DRIVERS]
         if learned and self.module is None and need_model:
             from .. import weights
@@ -196,24 +200,36 @@ def with_default_model(spec: EvalSpec, log=print) -> EvalSpec:
     return replace(spec, ckpt=weights.DEFAULT_MODEL)
 
 
-def temporal_config(overrides: dict[str, Any]):
-    """``TemporalConfig(**overrides)``, an unknown field or a bad value as an ``EvalConfigError``
-    naming ``temporal.<field>``."""
+def _config_from(cls, prefix: str, overrides: dict[str, Any]):
+    """``cls(**overrides)``, an unknown field or a bad value as an ``EvalConfigError`` naming
+    ``<prefix>.<field>``."""
     from dataclasses import fields
 
-    from observenet.planning import TemporalConfig
-
-    known = {f.name for f in fields(TemporalConfig)}
+    known = {f.name for f in fields(cls)}
     unknown = sorted(set(overrides) - known)
     if unknown:
-        raise EvalConfigError(f"temporal.{unknown[0]}={overrides[unknown[0]]!r}: not a TemporalConfig field; "
+        raise EvalConfigError(f"{prefix}.{unknown[0]}={overrides[unknown[0]]!r}: not a field of {cls.__name__}; "
                               f"choose from {', '.join(sorted(known))}")
     for key, value in overrides.items():  # one at a time, so that the message names the key
         try:
-            TemporalConfig(**{key: value})
+            cls(**{key: value})
         except (TypeError, ValueError) as exc:
-            raise EvalConfigError(f"temporal.{key}={value!r}: {exc}") from exc
-    return TemporalConfig(**overrides)
+            raise EvalConfigError(f"{prefix}.{key}={value!r}: {exc}") from exc
+    return cls(**overrides)
+
+
+def temporal_config(overrides: dict[str, Any]):
+    """``TemporalConfig(**overrides)``; a bad key or value fails naming ``temporal.<field>``."""
+    from observenet.planning import TemporalConfig
+
+    return _config_from(TemporalConfig, "temporal", overrides)
+
+
+def nmpc_config(overrides: dict[str, Any]):
+    """``NMPCConfig(**overrides)``; a bad key or value fails naming ``nmpc.<field>``."""
+    from observenet.control import NMPCConfig
+
+    return _config_from(NMPCConfig, "nmpc", overrides)
 
 
 def _episodes(spec: EvalSpec) -> list[tuple[str, int, str]]:
@@ -234,16 +250,17 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
                 predict_precision: str = "32", predict_prior_flow: str | None = None,
                 predict_prior_gap_s: float | None = None,
                 predict_backend: str = "torch", temporal: dict[str, Any] | None = None,
-                ckpt_lbc: str | None = None, ckpt_lbc_teacher: str | None = None, ckpt_wor: str | None = None,
+                nmpc: dict[str, Any] | None = None, ckpt_lbc: str | None = None, ckpt_lbc_teacher: str | None = None, ckpt_wor: str | None = None,
                 wor_ego_params: str | None = None):
     """A fresh driver by registry name (``observenet.registry``); ``module`` is the trained
     ObserveNetModule (its grid, history and frame spacing set the drivers' own); ``real_time``,
-    ``predict_precision``, ``predict_prior_flow``, ``predict_backend`` and ``temporal``: see
+    ``predict_precision``, ``predict_prior_flow``, ``predict_backend``, ``temporal`` and ``nmpc``: see
     ``EvalSpec`` (``oracle_horizon_s`` is its name for ``DriverOptions.horizon_s``)."""
     options = registry.DriverOptions(real_time=real_time, horizon_s=oracle_horizon_s,
                                      predict_precision=predict_precision, predict_prior_flow=predict_prior_flow,
                                      predict_prior_gap_s=predict_prior_gap_s, predict_backend=predict_backend,
                                      temporal=temporal_config(temporal) if temporal else None,
+                                     nmpc=nmpc_config(nmpc) if nmpc else None,
                                      ckpt_lbc=ckpt_lbc, ckpt_lbc_teacher=ckpt_lbc_teacher, ckpt_wor=ckpt_wor,
                                      wor_ego_params=wor_ego_params)
     try:
@@ -296,7 +313,7 @@ def run_one(scenario_name: str, seed: int, driver_name: str, spec: EvalSpec) -> 
         driver = make_driver(driver_name, module, oracle_horizon_s=spec.oracle_horizon_s, real_time=spec.real_time,
                              predict_precision=spec.predict_precision, predict_prior_flow=spec.predict_prior_flow,
                              predict_prior_gap_s=spec.predict_prior_gap_s,
-                             predict_backend=spec.predict_backend, temporal=spec.temporal,
+                             predict_backend=spec.predict_backend, temporal=spec.temporal, nmpc=spec.nmpc,
                              ckpt_lbc=spec.ckpt_lbc, ckpt_lbc_teacher=spec.ckpt_lbc_teacher, ckpt_wor=spec.ckpt_wor,
                              wor_ego_params=spec.wor_ego_params)
         own = registry.DRIVERS[driver_name].own_model

@@ -68,6 +68,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from sim_pybullet.layout import LANE_WIDTH_M
@@ -75,6 +76,7 @@ from sim_pybullet.state import VehicleLimits
 
 from ..perception.grid import GridSpec
 from .dwa import ReferencePath
+from .reach import reachable
 
 PHASES = ("following", "pulling_out", "passing", "returning", "aborted")
 OWN_LANE_SAMPLES_M = (-1.2, -0.6, 0.0, 0.6, 1.2)  # lateral offsets of the ego's lane sampled (m)
@@ -114,6 +116,10 @@ class OvertakeConfig:
     # is within clear_ahead_m in them; later ones carry the predictor's drift (constant velocity
     # moves the leader's cells sideways when the pull-out shows its flank).
     predicted_horizon_s: float = 1.0
+    # The temporal planner's reachability gate (TemporalConfig.reach_speed_mps) on the predicted
+    # passing lane, without the leader as a source (``lane_view``): the network's blur of the
+    # leader past the centre line aborted every pass it began.
+    reach_gate: bool = True
     unseen_speed_mps: float | None = None
     # Outside pulling_out and passing, how far the body's left edge may cross the centre line
     # (m; None: up to the DWA's left kerb). A 2.32 m car centred in the other 3.5 m lane leaves 0.59.
@@ -132,6 +138,8 @@ class OvertakeConfig:
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number >= 0, got {value!r}")
         if not 0.0 < self.slow_ratio <= 1.0:
             raise ValueError(f"OvertakeConfig.slow_ratio must lie in (0, 1], got {self.slow_ratio!r}")
+        if not isinstance(self.reach_gate, bool):
+            raise ValueError(f"OvertakeConfig.reach_gate must be true or false, got {self.reach_gate!r}")
         if self.unseen_speed_mps is not None and not (math.isfinite(self.unseen_speed_mps)
                                                       and self.unseen_speed_mps >= 0):
             raise ValueError(f"OvertakeConfig.unseen_speed_mps must be null or >= 0 m/s, got {self.unseen_speed_mps!r}")
@@ -263,7 +271,9 @@ def seen_points(points_xy: np.ndarray, ranges_m: np.ndarray, elevation_rad: np.n
 def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predicted: np.ndarray,
               predicted_times_s, *, spec: GridSpec, limits: VehicleLimits, config: OvertakeConfig,
               seen: Callable[[np.ndarray], np.ndarray] | None, ego_s_m: float, ego_speed_mps: float,
-              route_left_m: float, occupied_threshold: float, predicted_threshold: float) -> LaneView:
+              route_left_m: float, occupied_threshold: float, predicted_threshold: float,
+              reach_speed_mps: float | None = None, reach_margin_m: float = 0.0,
+              leader_rear_m: float | None = None) -> LaneView:
     """The ``LaneView`` of one tick.
 
     path: the route in the ego frame at t. observed: (P, H, W) the memory's grids, oldest first,
@@ -272,11 +282,20 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
     ``predicted_threshold`` (the observed ones above
     ``occupied_threshold``). seen: points (N, 2) -> (N,) whether the current scan would have
     shown a car there (``seen_points``); None: every point of the grid. ego_s_m,
-    ego_speed_mps, route_left_m: see ``LaneView``."""
+    ego_speed_mps, route_left_m: see ``LaneView``.
+
+    reach_speed_mps, reach_margin_m: the temporal planner's reachability gate (``reach``) on the
+    predicted frames, with the leader left out of its sources: a predicted cell in the passing
+    lane counts only where a car that moved outside the leader's body, or one entering the grid,
+    could be by then. The leader's own move into the passing lane shows in the observed frames,
+    which count everywhere; its blur in the network's grids spreads past the centre line as soon
+    as the ego turns out. None: no gate. leader_rear_m: the tracked leader's rear along the route
+    from the ego's rear axle (``PassState.leader_at``), for when it is not ahead in view."""
     cfg = config
     obs = np.asarray(observed)
     pred = np.asarray(predicted).reshape((-1,) + spec.shape)
-    pred = pred[np.asarray(predicted_times_s, np.float64).reshape(-1) <= cfg.predicted_horizon_s + 1e-9]
+    t_pred = np.asarray(predicted_times_s, np.float64).reshape(-1)
+    pred, t_pred = pred[t_pred <= cfg.predicted_horizon_s + 1e-9], t_pred[t_pred <= cfg.predicted_horizon_s + 1e-9]
     t_obs = np.asarray(observed_times_s, np.float64).reshape(-1)
     origin = np.zeros(2)
     s0 = path.project(origin).s_m
@@ -300,7 +319,6 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
     n_own = len(OWN_LANE_SAMPLES_M)
     occ_new = occupied(obs[-1:], occupied_threshold)[0]
     occ_old = occupied(obs[:1], occupied_threshold)[0]
-    occ_pred = occupied(pred, predicted_threshold).any(axis=0) if len(pred) else np.zeros_like(occ_new)
 
     # The leader: its rear now, and where it was in the oldest frame (within the distance the
     # fastest car covers over the memory, behind it).
@@ -317,6 +335,23 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
             near = own_old & (stations >= r_new - limits.max_speed_mps * dt - 1.0) & (stations <= r_new + 1.0)
             if near.any():
                 speed = (r_new - float(stations[np.argmax(near)])) / dt
+
+    occ_pred = occupied(pred, predicted_threshold) if len(pred) else np.zeros((0,) + occ_new.shape, bool)
+    if reach_speed_mps is not None and len(pred) and len(obs) >= 2:
+        r_leader = stations[np.argmax(ahead)] if gap is not None else leader_rear_m
+        not_sources = None
+        if r_leader is not None:  # the leader's body, its lane's width and a cell around it
+            body = (stations >= r_leader - 2 * STATION_STEP_M) & (stations <= r_leader + limits.length_m + 1.0)
+            lane = _raster(path, s0, stations[body], np.linspace(-LANE_WIDTH_M / 2, LANE_WIDTH_M / 2, 7)).reshape(-1, 2)
+            lr, lc = spec.xy_to_cell(lane)
+            keep = spec.inside(lr, lc)
+            not_sources = np.zeros(spec.shape, np.uint8)
+            not_sources[lr[keep], lc[keep]] = 1
+            not_sources = cv2.dilate(not_sources, np.ones((3, 3), np.uint8)).view(bool)
+        reach = reachable(obs[0] <= occupied_threshold, obs[-1] <= occupied_threshold, t_pred,
+                          reach_speed_mps, reach_margin_m, spec, not_sources)
+        occ_pred &= (reach[:, rows, cols] & inside).reshape(len(pred), n_s, -1)
+    occ_pred = occ_pred.any(axis=0) if len(pred) else np.zeros_like(occ_new)
 
     def car_wide(mask: np.ndarray) -> np.ndarray:  # (S, L) -> (S,): two adjacent lateral samples
         return (mask[:, 1:] & mask[:, :-1]).any(axis=1)

@@ -47,11 +47,11 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
-import cv2
 import numpy as np
 
 from .dwa import DWAPlanner, DWAResult, ReferencePath, StatePrior, free_distance_field
 from .overtake import OvertakeConfig
+from .reach import reachable
 from .trajectory import Trajectory
 
 
@@ -164,32 +164,6 @@ def steering_from_states(states: np.ndarray, wheelbase_m: float, max_steer_rad: 
         return 0.0
     dphi = float((z[-1, 3] - z[-2, 3] + np.pi) % (2 * np.pi) - np.pi)
     return float(np.clip(math.atan(wheelbase_m * dphi / ds), -max_steer_rad, max_steer_rad))
-
-
-def reachable(free_oldest: np.ndarray, free_newest: np.ndarray, times_s: np.ndarray, speed_mps: float,
-              margin_m: float, spec) -> np.ndarray:
-    """(K, H, W) cells that an object could occupy at each of ``times_s`` (K,): within
-    ``speed_mps * t + margin_m`` of a moving cell or of the grid's border.
-
-    free_oldest, free_newest: (H, W) free masks of the oldest and newest observed frames (the
-    same ego frame). Moving cells are occupied in the newest frame with no occupied cell within
-    one cell of them in the oldest: lidar flicker on a wall's edge is not motion, a car that
-    moved over the memory's span is. Static cells are no sources (they are OR-ed in anyway), so
-    a car that stood still is gated until it has moved a cell."""
-    res = spec.resolution_m
-    occ_old = np.ascontiguousarray(~free_oldest).view(np.uint8)
-    near_old = cv2.dilate(occ_old, np.ones((3, 3), np.uint8)).view(bool)
-    moving = ~free_newest & ~near_old
-    h, w = spec.shape
-    # distance (m) between cell centres to the nearest moving cell (the field measures to its
-    # edge; its cap, the grid's diagonal, is beyond the border's distance below), and to the
-    # border (objects entering the grid)
-    d = free_distance_field(~moving, spec) + np.float32(res / 2)
-    rows, cols = np.arange(h)[:, None], np.arange(w)[None, :]
-    d_border = np.minimum(np.minimum(rows, h - 1 - rows), np.minimum(cols, w - 1 - cols)) * res
-    d = np.minimum(d, d_border.astype(np.float32))
-    reach = speed_mps * np.asarray(times_s, np.float64).reshape(-1) + margin_m
-    return d[None] <= reach[:, None, None].astype(np.float32)
 
 
 class TemporalPlanner:
