@@ -391,7 +391,7 @@ class TemporalDriver(_PredictingDriver):
                 occupied_threshold=self.dwa.config.occupied_threshold,
                 predicted_threshold=cfg.predicted_occupied_threshold,
                 reach_speed_mps=cfg.reach_speed_mps if cfg.overtake.reach_gate else None,
-                reach_margin_m=cfg.reach_margin_m, leader_rear_m=self._leader_rear_m(obs.t_s, ego_s))
+                reach_margin_m=cfg.reach_margin_m)
             before = self.pass_state
             state = overtake.decide(before, view, obs.t_s, obs.ref_speed_mps, self.limits, cfg.overtake)
         self.pass_state = state
@@ -399,11 +399,6 @@ class TemporalDriver(_PredictingDriver):
         self.stats.counters["passes_aborted"] += state.aborted - before.aborted
         offset = overtake.path_offset_m(state, cfg.overtake)
         return (ref.offset(offset) if offset else ref), overtake.target_speed_mps(state, obs.ref_speed_mps), view
-
-    def _leader_rear_m(self, t_s: float, ego_s_m: float) -> float | None:
-        """The tracked leader's rear along the route from the ego's rear axle (None: none tracked)."""
-        rear = self.pass_state.leader_at(t_s)
-        return None if rear is None else rear - ego_s_m
 
     def _scan_coverage(self, scan):
         """points (N, 2) -> (N,) whether ``scan`` would have shown a car there

@@ -102,25 +102,24 @@ def test_the_leader_its_speed_and_the_free_passing_lane():
     assert v4.blocked_ahead_m > 50.0  # hidden is not blocked: a pass under way is not aborted on it
 
 
-def gated_view_of(observed, predicted, **kw):
+def gated_view_of(observed, predicted):
     return ot.lane_view(STRAIGHT, np.asarray(observed), np.array([-2.0, 0.0]), np.asarray(predicted),
                         (np.arange(len(predicted)) + 1) * 0.5, spec=SPEC, limits=LIM, config=CFG, seen=None,
                         ego_s_m=100.0, ego_speed_mps=4.0, route_left_m=500.0, occupied_threshold=0.5,
-                        predicted_threshold=0.3, reach_speed_mps=17.0, reach_margin_m=2.0, **kw)
+                        predicted_threshold=0.3, reach_speed_mps=17.0, reach_margin_m=2.0)
 
 
-def test_the_reach_gate_drops_the_leaders_blur_in_the_passing_lane_and_keeps_an_oncoming_car():
+def test_the_reach_gate_drops_the_leaders_blur_and_roadside_sources_and_keeps_an_oncoming_car():
     old = box(empty(), 16.0, 20.5, -1.1, 1.1)  # the leader at 2 m/s, its front cells moving
     new = box(empty(), 20.0, 24.5, -1.1, 1.1)
     blur = np.stack([box(empty(), 20.0, 30.0, 1.2, 3.8)])  # its cells smeared past the centre line, 0.5 s on
     assert view_of([old, new], blur).blocked_ahead_m == pytest.approx(20.0 - REAR, abs=0.9)  # ungated: blocks
-    # gated: the leader is no source, and the grid's border (51 m) is out of reach within 0.5 s
+    # gated: the leader, in its own lane, is no source, and the grid's border (51 m) is out of
+    # reach within 0.5 s
     assert gated_view_of([old, new], blur).blocked_ahead_m > 50.0
-    # the same when the leader is beside the ego, out of the 'ahead' sample: its tracked rear
-    beside_old, beside_new = box(empty(), -6.0, -1.5, -1.1, 1.1), box(empty(), -2.0, 2.5, -1.1, 1.1)
-    smear = np.stack([box(empty(), 3.0, 9.0, 1.2, 3.8)])
-    assert view_of([beside_old, beside_new], smear).blocked_ahead_m < 10.0
-    assert gated_view_of([beside_old, beside_new], smear, leader_rear_m=-2.0).blocked_ahead_m > 50.0
+    # nor is something newly in view by the road, 7 m left of the route (within 10.5 m of the blur)
+    kerb = box(new.copy(), 10.0, 14.0, 6.5, 8.0)
+    assert gated_view_of([old, kerb], blur).blocked_ahead_m > 50.0
     # an oncoming car that came into view in the passing lane (40 m ahead now, out of the grid 2 s
     # ago) and is predicted 5 m nearer 0.5 s on: within reach of its own cells, it blocks
     onc = box(new.copy(), 40.0, 44.5, 2.4, 4.6)

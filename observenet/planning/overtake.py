@@ -68,7 +68,6 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 
 from sim_pybullet.layout import LANE_WIDTH_M
@@ -117,8 +116,7 @@ class OvertakeConfig:
     # moves the leader's cells sideways when the pull-out shows its flank).
     predicted_horizon_s: float = 1.0
     # The temporal planner's reachability gate (TemporalConfig.reach_speed_mps) on the predicted
-    # passing lane, without the leader as a source (``lane_view``): the network's blur of the
-    # leader past the centre line aborted every pass it began.
+    # passing lane, with the passing lane and the grid's border as its only sources (``lane_view``).
     reach_gate: bool = True
     unseen_speed_mps: float | None = None
     # Outside pulling_out and passing, how far the body's left edge may cross the centre line
@@ -272,8 +270,7 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
               predicted_times_s, *, spec: GridSpec, limits: VehicleLimits, config: OvertakeConfig,
               seen: Callable[[np.ndarray], np.ndarray] | None, ego_s_m: float, ego_speed_mps: float,
               route_left_m: float, occupied_threshold: float, predicted_threshold: float,
-              reach_speed_mps: float | None = None, reach_margin_m: float = 0.0,
-              leader_rear_m: float | None = None) -> LaneView:
+              reach_speed_mps: float | None = None, reach_margin_m: float = 0.0) -> LaneView:
     """The ``LaneView`` of one tick.
 
     path: the route in the ego frame at t. observed: (P, H, W) the memory's grids, oldest first,
@@ -285,12 +282,13 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
     ego_speed_mps, route_left_m: see ``LaneView``.
 
     reach_speed_mps, reach_margin_m: the temporal planner's reachability gate (``reach``) on the
-    predicted frames, with the leader left out of its sources: a predicted cell in the passing
-    lane counts only where a car that moved outside the leader's body, or one entering the grid,
-    could be by then. The leader's own move into the passing lane shows in the observed frames,
-    which count everywhere; its blur in the network's grids spreads past the centre line as soon
-    as the ego turns out. None: no gate. leader_rear_m: the tracked leader's rear along the route
-    from the ego's rear axle (``PassState.leader_at``), for when it is not ahead in view."""
+    predicted frames, with only the passing lane as its source besides the grid's border: a
+    predicted cell counts only where a car that moved in the passing lane, or one entering the
+    grid, could be by then. In the first predicted second a car gets into the passing lane along
+    it; one that crosses into it (the leader pulling out, a car from the kerb) shows in the
+    observed frames, which count everywhere. Left as sources, the leader's blur in the network's
+    grids, which spreads past the centre line as soon as the ego turns out, and roadside objects
+    newly in view would block the lane from 13-33 m ahead. None: no gate."""
     cfg = config
     obs = np.asarray(observed)
     pred = np.asarray(predicted).reshape((-1,) + spec.shape)
@@ -338,18 +336,16 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
 
     occ_pred = occupied(pred, predicted_threshold) if len(pred) else np.zeros((0,) + occ_new.shape, bool)
     if reach_speed_mps is not None and len(pred) and len(obs) >= 2:
-        r_leader = stations[np.argmax(ahead)] if gap is not None else leader_rear_m
-        not_sources = None
-        if r_leader is not None:  # the leader's body, its lane's width and a cell around it
-            body = (stations >= r_leader - 2 * STATION_STEP_M) & (stations <= r_leader + limits.length_m + 1.0)
-            lane = _raster(path, s0, stations[body], np.linspace(-LANE_WIDTH_M / 2, LANE_WIDTH_M / 2, 7)).reshape(-1, 2)
-            lr, lc = spec.xy_to_cell(lane)
-            keep = spec.inside(lr, lc)
-            not_sources = np.zeros(spec.shape, np.uint8)
-            not_sources[lr[keep], lc[keep]] = 1
-            not_sources = cv2.dilate(not_sources, np.ones((3, 3), np.uint8)).view(bool)
+        # the passing lane's cells, sampled every half station step across, from half a cell
+        # inside the centre line (a cell on it holds the leader's edge when the ego is askew)
+        lo, hi = cfg.lane_offset_m - 0.5 * LANE_WIDTH_M + 0.5 * spec.resolution_m, cfg.lane_offset_m + 0.5 * LANE_WIDTH_M
+        lane = _raster(path, s0, stations, np.arange(lo, hi + 1e-9, 0.5 * STATION_STEP_M)).reshape(-1, 2)
+        lr, lc = spec.xy_to_cell(lane)
+        keep = spec.inside(lr, lc)
+        in_lane = np.zeros(spec.shape, bool)
+        in_lane[lr[keep], lc[keep]] = True
         reach = reachable(obs[0] <= occupied_threshold, obs[-1] <= occupied_threshold, t_pred,
-                          reach_speed_mps, reach_margin_m, spec, not_sources)
+                          reach_speed_mps, reach_margin_m, spec, not_sources=~in_lane)
         occ_pred &= (reach[:, rows, cols] & inside).reshape(len(pred), n_s, -1)
     occ_pred = occ_pred.any(axis=0) if len(pred) else np.zeros_like(occ_new)
 
