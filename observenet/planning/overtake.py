@@ -117,7 +117,9 @@ class OvertakeConfig:
     predicted_horizon_s: float = 1.0
     # The temporal planner's reachability gate (TemporalConfig.reach_speed_mps) on the predicted
     # passing lane, with the passing lane and the grid's border as its only sources (``lane_view``).
-    reach_gate: bool = True
+    # Off: it ends the aborts on the network's phantoms, but the passes it lets go on collide more
+    # (docs/experiments/2026-12-22-pass-reach-gate.md).
+    reach_gate: bool = False
     unseen_speed_mps: float | None = None
     # Outside pulling_out and passing, how far the body's left edge may cross the centre line
     # (m; None: up to the DWA's left kerb). A 2.32 m car centred in the other 3.5 m lane leaves 0.59.
