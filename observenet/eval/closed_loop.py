@@ -250,8 +250,8 @@ def make_driver(name: str, module=None, *, oracle_horizon_s: float | None = None
                 predict_precision: str = "32", predict_prior_flow: str | None = None,
                 predict_prior_gap_s: float | None = None,
                 predict_backend: str = "torch", temporal: dict[str, Any] | None = None,
-                nmpc: dict[str, Any] | None = None, ckpt_lbc: str | None = None, ckpt_lbc_teacher: str | None = None, ckpt_wor: str | None = None,
-                wor_ego_params: str | None = None):
+                nmpc: dict[str, Any] | None = None, ckpt_lbc: str | None = None,
+                ckpt_lbc_teacher: str | None = None, ckpt_wor: str | None = None, wor_ego_params: str | None = None):
     """A fresh driver by registry name (``observenet.registry``); ``module`` is the trained
     ObserveNetModule (its grid, history and frame spacing set the drivers' own); ``real_time``,
     ``predict_precision``, ``predict_prior_flow``, ``predict_backend``, ``temporal`` and ``nmpc``: see

@@ -295,7 +295,8 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
     obs = np.asarray(observed)
     pred = np.asarray(predicted).reshape((-1,) + spec.shape)
     t_pred = np.asarray(predicted_times_s, np.float64).reshape(-1)
-    pred, t_pred = pred[t_pred <= cfg.predicted_horizon_s + 1e-9], t_pred[t_pred <= cfg.predicted_horizon_s + 1e-9]
+    early = t_pred <= cfg.predicted_horizon_s + 1e-9
+    pred, t_pred = pred[early], t_pred[early]
     t_obs = np.asarray(observed_times_s, np.float64).reshape(-1)
     origin = np.zeros(2)
     s0 = path.project(origin).s_m
@@ -340,7 +341,8 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
     if reach_speed_mps is not None and len(pred) and len(obs) >= 2:
         # the passing lane's cells, sampled every half station step across, from half a cell
         # inside the centre line (a cell on it holds the leader's edge when the ego is askew)
-        lo, hi = cfg.lane_offset_m - 0.5 * LANE_WIDTH_M + 0.5 * spec.resolution_m, cfg.lane_offset_m + 0.5 * LANE_WIDTH_M
+        lo = cfg.lane_offset_m - 0.5 * LANE_WIDTH_M + 0.5 * spec.resolution_m
+        hi = cfg.lane_offset_m + 0.5 * LANE_WIDTH_M
         lane = _raster(path, s0, stations, np.arange(lo, hi + 1e-9, 0.5 * STATION_STEP_M)).reshape(-1, 2)
         lr, lc = spec.xy_to_cell(lane)
         keep = spec.inside(lr, lc)

@@ -22,7 +22,7 @@ def reachable(free_oldest: np.ndarray, free_newest: np.ndarray, times_s: np.ndar
     one cell of them in the oldest: lidar flicker on a wall's edge is not motion, a car that
     moved over the memory's span is. Static cells are no sources (they are OR-ed in anyway), so
     a car that stood still is gated until it has moved a cell. not_sources: (H, W) cells that
-    are no sources even if they moved (the pass decision leaves out the leader it tracks)."""
+    are no sources even if they moved (the pass decision keeps only its passing lane's)."""
     res = spec.resolution_m
     occ_old = np.ascontiguousarray(~free_oldest).view(np.uint8)
     near_old = cv2.dilate(occ_old, np.ones((3, 3), np.uint8)).view(bool)
