@@ -36,9 +36,10 @@ OCTOMAP_MAX_KEY = 1 << 15  # OctoMap's 16-bit keys: +-32768 voxels around the or
 class Perception:
     """Lidar points in the ego frame -> (H, W) uint8 occupancy grid of ``grid``.
 
-    ``occupancy_with_octree(points_ego)`` gives, with the octomap backend, the grid and the sweep's
-    OcTree in the ego frame, built once (filtered points inserted as hits; ``.writeBinary('x.bt')`` saves it, converted to maximum
-    likelihood and pruned first, as OctoMap's writeBinary does).
+    ``occupancy_with_octree(points_ego)`` gives, with the octomap backend, the grid and the
+    sweep's OcTree in the ego frame, built once (filtered points inserted as hits;
+    ``.writeBinary('x.bt')`` saves it, converted to maximum likelihood and pruned first, as
+    OctoMap's writeBinary does).
     """
 
     def __init__(self, grid: GridSpec = GridSpec(), config: PerceptionConfig = PerceptionConfig()):
