@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
+from observenet.cores import limit_threads, threads_per_worker
 from observenet.eval import closed_loop
 from observenet.eval.closed_loop import EvalConfigError, EvalSpec, evaluate
 from observenet.model import ObserveNetModule
@@ -110,6 +111,20 @@ def test_episodes_run_in_worker_processes(tmp_path):
                             workers=2, max_ticks=15), progress=False)
     assert sorted(r["driver"] for r in out["rows"]) == ["dwa", "oracle"]
     assert all(r.get("error", "") == "" for r in out["rows"])
+
+
+def test_worker_processes_share_the_cores_between_them():
+    assert [threads_per_worker(w, 16) for w in (1, 2, 3, 16, 32)] == [16, 8, 5, 1, 1]
+    assert threads_per_worker(2, 2) == 1
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    import torch
+
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=limit_threads,
+                             initargs=(3,)) as pool:
+        assert pool.submit(torch.get_num_threads).result() == 3
+        assert pool.submit(cv2.getNumThreads).result() == 3
 
 
 @pytest.mark.parametrize("kw,key", [

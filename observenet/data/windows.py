@@ -28,6 +28,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..cores import limit_threads, threads_per_worker
 from ..model.hparams import DEFAULTS as MODEL_DEFAULTS
 from ..perception import GridSpec
 from .format import DatasetError, pack_grids
@@ -94,14 +95,6 @@ def _shard_files(out: Path, name: str) -> tuple[Path, Path]:
     return out / f"{name}.frames.npy", out / f"{name}.states.npy"
 
 
-def _one_thread() -> None:
-    """Pool worker start-up: one OpenCV thread per worker process, so that ``workers`` processes
-    share the cores instead of each running a thread per core (about 5x slower on 2 cores)."""
-    import cv2
-
-    cv2.setNumThreads(1)
-
-
 def _build_shard(args) -> tuple[str, int]:
     """Every window of one shard, written atomically; returns (shard name, windows)."""
     from .dataset import WindowDataset, list_episodes
@@ -150,7 +143,8 @@ def build_windows(data_dir: str | Path, spec: WindowSpec, grid: GridSpec, *, wor
     with tqdm(total=len(jobs), desc=f"precomputing windows -> {out}", unit="shard", disable=not progress) as bar:
         if workers > 1:
             import multiprocessing as mp
-            with mp.get_context("spawn").Pool(workers, initializer=_one_thread) as pool:
+            with mp.get_context("spawn").Pool(workers, initializer=limit_threads,
+                                              initargs=(threads_per_worker(workers), False)) as pool:
                 for name, n in pool.imap_unordered(_build_shard, jobs):
                     counts[name] = n
                     bar.update()

@@ -17,7 +17,7 @@ scenario, wraps the driver (and, with ``video=True``, an ``EpisodeVideo``), runs
 An exception while building or running one episode is recorded in its row (``error``, the
 traceback in ``<stem>.error.txt``) and the evaluation goes on. Episodes run in ``workers``
 processes (spawned: PyBullet and torch do not survive a fork well); each process loads the
-checkpoint once.
+checkpoint once and runs ``cores // workers`` torch and OpenCV threads (``observenet.cores``).
 
 Memory: after each episode ``release_memory`` calls ``malloc_trim(0)`` (on glibc). Every
 episode's world, lidar casts and arrays are freed, but glibc keeps the freed pages of its
@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from observenet import registry
+from observenet.cores import limit_threads, threads_per_worker
 from observenet.malloc import malloc_trim as _malloc_trim
 from observenet.precision import PREDICT_BACKENDS, PREDICT_PRECISIONS
 from sim_pybullet.rollout import EpisodeCsv, episode_stem
@@ -446,7 +447,8 @@ def evaluate(spec: EvalSpec, *, progress: bool = True,
     else:
         import multiprocessing as mp
 
-        with ProcessPoolExecutor(spec.workers, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(spec.workers, mp_context=mp.get_context("spawn"), initializer=limit_threads,
+                                 initargs=(threads_per_worker(spec.workers),)) as pool:
             futures = [pool.submit(run_one, *ep, spec) for ep in todo]
             for fut in as_completed(futures):
                 done(fut.result())
