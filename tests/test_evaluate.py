@@ -296,6 +296,20 @@ def test_the_study_drives_each_shipped_model_once_and_dwa_once(tmp_path, monkeyp
     assert rows["next_state_only"]["ablation"] == "next_state_only" and math.isnan(rows["reference"]["horizon_s"])
 
 
+def test_a_study_point_resumed_by_a_direct_evaluate_call_keeps_its_horizon(tmp_path):
+    import yaml
+
+    from observenet.eval.report_sweep import summarise_sweep
+    from observenet.eval.study import ABLATION_STUDY, POINT_FILE, point_overrides
+
+    point = tmp_path / "h10s"
+    (point / ".hydra").mkdir(parents=True)  # what `evaluate ckpt=h10s out_dir=<point>` leaves
+    (point / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["ckpt=h10s", f"out_dir={point}"]))
+    (point / POINT_FILE).write_text(json.dumps(point_overrides(ABLATION_STUDY[3])))
+    (row,) = summarise_sweep(tmp_path, run_dirs=[point])
+    assert (row["horizon_s"], row["ablation"], row["weights"]) == (10.0, "none", "h10s")
+
+
 def test_the_study_refuses_an_unknown_name_and_a_ckpt():
     from observenet.evaluate import study_points
 

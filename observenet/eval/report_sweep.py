@@ -54,7 +54,7 @@ def _read_overrides(job: Path) -> dict[str, Any]:
 
     out: dict[str, Any] = {}
     point = job / POINT_FILE
-    if point.exists() and not (job / ".hydra").is_dir():
+    if point.exists():  # before .hydra/: a point resumed by a direct evaluate call has both
         return {str(k): str(v) for k, v in json.loads(point.read_text(encoding="utf-8")).items()}
     p = job / ".hydra" / "overrides.yaml"
     if p.exists():
