@@ -3,7 +3,8 @@
 A process runs as many OpenCV and torch threads as the machine has cores. ``workers`` such
 processes then run ``workers`` times too many threads, and they contend for the cores (the
 window build measured about 5x slower on 2 cores, ``observenet.data.windows``). Each pool
-therefore starts its workers with ``limit_threads(threads_per_worker(workers))``.
+therefore starts its workers with ``limit_threads(threads_per_worker(workers))``. The network's
+predictor sets torch to its own ``torch_threads`` (1 by default) when it is built.
 """
 
 from __future__ import annotations

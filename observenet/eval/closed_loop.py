@@ -17,7 +17,8 @@ scenario, wraps the driver (and, with ``video=True``, an ``EpisodeVideo``), runs
 An exception while building or running one episode is recorded in its row (``error``, the
 traceback in ``<stem>.error.txt``) and the evaluation goes on. Episodes run in ``workers``
 processes (spawned: PyBullet and torch do not survive a fork well); each process loads the
-checkpoint once and runs ``cores // workers`` torch and OpenCV threads (``observenet.cores``).
+checkpoint once and starts with ``cores // workers`` OpenCV and torch threads (``observenet.cores``;
+the network's predictor then sets torch's to its ``torch_threads``).
 
 Memory: after each episode ``release_memory`` calls ``malloc_trim(0)`` (on glibc). Every
 episode's world, lidar casts and arrays are freed, but glibc keeps the freed pages of its
