@@ -203,7 +203,7 @@ def test_a_car_in_the_passing_lane_aborts_the_pass_and_holds_the_next_one_off():
     assert ot.decide(ot.decide(s, car, 10.4, 10.0, LIM, confirm), car, 10.5, 10.0, LIM, confirm).phase == "aborted"
     s = ot.decide(s, car, 10.5, 10.0, LIM, CFG)
     assert (s.phase, s.aborted, s.retry_at_s) == ("aborted", 1, 10.5 + CFG.retry_after_s)
-    assert ot.target_speed_mps(s, 10.0) == pytest.approx(4.0)  # falls in behind the leader
+    assert ot.target_speed_mps(s, 10.0, ot.OvertakeConfig()) == pytest.approx(4.0)  # falls in behind the leader
     assert ot.path_offset_m(s, CFG) == 0.0
     s = ot.decide(s, lane_view(ego_lateral_m=0.2, blocked_ahead_m=30.0), 11.0, 10.0, LIM, CFG)
     assert s.phase == "following"
@@ -251,6 +251,24 @@ def test_the_unseen_traffic_assumption_costs_passes():
     assert duration == pytest.approx(2 * CFG.lane_change_s + (15.0 + 2 * LIM.length_m + CFG.return_gap_m) / 6.0)
     assert (10.0 + 12.0) * duration > v.free_ahead_m
     assert ot.pass_duration_s(15.0, 10.0, 10.0, LIM, CFG) == math.inf
+
+
+def test_the_pass_speed_gain_holds_while_pulling_out_and_passing_and_shortens_the_pass():
+    fast = replace(CFG, pass_speed_gain_mps=3.0)
+    speeds = {phase: ot.target_speed_mps(ot.PassState(phase=phase, leader_speed_mps=4.0), 10.0, fast)
+              for phase in ot.PHASES}
+    assert speeds == {"following": 10.0, "pulling_out": 13.0, "passing": 13.0, "returning": 10.0, "aborted": 4.0}
+    v = lane_view(free_ahead_m=200.0)
+    # 15 m behind a 4 m/s leader: 9.7 s at 10 m/s, 8.1 s at 13 m/s. With a car assumed unseen
+    # beyond the visible 200 m at 11.5 m/s, the faster pass fits and the other does not.
+    assert ot.pass_duration_s(15.0, 4.0, 13.0, LIM, CFG) == pytest.approx(
+        2 * CFG.lane_change_s + (15.0 + 2 * LIM.length_m + CFG.return_gap_m) / 9.0)
+    unseen = 200.0 / ot.pass_duration_s(15.0, 4.0, 13.0, LIM, CFG) - 13.0 - 0.1
+    assert unseen == pytest.approx(11.5, abs=0.1)
+    assert ot.may_start(v, 10.0, LIM, replace(fast, unseen_speed_mps=unseen))
+    assert not ot.may_start(v, 10.0, LIM, replace(CFG, unseen_speed_mps=unseen))
+    with pytest.raises(ValueError, match="pass_speed_gain_mps"):
+        ot.OvertakeConfig(pass_speed_gain_mps=-1.0)
 
 
 def test_a_car_crossing_the_lane_is_no_leader_to_pass():
@@ -448,7 +466,7 @@ def test_alongside_the_leader_a_car_ahead_makes_the_ego_cut_in_not_fall_back():
     assert ot.committed(s, alongside, 1.0, LIM, CFG)
     got = ot.decide(s, alongside, 1.0, 10.0, LIM, CFG)
     assert got.phase == "returning" and ot.path_offset_m(got, CFG) == 0.0
-    assert ot.target_speed_mps(got, 10.0) == 10.0  # at the reference speed, not the leader's
+    assert ot.target_speed_mps(got, 10.0, ot.OvertakeConfig()) == 10.0  # at the reference speed, not the leader's
     assert ot.decide(s, replace(alongside, blocked_ahead_m=57.0), 1.0, 10.0, LIM, CFG).phase == "passing"
     # the same place at the leader's speed: falling back (3 m from standstill relative: 1.41 s)
     # is sooner than gaining 8 m (2.31 s), so it aborts

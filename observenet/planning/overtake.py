@@ -54,7 +54,8 @@ The assumption about what the sensor cannot see (``unseen_speed_mps``):
   that is the price of driving on the worst case with this sensor.
 
 The ego's phase is the planner's reference: the route shifted ``lane_offset_m`` left while
-pulling out and passing, the route otherwise. With ``lane_keep_overhang_m`` set, the passing
+pulling out and passing, the route otherwise; its target speed is ``pass_speed_gain_mps`` above
+the reference in those two phases, the leader's after an abort, the reference otherwise. With ``lane_keep_overhang_m`` set, the passing
 lane is not the planner's to use outside those two phases (``left_kerb_m``): the body's left
 edge stays within that much of the centre line, so that a dodge around the leader does not
 become a pass the decision never started. Off by default: behind the leader the ego then sees
@@ -124,6 +125,8 @@ class OvertakeConfig:
     # Outside pulling_out and passing, how far the body's left edge may cross the centre line
     # (m; None: up to the DWA's left kerb). A 2.32 m car centred in the other 3.5 m lane leaves 0.59.
     lane_keep_overhang_m: float | None = None
+    # How much faster than the reference the ego drives while pulling out and passing (m/s).
+    pass_speed_gain_mps: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("lane_offset_m", "trigger_gap_m", "clear_ahead_m", "clear_behind_m", "max_pass_s",
@@ -132,7 +135,7 @@ class OvertakeConfig:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number > 0, got {value!r}")
         for name in ("min_speed_gain_mps", "return_gap_m", "retry_after_s", "min_follow_s", "settle_speed_mps",
-                     "urgent_return_gap_m", "predicted_horizon_s", "conflict_confirm_s"):
+                     "urgent_return_gap_m", "predicted_horizon_s", "conflict_confirm_s", "pass_speed_gain_mps"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number >= 0, got {value!r}")
@@ -405,10 +408,11 @@ def may_start(view: LaneView, ref_speed_mps: float, limits: VehicleLimits, confi
         return False  # still closing in, or off its lane: not following yet
     if not view.clear_behind or view.free_ahead_m < cfg.clear_ahead_m:
         return False
-    duration = pass_duration_s(view.leader_gap_m, v_l, ref_speed_mps, limits, cfg)
-    if view.route_left_m < ref_speed_mps * duration:
+    v_pass = min(ref_speed_mps + cfg.pass_speed_gain_mps, limits.max_speed_mps)
+    duration = pass_duration_s(view.leader_gap_m, v_l, v_pass, limits, cfg)
+    if view.route_left_m < v_pass * duration:
         return False
-    if cfg.unseen_speed_mps is not None and view.free_ahead_m < (ref_speed_mps + cfg.unseen_speed_mps) * duration:
+    if cfg.unseen_speed_mps is not None and view.free_ahead_m < (v_pass + cfg.unseen_speed_mps) * duration:
         return False
     return True
 
@@ -507,11 +511,15 @@ def decide(state: PassState, view: LaneView, t_s: float, ref_speed_mps: float, l
     return state
 
 
-def target_speed_mps(state: PassState, ref_speed_mps: float) -> float:
+def target_speed_mps(state: PassState, ref_speed_mps: float, config: OvertakeConfig) -> float:
     """The speed the planner aims for in this phase: the leader's after an abort, so as to fall
-    in behind it; the reference speed otherwise."""
+    in behind it; ``pass_speed_gain_mps`` above the reference while pulling out and passing, so
+    that the ego spends less time in the passing lane; the reference speed otherwise (the
+    planner caps it at the vehicle's limit)."""
     if state.phase == "aborted" and state.leader_speed_mps is not None:
         return min(ref_speed_mps, max(state.leader_speed_mps, 0.0))
+    if state.phase in ("pulling_out", "passing"):
+        return ref_speed_mps + config.pass_speed_gain_mps
     return ref_speed_mps
 
 
