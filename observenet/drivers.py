@@ -398,7 +398,10 @@ class TemporalDriver(_PredictingDriver):
         self.stats.counters["passes_completed"] += state.completed - before.completed
         self.stats.counters["passes_aborted"] += state.aborted - before.aborted
         offset = overtake.path_offset_m(state, cfg.overtake)
-        return (ref.offset(offset) if offset else ref), overtake.target_speed_mps(state, obs.ref_speed_mps, cfg.overtake), view
+        speed = overtake.target_speed_mps(
+            state, obs.ref_speed_mps, cfg.overtake, length_m=self.limits.length_m,
+            past_leader_m=overtake.past_leader_m(state, view, obs.t_s, self.limits))
+        return (ref.offset(offset) if offset else ref), speed, view
 
     def _scan_coverage(self, scan):
         """points (N, 2) -> (N,) whether ``scan`` would have shown a car there

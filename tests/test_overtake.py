@@ -271,6 +271,63 @@ def test_the_pass_speed_gain_holds_while_pulling_out_and_passing_and_shortens_th
         ot.OvertakeConfig(pass_speed_gain_mps=-1.0)
 
 
+def test_after_an_abort_the_ego_drops_behind_the_leader_and_a_cut_in_keeps_the_pass_speed():
+    cfg = replace(CFG, pass_speed_gain_mps=3.0)
+    s = ot.PassState(phase="aborted", leader_s_m=100.0, leader_speed_mps=5.0, leader_t_s=0.0)
+    # the leader's rear at 105 m at t=1; the ego's front at 104 m: 1 m behind it
+    v = lane_view(ego_s_m=104.0 - FRONT)
+    assert ot.past_leader_m(s, v, 1.0, LIM) == pytest.approx(-1.0)
+    assert ot.past_leader_m(ot.PassState(), v, 1.0, LIM) == -math.inf
+    speed = lambda state, past: ot.target_speed_mps(state, 10.0, cfg, past_leader_m=past,  # noqa: E731
+                                                    length_m=LIM.length_m)
+    # beside the leader: 2 m/s slower than it, so as to drop back; behind it: its speed
+    assert speed(s, 2.0) == pytest.approx(3.0) and speed(s, -1.0) == pytest.approx(5.0)
+    # a cut-in beside the leader keeps the pass speed until it is two lengths and the gap past it
+    back = replace(s, phase="returning")
+    assert speed(back, 2 * LIM.length_m + cfg.return_gap_m - 0.1) == pytest.approx(13.0)
+    assert speed(back, 2 * LIM.length_m + cfg.return_gap_m + 0.1) == pytest.approx(10.0)
+    assert speed(back, -math.inf) == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="fall_back_speed_mps"):
+        ot.OvertakeConfig(fall_back_speed_mps=-1.0)
+
+
+def test_beside_the_ego_the_leader_is_tracked_on_the_ego_s_lane_as_it_speeds_up():
+    # tracked at 4 m/s when it went out of the 'ahead' sample at t=0, the leader's rear at 100 m;
+    # it drives 5.5 m/s. The ego's lane shows its 4.5 m body every 0.1 s (to the station step).
+    state = ot.PassState(phase="passing", leader_s_m=100.0, leader_speed_mps=4.0, leader_t_s=0.0)
+    stations = np.arange(-40.0, 56.0, ot.STATION_STEP_M)
+    for k in range(1, 31):
+        t = 0.1 * k
+        ego_s, rear = 97.0 + 9.0 * t, 100.0 + 5.5 * t
+        r = stations + ego_s
+        v = lane_view(ego_s_m=ego_s, ego_lateral_m=3.5, leader_gap_m=None, stations_m=stations,
+                      own_lane_free=~((r >= rear - 0.2) & (r <= rear + LIM.length_m)))
+        assert ot.beside_rear_m(state, v, t) == pytest.approx(rear, abs=ot.STATION_STEP_M)
+        assert ot.track_leader(state, v, t, LIM) == state  # off: carried on
+        state = ot.track_leader(state, v, t, LIM, beside=True)
+    # carried on at 4 m/s it would be 4.5 m behind; the track is within a metre and 0.5 m/s
+    assert state.leader_at(3.0) == pytest.approx(100.0 + 5.5 * 3.0, abs=1.0)
+    assert state.leader_speed_mps == pytest.approx(5.5, abs=0.5)
+    # nothing in the ego's lane near where the leader should be: carried on, unchanged
+    empty_lane = lane_view(ego_s_m=130.0, leader_gap_m=None, stations_m=stations,
+                           own_lane_free=np.ones(len(stations), bool))
+    assert ot.beside_rear_m(state, empty_lane, 3.1) is None
+    assert ot.track_leader(state, empty_lane, 3.1, LIM, beside=True) == state
+    with pytest.raises(ValueError, match="track_beside"):
+        ot.OvertakeConfig(track_beside=1)
+
+
+def test_short_of_the_leader_s_rear_the_pass_is_never_committed():
+    # the ego's front 1 m short of a 4 m/s leader's rear, 3 m/s faster, a car ahead. By the times
+    # alone it would commit: gaining 11 m at 3 m/s^2 (1.89 s) beats braking the 3 m/s away at
+    # 3 m/s^2 (2.0 s). Short of the leader's rear it aborts: falling back is only not closing in.
+    s = ot.PassState(phase="passing", started_s=0.0, leader_s_m=100.0 + FRONT + 1.0, leader_speed_mps=4.0,
+                     leader_t_s=1.0, leader_since_s=0.0)
+    v = lane_view(ego_lateral_m=3.5, ego_speed_mps=7.0, leader_gap_m=1.0, blocked_ahead_m=30.0)
+    assert not ot.committed(s, v, 1.0, LIM, CFG)
+    assert ot.decide(s, v, 1.0, 10.0, LIM, CFG).phase == "aborted"
+
+
 def test_a_car_crossing_the_lane_is_no_leader_to_pass():
     views = [(0.1 * i, lane_view(leader_gap_m=12.0 if i < 10 else None, leader_speed_mps=0.0)) for i in range(25)]
     assert all(s.phase == "following" for s in run_phases(views))  # seen ahead 0.9 s < min_follow_s

@@ -35,12 +35,14 @@ arc length from the ego's rear axle (positive ahead), a lateral offset is positi
   (an oncoming car once it is seen, or where the predictor puts it), or a pass longer than
   ``max_pass_s``, unless cutting in ahead of the leader is sooner than falling back behind it
   (``committed``: both at constant relative acceleration, ahead at the car's full acceleration,
-  behind braking at ``abort_decel_mps2``); the ego heads back to its lane at the leader's speed
-  and falls in behind it. Committed, it returns at once: the route is its reference and the
-  planner cuts in ahead of the leader where it finds room;
+  behind braking at ``abort_decel_mps2``; never committed while the ego's front is short of the
+  leader's rear); the ego heads back to its lane ``fall_back_speed_mps`` slower than the leader
+  while beside it, at its speed behind it, and falls in behind it. Committed, it returns at
+  once: the route is its reference and the planner cuts in ahead of the leader where it finds
+  room, at the pass speed while still beside it;
 - return: the leader (tracked along the route at its measured speed while it is beside or
-  behind the ego) ``return_gap_m`` behind the ego's rear, and the ego's lane free from there to
-  ``return_gap_m`` ahead of its front.
+  behind the ego; ``track_beside``: corrected by the ego's lane) ``return_gap_m`` behind the
+  ego's rear, and the ego's lane free from there to ``return_gap_m`` ahead of its front.
 
 The assumption about what the sensor cannot see (``unseen_speed_mps``):
 
@@ -53,14 +55,15 @@ The assumption about what the sensor cannot see (``unseen_speed_mps``):
   the scenarios' slow leaders (3-5.5 m/s, passed at 8-12 m/s in 5-10 s) no pass qualifies:
   that is the price of driving on the worst case with this sensor.
 
-The ego's phase is the planner's reference: the route shifted ``lane_offset_m`` left while
-pulling out and passing, the route otherwise; its target speed is ``pass_speed_gain_mps`` above
-the reference in those two phases, the leader's after an abort, the reference otherwise. With ``lane_keep_overhang_m`` set, the passing
-lane is not the planner's to use outside those two phases (``left_kerb_m``): the body's left
-edge stays within that much of the centre line, so that a dodge around the leader does not
-become a pass the decision never started. Off by default: behind the leader the ego then sees
-less of the passing lane (the leader's shadow), and the pass may never start
-(docs/experiments/2026-12-20-pass-decision.md).
+The ego's phase is the planner's reference: the route shifted ``lane_offset_m`` left while pulling
+out and passing, the route otherwise; its target speed is ``pass_speed_gain_mps`` above the
+reference in those two phases and in a cut-in beside the leader, the leader's after an abort
+(``fall_back_speed_mps`` less while beside it), the reference otherwise. With
+``lane_keep_overhang_m`` set, the passing lane is not the planner's to use outside those two phases
+(``left_kerb_m``): the body's left edge stays within that much of the centre line, so that a dodge
+around the leader does not become a pass the decision never started. Off by default: behind the
+leader the ego then sees less of the passing lane (the leader's shadow), and the pass may never
+start (docs/experiments/2026-12-20-pass-decision.md).
 """
 
 from __future__ import annotations
@@ -87,6 +90,9 @@ STATION_STEP_M = 0.4  # half a grid cell
 LEADER_MATCH_M = 4.0  # a car ahead within this of where the tracked leader should be is the leader
 ONCOMING_SPEED_MPS = 1.0  # a car in the ego's lane coming toward it faster than this is no leader
 LEADER_SPEED_GAIN = 0.3  # weight of a new speed measurement of the same leader (per tick)
+# (position, speed) gains per tick of the leader's track beside the ego: its rear is measured
+# to a half cell (0.4 m), so one step moves the speed estimate by 0.04 * 0.4 / 0.1 = 0.16 m/s
+BESIDE_GAINS = (0.3, 0.04)
 
 
 @dataclass(frozen=True)
@@ -127,6 +133,13 @@ class OvertakeConfig:
     lane_keep_overhang_m: float | None = None
     # How much faster than the reference the ego drives while pulling out and passing (m/s).
     pass_speed_gain_mps: float = 0.0
+    # After an abort, how much slower than the leader the ego drives while its front is past the
+    # leader's rear (m/s): at the leader's own speed it stays beside it.
+    fall_back_speed_mps: float = 2.0
+    # Beside or behind the ego, correct the carried-on leader by where the ego's lane shows its
+    # rear (``track_leader``). Off: the leader is carried on at the speed measured ahead
+    # (docs/experiments/2026-12-24-pass-fall-back.md).
+    track_beside: bool = False
 
     def __post_init__(self) -> None:
         for name in ("lane_offset_m", "trigger_gap_m", "clear_ahead_m", "clear_behind_m", "max_pass_s",
@@ -135,14 +148,16 @@ class OvertakeConfig:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number > 0, got {value!r}")
         for name in ("min_speed_gain_mps", "return_gap_m", "retry_after_s", "min_follow_s", "settle_speed_mps",
-                     "urgent_return_gap_m", "predicted_horizon_s", "conflict_confirm_s", "pass_speed_gain_mps"):
+                     "urgent_return_gap_m", "predicted_horizon_s", "conflict_confirm_s", "pass_speed_gain_mps",
+                     "fall_back_speed_mps"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"OvertakeConfig.{name} must be a finite number >= 0, got {value!r}")
         if not 0.0 < self.slow_ratio <= 1.0:
             raise ValueError(f"OvertakeConfig.slow_ratio must lie in (0, 1], got {self.slow_ratio!r}")
-        if not isinstance(self.reach_gate, bool):
-            raise ValueError(f"OvertakeConfig.reach_gate must be true or false, got {self.reach_gate!r}")
+        for name in ("reach_gate", "track_beside"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"OvertakeConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if self.unseen_speed_mps is not None and not (math.isfinite(self.unseen_speed_mps)
                                                       and self.unseen_speed_mps >= 0):
             raise ValueError(f"OvertakeConfig.unseen_speed_mps must be null or >= 0 m/s, got {self.unseen_speed_mps!r}")
@@ -434,18 +449,47 @@ def leader_passed(state: PassState, view: LaneView, t_s: float, limits: VehicleL
     return bool(view.own_lane_free[span].all())
 
 
-def track_leader(state: PassState, view: LaneView, t_s: float, limits: VehicleLimits) -> PassState:
+def beside_rear_m(state: PassState, view: LaneView, t_s: float) -> float | None:
+    """The tracked leader's rear along the route as the ego's lane shows it now, wherever the
+    leader is (ahead, beside or behind the ego): the first station of the occupied run of
+    ``view.own_lane_free`` that starts nearest where the leader is expected, if within
+    ``LEADER_MATCH_M`` of it (None: no leader tracked, or none there)."""
+    expected = state.leader_at(t_s)
+    if expected is None:
+        return None
+    occupied = ~view.own_lane_free
+    starts = occupied & ~np.concatenate([[False], occupied[:-1]])
+    rears = view.stations_m[starts] + view.ego_s_m
+    if not len(rears):
+        return None
+    best = float(rears[np.argmin(np.abs(rears - expected))])
+    return best if abs(best - expected) <= LEADER_MATCH_M else None
+
+
+def track_leader(state: PassState, view: LaneView, t_s: float, limits: VehicleLimits, *,
+                 beside: bool = False) -> PassState:
     """``state`` with the leader seen in ``view``. While following or pulling out, the car ahead
     is the leader; later, a car ahead counts only where the tracked leader is expected (within
-    ``LEADER_MATCH_M``): beside or behind the ego the leader is out of the 'ahead' sample and
-    carried on at its speed."""
-    if view.leader_gap_m is None or view.leader_speed_mps is None:
-        return replace(state, leader_since_s=None) if state.phase == "following" else state
-    seen = view.ego_s_m + limits.centre_offset_m + limits.length_m / 2 + view.leader_gap_m
+    ``LEADER_MATCH_M``). Beside or behind the ego, out of the 'ahead' sample, the leader is
+    carried on at its speed; with ``beside``, corrected by where the ego's lane shows its rear
+    (``beside_rear_m``; an alpha-beta filter with gains ``BESIDE_GAINS``): a leader that speeds
+    up during the pass is otherwise tracked metres behind where it is."""
+    seen = None
+    if view.leader_gap_m is not None and view.leader_speed_mps is not None:
+        seen = view.ego_s_m + limits.centre_offset_m + limits.length_m / 2 + view.leader_gap_m
     expected = state.leader_at(t_s)
-    same = expected is not None and abs(seen - expected) <= LEADER_MATCH_M
+    same = seen is not None and expected is not None and abs(seen - expected) <= LEADER_MATCH_M
     if state.phase not in ("following", "pulling_out") and not same:
-        return state
+        measured = beside_rear_m(state, view, t_s) if beside else None
+        if measured is None or expected is None:
+            return state
+        dt = max(t_s - state.leader_t_s, 1e-3)
+        alpha, beta = BESIDE_GAINS
+        error = measured - expected
+        return replace(state, leader_s_m=expected + alpha * error, leader_t_s=t_s,
+                       leader_speed_mps=(state.leader_speed_mps or 0.0) + beta * error / dt)
+    if seen is None:
+        return replace(state, leader_since_s=None) if state.phase == "following" else state
     since = state.leader_since_s if same and state.leader_since_s is not None else t_s
     speed = view.leader_speed_mps
     if same and state.leader_speed_mps is not None:  # cells of 0.8 m over the memory's 2 s: smooth
@@ -457,13 +501,17 @@ def committed(state: PassState, view: LaneView, t_s: float, limits: VehicleLimit
     """Whether cutting in ahead of the leader is sooner than falling back behind it, both at
     constant relative acceleration from the present relative speed w: ahead, the ego's rear
     ``urgent_return_gap_m`` past the leader's front, accelerating at ``limits.max_accel_mps2``;
-    behind, its front 1 m short of the leader's rear, braking at ``abort_decel_mps2``."""
+    behind, its front 1 m short of the leader's rear, braking at ``abort_decel_mps2``. Never
+    while the ego's front is short of the leader's rear: there, falling back is only not closing
+    in, and a cut-in would have to gain the leader's whole length beside it."""
     leader_rear = state.leader_at(t_s)
     if leader_rear is None:
         return False
     w = view.ego_speed_mps - (state.leader_speed_mps or 0.0)
     a, b = limits.max_accel_mps2, config.abort_decel_mps2
     front = view.ego_s_m + limits.centre_offset_m + limits.length_m / 2
+    if front <= leader_rear:
+        return False
     to_ahead = leader_rear + limits.length_m + config.urgent_return_gap_m - (front - limits.length_m)
     to_behind = front - (leader_rear - 1.0)  # how far it must drop back
     t_ahead = 0.0 if to_ahead <= 0 else (-w + math.sqrt(w * w + 2 * a * to_ahead)) / a
@@ -477,7 +525,7 @@ def decide(state: PassState, view: LaneView, t_s: float, ref_speed_mps: float, l
            config: OvertakeConfig) -> PassState:
     """The next ``PassState`` (module docstring)."""
     cfg = config
-    state = track_leader(state, view, t_s, limits)
+    state = track_leader(state, view, t_s, limits, beside=cfg.track_beside)
     phase = state.phase
 
     def to(new: str, **kw) -> PassState:
@@ -511,18 +559,36 @@ def decide(state: PassState, view: LaneView, t_s: float, ref_speed_mps: float, l
     return state
 
 
-def target_speed_mps(state: PassState, ref_speed_mps: float, config: OvertakeConfig) -> float:
-    """The speed the planner aims for in this phase: the leader's after an abort, so as to fall
-    in behind it; ``pass_speed_gain_mps`` above the reference while pulling out and passing, so
-    that the ego spends less time in the passing lane; the reference speed otherwise (the
-    planner caps it at the vehicle's limit)."""
+def past_leader_m(state: PassState, view: LaneView, t_s: float, limits: VehicleLimits) -> float:
+    """How far the ego's front is past the tracked leader's rear along the route (m; negative:
+    behind it; -inf: no leader tracked)."""
+    leader_rear = state.leader_at(t_s)
+    if leader_rear is None:
+        return -math.inf
+    return view.ego_s_m + limits.centre_offset_m + limits.length_m / 2 - leader_rear
+
+
+def target_speed_mps(state: PassState, ref_speed_mps: float, config: OvertakeConfig, *,
+                     past_leader_m: float = -math.inf, length_m: float = 0.0) -> float:
+    """The speed the planner aims for in this phase (m/s). ``past_leader_m``: the ego's front
+    past the leader's rear (``past_leader_m``); ``length_m``: a car's length.
+
+    - aborted: the leader's speed, ``fall_back_speed_mps`` less while the ego's front is past the
+      leader's rear, so as to drop back and fall in behind it;
+    - pulling out and passing: ``pass_speed_gain_mps`` above the reference, so that the ego spends
+      less time in the passing lane;
+    - returning while still beside the leader (a committed cut-in: its front less than two car
+      lengths and the return gap past the leader's rear): the same pass speed, so as to clear it;
+    - the reference speed otherwise (the planner caps it at the vehicle's limit)."""
     if state.phase == "aborted" and state.leader_speed_mps is not None:
-        return min(ref_speed_mps, max(state.leader_speed_mps, 0.0))
-    if state.phase in ("pulling_out", "passing"):
+        drop = config.fall_back_speed_mps if past_leader_m > 0 else 0.0
+        return min(ref_speed_mps, max(state.leader_speed_mps - drop, 0.0))
+    beside = -math.inf < past_leader_m < 2 * length_m + config.return_gap_m
+    if state.phase in ("pulling_out", "passing") or (state.phase == "returning" and beside):
         return ref_speed_mps + config.pass_speed_gain_mps
     return ref_speed_mps
 
 
-__all__ = ["LaneView", "OvertakeConfig", "PHASES", "PassState", "committed", "decide", "lane_view",
-           "leader_passed", "left_kerb_m", "may_start", "pass_duration_s", "path_offset_m", "seen_points",
-           "target_speed_mps", "track_leader"]
+__all__ = ["BESIDE_GAINS", "LaneView", "OvertakeConfig", "PHASES", "PassState", "beside_rear_m", "committed",
+           "decide", "lane_view", "leader_passed", "left_kerb_m", "may_start", "pass_duration_s", "past_leader_m",
+           "path_offset_m", "seen_points", "target_speed_mps", "track_leader"]
