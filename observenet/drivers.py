@@ -398,9 +398,7 @@ class TemporalDriver(_PredictingDriver):
         self.stats.counters["passes_completed"] += state.completed - before.completed
         self.stats.counters["passes_aborted"] += state.aborted - before.aborted
         offset = overtake.path_offset_m(state, cfg.overtake)
-        speed = overtake.target_speed_mps(
-            state, obs.ref_speed_mps, cfg.overtake, length_m=self.limits.length_m,
-            past_leader_m=overtake.past_leader_m(state, view, obs.t_s, self.limits))
+        speed = overtake.target_speed_mps(state, view, obs.t_s, obs.ref_speed_mps, self.limits, cfg.overtake)
         return (ref.offset(offset) if offset else ref), speed, view
 
     def _scan_coverage(self, scan):

@@ -73,6 +73,16 @@ class VehicleLimits:
             raise ValueError(f"{type(self).__name__}.centre_offset_m must be finite, "
                              f"got {self.centre_offset_m!r}")
 
+    @property
+    def front_m(self) -> float:
+        """How far the body's front lies ahead of the rear axle (m)."""
+        return self.centre_offset_m + self.length_m / 2
+
+    @property
+    def rear_m(self) -> float:
+        """How far the body's rear lies ahead of the rear axle (m; negative: behind it)."""
+        return self.centre_offset_m - self.length_m / 2
+
     @staticmethod
     def from_params(params) -> VehicleLimits:
         """The limits of any object that has them as attributes (a ``VehicleParams``, say),

@@ -19,6 +19,11 @@ SPEC = GridSpec()
 LIM = VehicleLimits()
 CFG = ot.OvertakeConfig(enabled=True)
 FRONT = LIM.centre_offset_m + LIM.length_m / 2  # 3.55 m ahead of the rear axle
+
+
+def test_the_body_s_front_and_rear_lie_where_its_box_puts_them():
+    assert LIM.front_m == pytest.approx(3.55) and LIM.rear_m == pytest.approx(-0.95)
+    assert LIM.front_m - LIM.rear_m == pytest.approx(LIM.length_m)
 REAR = LIM.centre_offset_m - LIM.length_m / 2
 STRAIGHT = ReferencePath(np.array([[-20.0, 0.0], [120.0, 0.0]]))
 
@@ -203,7 +208,7 @@ def test_a_car_in_the_passing_lane_aborts_the_pass_and_holds_the_next_one_off():
     assert ot.decide(ot.decide(s, car, 10.4, 10.0, LIM, confirm), car, 10.5, 10.0, LIM, confirm).phase == "aborted"
     s = ot.decide(s, car, 10.5, 10.0, LIM, CFG)
     assert (s.phase, s.aborted, s.retry_at_s) == ("aborted", 1, 10.5 + CFG.retry_after_s)
-    assert ot.target_speed_mps(s, 10.0, ot.OvertakeConfig()) == pytest.approx(4.0)  # falls in behind the leader
+    assert ot.target_speed_mps(s, car, 10.5, 10.0, LIM, ot.OvertakeConfig()) == pytest.approx(4.0)  # falls in behind the leader
     assert ot.path_offset_m(s, CFG) == 0.0
     s = ot.decide(s, lane_view(ego_lateral_m=0.2, blocked_ahead_m=30.0), 11.0, 10.0, LIM, CFG)
     assert s.phase == "following"
@@ -255,7 +260,8 @@ def test_the_unseen_traffic_assumption_costs_passes():
 
 def test_the_pass_speed_gain_holds_while_pulling_out_and_passing_and_shortens_the_pass():
     fast = replace(CFG, pass_speed_gain_mps=3.0)
-    speeds = {phase: ot.target_speed_mps(ot.PassState(phase=phase, leader_speed_mps=4.0), 10.0, fast)
+    speeds = {phase: ot.target_speed_mps(ot.PassState(phase=phase, leader_speed_mps=4.0), lane_view(), 0.0, 10.0,
+                                         LIM, fast)
               for phase in ot.PHASES}
     assert speeds == {"following": 10.0, "pulling_out": 13.0, "passing": 13.0, "returning": 10.0, "aborted": 4.0}
     v = lane_view(free_ahead_m=200.0)
@@ -278,8 +284,12 @@ def test_after_an_abort_the_ego_drops_behind_the_leader_and_a_cut_in_keeps_the_p
     v = lane_view(ego_s_m=104.0 - FRONT)
     assert ot.past_leader_m(s, v, 1.0, LIM) == pytest.approx(-1.0)
     assert ot.past_leader_m(ot.PassState(), v, 1.0, LIM) == -math.inf
-    speed = lambda state, past: ot.target_speed_mps(state, 10.0, cfg, past_leader_m=past,  # noqa: E731
-                                                    length_m=LIM.length_m)
+    # the ego's front ``past`` m past the leader's rear (105 m at t=1); -inf: no leader tracked
+    def speed(state, past):
+        state = replace(state, leader_s_m=None) if past == -math.inf else state
+        ego_s_m = 105.0 + (0.0 if past == -math.inf else past) - FRONT
+        return ot.target_speed_mps(state, lane_view(ego_s_m=ego_s_m), 1.0, 10.0, LIM, cfg)
+
     # beside the leader: 2 m/s slower than it, so as to drop back; behind it: its speed
     assert speed(s, 2.0) == pytest.approx(3.0) and speed(s, -1.0) == pytest.approx(5.0)
     # a cut-in beside the leader keeps the pass speed until it is two lengths and the gap past it
@@ -523,7 +533,7 @@ def test_alongside_the_leader_a_car_ahead_makes_the_ego_cut_in_not_fall_back():
     assert ot.committed(s, alongside, 1.0, LIM, CFG)
     got = ot.decide(s, alongside, 1.0, 10.0, LIM, CFG)
     assert got.phase == "returning" and ot.path_offset_m(got, CFG) == 0.0
-    assert ot.target_speed_mps(got, 10.0, ot.OvertakeConfig()) == 10.0  # at the reference speed, not the leader's
+    assert ot.target_speed_mps(got, alongside, 1.0, 10.0, LIM, ot.OvertakeConfig()) == 10.0  # the reference speed, not the leader's
     assert ot.decide(s, replace(alongside, blocked_ahead_m=57.0), 1.0, 10.0, LIM, CFG).phase == "passing"
     # the same place at the leader's speed: falling back (3 m from standstill relative: 1.41 s)
     # is sooner than gaining 8 m (2.31 s), so it aborts

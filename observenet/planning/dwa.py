@@ -168,7 +168,7 @@ def footprint_discs(limits: VehicleLimits, n_discs: int = 3) -> tuple[np.ndarray
     the half-diagonal of a (length/n) x width rectangle."""
     n = int(n_discs)
     piece = limits.length_m / n
-    offsets = limits.centre_offset_m - limits.length_m / 2 + piece * (np.arange(n) + 0.5)
+    offsets = limits.rear_m + piece * (np.arange(n) + 0.5)
     return offsets, math.hypot(piece / 2, limits.width_m / 2)
 
 

@@ -319,8 +319,7 @@ def lane_view(path: ReferencePath, observed: np.ndarray, observed_times_s, predi
     origin = np.zeros(2)
     s0 = path.project(origin).s_m
     lateral0 = float(path.distance(origin[None], signed=True)[0])
-    front = limits.centre_offset_m + limits.length_m / 2
-    rear = limits.centre_offset_m - limits.length_m / 2
+    front, rear = limits.front_m, limits.rear_m
     reach = spec.x_max_m + 5.0
     stations = np.arange(-(cfg.clear_behind_m + limits.length_m + 10.0), reach, STATION_STEP_M)
     n_s = len(stations)
@@ -440,8 +439,7 @@ def leader_passed(state: PassState, view: LaneView, t_s: float, limits: VehicleL
     leader_rear = state.leader_at(t_s)
     if leader_rear is None:
         return False
-    rear = limits.centre_offset_m - limits.length_m / 2
-    front = limits.centre_offset_m + limits.length_m / 2
+    rear, front = limits.rear_m, limits.front_m
     if view.ego_s_m + rear - (leader_rear + limits.length_m) < gap:
         return False
     r = view.stations_m
@@ -476,7 +474,7 @@ def track_leader(state: PassState, view: LaneView, t_s: float, limits: VehicleLi
     up during the pass is otherwise tracked metres behind where it is."""
     seen = None
     if view.leader_gap_m is not None and view.leader_speed_mps is not None:
-        seen = view.ego_s_m + limits.centre_offset_m + limits.length_m / 2 + view.leader_gap_m
+        seen = view.ego_s_m + limits.front_m + view.leader_gap_m
     expected = state.leader_at(t_s)
     same = seen is not None and expected is not None and abs(seen - expected) <= LEADER_MATCH_M
     if state.phase not in ("following", "pulling_out") and not same:
@@ -504,16 +502,13 @@ def committed(state: PassState, view: LaneView, t_s: float, limits: VehicleLimit
     behind, its front 1 m short of the leader's rear, braking at ``abort_decel_mps2``. Never
     while the ego's front is short of the leader's rear: there, falling back is only not closing
     in, and a cut-in would have to gain the leader's whole length beside it."""
-    leader_rear = state.leader_at(t_s)
-    if leader_rear is None:
+    past = past_leader_m(state, view, t_s, limits)
+    if past <= 0:  # no leader tracked (-inf), or the ego's front short of its rear
         return False
     w = view.ego_speed_mps - (state.leader_speed_mps or 0.0)
     a, b = limits.max_accel_mps2, config.abort_decel_mps2
-    front = view.ego_s_m + limits.centre_offset_m + limits.length_m / 2
-    if front <= leader_rear:
-        return False
-    to_ahead = leader_rear + limits.length_m + config.urgent_return_gap_m - (front - limits.length_m)
-    to_behind = front - (leader_rear - 1.0)  # how far it must drop back
+    to_ahead = 2 * limits.length_m + config.urgent_return_gap_m - past  # the ego's rear to the gap past the leader's front
+    to_behind = past + 1.0  # how far it must drop back
     t_ahead = 0.0 if to_ahead <= 0 else (-w + math.sqrt(w * w + 2 * a * to_ahead)) / a
     # w t - b t^2 / 2 = -to_behind: the later root; none (the ego never gets that far) -> 0
     disc = w * w + 2 * b * to_behind
@@ -565,13 +560,13 @@ def past_leader_m(state: PassState, view: LaneView, t_s: float, limits: VehicleL
     leader_rear = state.leader_at(t_s)
     if leader_rear is None:
         return -math.inf
-    return view.ego_s_m + limits.centre_offset_m + limits.length_m / 2 - leader_rear
+    return view.ego_s_m + limits.front_m - leader_rear
 
 
-def target_speed_mps(state: PassState, ref_speed_mps: float, config: OvertakeConfig, *,
-                     past_leader_m: float = -math.inf, length_m: float = 0.0) -> float:
-    """The speed the planner aims for in this phase (m/s). ``past_leader_m``: the ego's front
-    past the leader's rear (``past_leader_m``); ``length_m``: a car's length.
+def target_speed_mps(state: PassState, view: LaneView, t_s: float, ref_speed_mps: float, limits: VehicleLimits,
+                     config: OvertakeConfig) -> float:
+    """The speed the planner aims for in this phase (m/s), with the ego's front where ``view``
+    shows it at ``t_s`` against the tracked leader's rear (``past_leader_m``):
 
     - aborted: the leader's speed, ``fall_back_speed_mps`` less while the ego's front is past the
       leader's rear, so as to drop back and fall in behind it;
@@ -580,10 +575,11 @@ def target_speed_mps(state: PassState, ref_speed_mps: float, config: OvertakeCon
     - returning while still beside the leader (a committed cut-in: its front less than two car
       lengths and the return gap past the leader's rear): the same pass speed, so as to clear it;
     - the reference speed otherwise (the planner caps it at the vehicle's limit)."""
+    past = past_leader_m(state, view, t_s, limits)
     if state.phase == "aborted" and state.leader_speed_mps is not None:
-        drop = config.fall_back_speed_mps if past_leader_m > 0 else 0.0
+        drop = config.fall_back_speed_mps if past > 0 else 0.0
         return min(ref_speed_mps, max(state.leader_speed_mps - drop, 0.0))
-    beside = -math.inf < past_leader_m < 2 * length_m + config.return_gap_m
+    beside = -math.inf < past < 2 * limits.length_m + config.return_gap_m
     if state.phase in ("pulling_out", "passing") or (state.phase == "returning" and beside):
         return ref_speed_mps + config.pass_speed_gain_mps
     return ref_speed_mps

@@ -143,7 +143,7 @@ def body_circles(body: VehicleLimits, n: int, margin_m: float = 0.0) -> tuple[np
     body frame (rear axle origin, +x forward) and their radius (+ ``margin_m``). Each circle
     covers a 1/n slice of the length: radius = hypot(length / (2 n), width / 2)."""
     piece = body.length_m / n
-    x = body.centre_offset_m - body.length_m / 2 + piece * (np.arange(n) + 0.5)
+    x = body.rear_m + piece * (np.arange(n) + 0.5)
     return np.stack([x, np.zeros(n)], -1), float(math.hypot(piece / 2, body.width_m / 2) + margin_m)
 
 
