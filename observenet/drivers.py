@@ -60,7 +60,8 @@ from .perception import GridSpec, Perception, PerceptionConfig, sensor_to_ego, w
 from .perception.grid import ego_to_world
 from .planning import DWAConfig, DWAPlanner, EKFConfig, AckermannEKF, ReferencePath, TemporalConfig, TemporalPlanner, Trajectory
 from .planning import overtake
-from .predictors import ConstantVelocity, GroundTruthFuture, NetworkPredictor, Prediction, Predictor, Union
+from .predictors import (ConstantVelocity, GroundTruthFuture, NetworkPredictor, Prediction, Predictor,
+                         TrackedConstantVelocity, Union)
 
 if TYPE_CHECKING:
     from .planning.profile import ProfileConfig
@@ -487,16 +488,21 @@ def observenet_driver(module, *, kalman: bool = True, next_state_only: bool = Fa
     return TemporalDriver(predictor, name=name or ("observenet" if kalman else "no_kalman"), kalman=kalman, **kwargs)
 
 
-def union_driver(module, *, flow: str | None = None, predict_precision: str = "32",
+def union_driver(module, *, flow: str | None = None, tracked: bool = False, predict_precision: str = "32",
                  predict_prior_flow: str | None = None, predict_prior_gap_s: float | None = None,
                  predict_backend: str = "torch", torch_threads: int | None = 1, name: str = "observenet_union",
                  **kwargs) -> TemporalDriver:
     """ObserveNet Control on ``Union(NetworkPredictor(module), ConstantVelocity(...))``: the
     network's grids with the constant-velocity prior's as a floor (cell-wise maximum), on the
     network's history, frames and grid, EKF on the network's states. ``flow``: the prior's
-    optical flow (None: the one the network was trained with)."""
+    optical flow (None: the one the network was trained with). ``tracked``: the floor is
+    ``TrackedConstantVelocity`` instead (the grid's objects tracked at the tick)."""
     net = NetworkPredictor(module, precision=predict_precision, prior_flow=predict_prior_flow,
                            prior_gap_s=predict_prior_gap_s, backend=predict_backend, torch_threads=torch_threads)
+    if tracked:
+        floor = TrackedConstantVelocity(tau_i=net.tau_i, frame_dt_s=net.frame_dt_s, horizon_s=net.horizon_s,
+                                        grid=net.grid)
+        return TemporalDriver(Union(net, floor, name=name), name=name, kalman=True, **kwargs)
     if flow is None:
         flow = predict_prior_flow or (str(module.net_config.prior_flow) if hasattr(module, "net_config")
                                       else "farneback")
@@ -516,6 +522,15 @@ def const_vel_driver(*, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: floa
     from the planner, and it needs no checkpoint."""
     predictor = ConstantVelocity(tau_i=tau_i, frame_dt_s=frame_dt_s, horizon_s=horizon_s, grid=grid, flow=flow,
                                  prior_gap_s=prior_gap_s)
+    return TemporalDriver(predictor, **kwargs)
+
+
+def tracked_cv_driver(*, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
+                      grid: GridSpec = GridSpec(), **kwargs) -> TemporalDriver:
+    """The temporal planner on ``TrackedConstantVelocity``: the lidar grid's objects tracked at
+    the tick and carried on at constant velocity. Between ``const_vel`` (the flow of cells) and
+    ``oracle_cv`` (the true bodies in view, carried on at constant velocity)."""
+    predictor = TrackedConstantVelocity(tau_i=tau_i, frame_dt_s=frame_dt_s, horizon_s=horizon_s, grid=grid)
     return TemporalDriver(predictor, **kwargs)
 
 
@@ -570,4 +585,4 @@ OracleDriver = oracle_driver
 
 __all__ = ["DWADriver", "DriverStats", "DriverWrapper", "NextStateDriver", "ObserveNetDriver", "OracleDriver", "TemporalDriver",
            "TickDiagnostics", "const_vel_driver", "observenet_driver", "oracle_driver", "path_in_ego_frame",
-           "union_driver"]
+           "tracked_cv_driver", "union_driver"]

@@ -7,6 +7,9 @@ future grids, and future ego states when it has them.
                         ``t + frame_dt_s`` to ``t + k frame_dt_s = t + horizon_s``), the ``grid``
   NetworkPredictor      the trained ObserveNet (``ObserveNetModule.predict``)
   ConstantVelocity      every occupied cell of the newest grid moved on by its optical flow
+  TrackedConstantVelocity  the occupied cells grouped into objects, tracked tick to tick by a
+                        Kalman filter each, every moving object carried on at its velocity
+                        (``perception.tracking``)
   Union                 the cell-wise maximum of two predictors' grids (the network's and the
                         constant-velocity prior's): the classic motion stays a floor under the
                         learned one; the states are the first predictor's
@@ -147,6 +150,48 @@ class ConstantVelocity(_Frames):
                           .astype(np.float32), None)
 
 
+class TrackedConstantVelocity(_Frames):
+    """Constant velocity per tracked object (``perception.tracking``): the newest grid's cells
+    that are not static (occupied in the previous frame, 0.5 s before) grouped into objects,
+    each matched to a track at every tick and carried on at the track's
+    filtered velocity, its body completed beyond the side the lidar sees. No states. The tracks
+    are this predictor's state: ``reset`` clears them, and ``predict`` is called once per tick in
+    time order (a call at the same time as the last reuses its tracks)."""
+
+    name = "tracked_cv"
+
+    def __init__(self, *, tau_i: int = 5, frame_dt_s: float = 0.5, horizon_s: float = 5.0,
+                 grid: GridSpec = GridSpec(), config=None):
+        from .perception.tracking import TrackerConfig
+        super().__init__(tau_i, frame_dt_s, frames_for(horizon_s, frame_dt_s), grid)
+        self.config = config or TrackerConfig()
+        self.reset(None)
+
+    def reset(self, scenario: Any) -> None:
+        self.tracks: tuple = ()  # after the newest tick seen
+        self.before: tuple = ()  # before it, so that a second call at that tick steps from the same tracks
+        self.t_s = -np.inf
+
+    def predict(self, memory, route_xy_world) -> Prediction:
+        from .perception.tracking import extrapolate, find_objects, step_tracks
+        grids, states, times = memory.frames()
+        t, pose = float(times[-1]), np.asarray(states[-1], np.float64)[[0, 1, 3]]
+        if t < self.t_s:
+            raise ValueError(f"{self.name}: predict at t = {t} s after {self.t_s} s (reset() between episodes)")
+        if t > self.t_s:
+            self.before = self.tracks
+        before = None
+        if len(grids) > 1:  # the previous frame in the newest one's ego frame
+            from .perception.warp import warp_grids
+            before = warp_grids(grids[-2:-1], np.asarray(states[-2:-1], np.float64)[:, [0, 1, 3]], pose, self.grid)[0]
+        objects = find_objects(grids[-1], self.grid, before)
+        self.tracks, index = step_tracks(self.before, objects, pose, t, self.config)
+        self.t_s = t
+        ahead = self.frame_dt_s * np.arange(1, self.k + 1)
+        return Prediction(extrapolate(objects, self.tracks, index, float(pose[2]), ahead, self.grid, self.config)
+                          .astype(np.float32), None)
+
+
 def _facts(p: Predictor) -> tuple:
     return p.tau_i, p.frame_dt_s, p.k, p.grid
 
@@ -233,5 +278,6 @@ def scripted_footprints(traffic, t_now_s: float, times_s: np.ndarray) -> np.ndar
     return corners
 
 
-__all__ = ["ConstantVelocity", "GroundTruthFuture", "NetworkPredictor", "Prediction", "Predictor", "Union",
+__all__ = ["ConstantVelocity", "GroundTruthFuture", "NetworkPredictor", "Prediction", "Predictor",
+           "TrackedConstantVelocity", "Union",
            "frames_for", "scripted_footprints"]

@@ -215,6 +215,14 @@ def _observenet_union(module, options: DriverOptions):
     return union_driver(module, **_network(options), **_temporal(options), **_back_end(options))
 
 
+@register("observenet_tracked", needs_model=True, plans_on_network_grids=True,
+          summary="ObserveNet Control on the cell-wise maximum of the network's grids and the tracked objects' (tracked_cv)")
+def _observenet_tracked(module, options: DriverOptions):
+    from .drivers import union_driver
+    return union_driver(module, tracked=True, name="observenet_tracked", **_network(options), **_temporal(options),
+                        **_back_end(options))
+
+
 @register("next_state_only", needs_model=True, ablation="next_state_only",
           summary="the network's predicted next state as the NMPC's reference (a next-state-only network)")
 def _next_state_only(module, options: DriverOptions):
@@ -231,6 +239,14 @@ def _const_vel(module, options: DriverOptions):
     gap = options.predict_prior_gap_s or getattr(getattr(module, "net_config", None), "prior_gap_s", None)
     return const_vel_driver(flow=flow, prior_gap_s=gap, **_weightless_frames(module, options), name="const_vel",
                             **_temporal(options), **_back_end(options))
+
+
+@register("tracked_cv", takes_model_spec=True,
+          summary="the temporal planner on the lidar grid's objects, tracked tick to tick, carried on at constant velocity")
+def _tracked_cv(module, options: DriverOptions):
+    from .drivers import tracked_cv_driver
+    return tracked_cv_driver(**_weightless_frames(module, options), name="tracked_cv", **_temporal(options),
+                             **_back_end(options))
 
 
 def _oracle(causal: bool) -> Factory:

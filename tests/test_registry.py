@@ -69,8 +69,9 @@ def wor_checkpoint(tmp_path_factory) -> str:
 
 
 def test_every_registered_name_builds_its_driver(module, lbc_checkpoints, wor_checkpoint):
-    assert registry.names() == ("dwa", "observenet", "no_kalman", "observenet_union", "next_state_only",
-                                "const_vel", "oracle_cv", "oracle", "lbc", "lbc_pid", "lbc_teacher", "wor_values",
+    assert registry.names() == ("dwa", "observenet", "no_kalman", "observenet_union", "observenet_tracked",
+                                "next_state_only",
+                                "const_vel", "tracked_cv", "oracle_cv", "oracle", "lbc", "lbc_pid", "lbc_teacher", "wor_values",
                                 "wor", "reference")
     options = registry.DriverOptions(ckpt_lbc=lbc_checkpoints["student"], ckpt_lbc_teacher=lbc_checkpoints["teacher"],
                                      ckpt_wor=wor_checkpoint)
@@ -91,12 +92,17 @@ def test_an_lbc_driver_names_its_checkpoint_key_when_it_has_the_other_role(lbc_c
 
 def test_the_learned_drivers_differ_only_in_their_predictor_and_options(module):
     drivers = {n: registry.build(n, module)
-               for n in ("observenet", "no_kalman", "observenet_union", "const_vel", "oracle_cv", "oracle")}
+               for n in ("observenet", "no_kalman", "observenet_union", "observenet_tracked", "const_vel", "tracked_cv",
+                         "oracle_cv", "oracle")}
     assert {type(d).__name__ for d in drivers.values()} == {"TemporalDriver"}
     assert {n: type(d.predictor).__name__ for n, d in drivers.items()} == {
         "observenet": "NetworkPredictor", "no_kalman": "NetworkPredictor", "observenet_union": "Union",
-        "const_vel": "ConstantVelocity", "oracle_cv": "GroundTruthFuture", "oracle": "GroundTruthFuture"}
+        "observenet_tracked": "Union",
+        "const_vel": "ConstantVelocity", "tracked_cv": "TrackedConstantVelocity", "oracle_cv": "GroundTruthFuture",
+        "oracle": "GroundTruthFuture"}
     assert drivers["observenet"].kalman and not drivers["no_kalman"].kalman
+    assert {n: type(drivers[n].predictor.second).__name__ for n in ("observenet_union", "observenet_tracked")} == {
+        "observenet_union": "ConstantVelocity", "observenet_tracked": "TrackedConstantVelocity"}
     assert drivers["oracle_cv"].predictor.causal and not drivers["oracle"].predictor.causal
     assert type(registry.build("next_state_only", module)).__name__ == "NextStateDriver"
 
@@ -106,8 +112,9 @@ def test_the_evaluation_and_training_read_the_registry():
 
     assert closed_loop.DRIVERS == registry.names()
     assert closed_loop.LEARNED_DRIVERS == registry.needing_model() == ("observenet", "no_kalman", "observenet_union",
-                                                                          "next_state_only")
-    assert closed_loop.REFERENCE_DRIVERS == registry.taking_model_spec() == ("const_vel", "oracle_cv", "oracle")
+                                                                          "observenet_tracked", "next_state_only")
+    assert closed_loop.REFERENCE_DRIVERS == registry.taking_model_spec() == ("const_vel", "tracked_cv", "oracle_cv",
+                                                                                  "oracle")
     assert training.LEARNED_DRIVER == {"none": "observenet", "no_kalman": "no_kalman",
                                        "next_state_only": "next_state_only"}
     assert training.ABLATIONS == ("none", "no_kalman", "next_state_only")
@@ -123,7 +130,8 @@ def test_an_unknown_name_fails_listing_the_names():
     with pytest.raises(registry.DriverError) as err:
         registry.build("wor_policy")
     assert str(err.value) == ("driver='wor_policy' is unknown; valid drivers: dwa, observenet, no_kalman, "
-                              "observenet_union, next_state_only, const_vel, oracle_cv, oracle, lbc, lbc_pid, "
+                              "observenet_union, observenet_tracked, next_state_only, const_vel, tracked_cv, oracle_cv, oracle, lbc, "
+                              "lbc_pid, "
                               "lbc_teacher, wor_values, wor, reference")
     with pytest.raises(EvalConfigError, match="valid drivers: dwa, observenet"):
         closed_loop.make_driver("wor_policy")
