@@ -77,12 +77,13 @@ class Track:
 @dataclass(frozen=True)
 class Objects:
     """The groups of one grid: ``labels`` (N,) the group of each occupied cell (``rows``,
-    ``cols``; -1: a static cell, in no group), ``centroids`` (M, 2) in the ego frame (m),
-    ``extent_m`` (M,) box diagonals."""
+    ``cols``; -1: a static cell, in no group), ``xy`` (N, 2) the cells' centres and
+    ``centroids`` (M, 2) the groups', in the ego frame (m), ``extent_m`` (M,) box diagonals."""
 
     rows: np.ndarray
     cols: np.ndarray
     labels: np.ndarray
+    xy: np.ndarray
     centroids: np.ndarray
     extent_m: np.ndarray
 
@@ -101,11 +102,11 @@ def find_objects(grid: np.ndarray, spec: GridSpec, before: np.ndarray | None = N
     n, labels = cv2.connectedComponents(cv2.dilate(candidate.astype(np.uint8), kernel), connectivity=8)
     lab = np.where(static[rows, cols], -1, labels[rows, cols] - 1)  # background is 0
     m = n - 1
+    xy_all = spec.cell_to_xy(rows, cols)
     if not len(rows) or m == 0:
-        return Objects(rows, cols, np.full(len(rows), -1), np.zeros((0, 2)), np.zeros(0))
-    xy = spec.cell_to_xy(rows, cols)
+        return Objects(rows, cols, np.full(len(rows), -1), xy_all, np.zeros((0, 2)), np.zeros(0))
     grouped = lab >= 0
-    xy, lab_all, lab = xy[grouped], lab, lab[grouped]
+    xy, lab_all, lab = xy_all[grouped], lab, lab[grouped]
     count = np.bincount(lab, minlength=m)
     centroids = np.stack([np.bincount(lab, xy[:, i], m) for i in range(2)], -1) / np.maximum(count, 1)[:, None]
     lo = np.full((m, 2), np.inf)
@@ -113,7 +114,7 @@ def find_objects(grid: np.ndarray, spec: GridSpec, before: np.ndarray | None = N
     np.minimum.at(lo, lab, xy)
     np.maximum.at(hi, lab, xy)
     extent = np.where(count > 0, np.hypot(*(hi - lo + spec.resolution_m).T), 0.0)
-    return Objects(rows, cols, lab_all, centroids, extent)
+    return Objects(rows, cols, lab_all, xy_all, centroids, extent)
 
 
 def _predict(track: Track, t_s: float, accel_sigma: float) -> Track:
@@ -197,7 +198,7 @@ def extrapolate(objects: Objects, tracks: tuple[Track, ...], index: np.ndarray, 
     unit = np.divide(vel, speed[:, None], out=np.zeros_like(vel), where=speed[:, None] > 0)  # (M, 2)
     centroids = np.concatenate([objects.centroids, np.zeros((1, 2))])
     away = np.where(np.sum(unit * centroids, -1) >= 0, 1.0, -1.0)  # +1: the body lies ahead along v
-    xy = spec.cell_to_xy(objects.rows, objects.cols)  # (N, 2)
+    xy = objects.xy  # (N, 2)
     along = np.sum(xy * unit[objects.labels], -1)  # (N,) each cell's position along its group's velocity
     lo = np.full(m + 1, np.inf)
     hi = np.full(m + 1, -np.inf)
