@@ -362,11 +362,13 @@ class TemporalDriver(_PredictingDriver):
         self.profiler = SpeedProfiler(profile, self.limits)
         self.pass_state = overtake.PassState()
         self.previous_plan: _WorldPlan | None = None  # the last tick's z_d, for consistency_weight_per_m
+        self.previous_offset_m = 0.0  # the last tick's path shift, for the wide-gap rule
 
     def reset(self, scenario) -> None:
         super().reset(scenario)
         self.pass_state = overtake.PassState()
         self.previous_plan = None
+        self.previous_offset_m = 0.0
 
     def _idle_pass_phase(self) -> str:
         return self.pass_state.phase if self.temporal.config.overtake.enabled else ""
@@ -438,7 +440,9 @@ class TemporalDriver(_PredictingDriver):
                                      past_grids=past_grids, past_states=past_states,
                                      past_times_s=times - obs.t_s, predicted_states=pred_states,
                                      previous_xy=previous,
-                                     target_speed_mps=target_speed, left_kerb_m=self._left_kerb_m())
+                                     target_speed_mps=target_speed, left_kerb_m=self._left_kerb_m(),
+                                     previous_offset_m=self.previous_offset_m)
+        self.previous_offset_m = res.path_offset_m
         if consistent:  # kept only where the next tick reads it
             self.previous_plan = _WorldPlan.of(res.desired, obs.t_s, ego_pose(ego))
         self.stats.counters["planner_fallbacks"] += int(res.n_fallback)

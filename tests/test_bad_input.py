@@ -137,6 +137,7 @@ VALUE_ROWS = [
     ("evaluate", ["oracle_horizon_s=-1"], "oracle_horizon_s", -1.0, "null or > 0 s"),
     ("evaluate", ["lidar_noise_std_m=-1"], "lidar_noise_std_m", -1.0, "must be >= 0 m"),
     ("evaluate", ["+temporal.offset_slow_fraction=2"], "temporal.offset_slow_fraction", 2, "must lie in [0, 1]"),
+    ("evaluate", ["+temporal.gap_clearance_m=-1"], "temporal.gap_clearance_m", -1, "must be >= 0 m"),
     ("evaluate", ["+temporal.offset_slow=0.5"], "temporal.offset_slow", 0.5,
      "not a field of TemporalConfig; choose from alternatives, consistency_weight_per_m, fallback,"),
     ("evaluate", ["+nmpc.horizon_steps=1"], "nmpc.horizon_steps", 1, "must be an integer >= 2"),

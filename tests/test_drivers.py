@@ -298,3 +298,38 @@ def test_the_plan_keeps_clear_of_a_car_the_network_predicts_in_the_ego_path():
     for k in reached:
         z = diag.plan.states[np.searchsorted(diag.plan.t_s, (k + 1) * frame_dt - 1e-9)]
         assert covered(z[0], z[1], z[3], k) <= threshold, k
+
+
+def test_the_wide_gap_rule_passes_on_the_side_with_room_and_holds_it():
+    """A recorded window (tests/data/record_window_opposite.py): opposite seed 13, the oncoming
+    car in the ego's lane 0.4 m left of its axis. Replayed into two fresh ``tracked_cv`` drivers:
+    the defaults squeeze past it on the route's chain (under 0.8 m of disc clearance for the
+    last three ticks); with ``gap_clearance_m=0.8`` the first squeezed tick takes a shifted path
+    with at least ``gap_gain_m`` more clearance, and the next ticks hold that shift."""
+    from pathlib import Path
+
+    from observenet.eval.closed_loop import make_driver
+    from sim_pybullet.route import Route
+    from sim_pybullet.runner import Observation
+    from sim_pybullet.state import EgoState
+
+    rec = np.load(Path(__file__).parent / "data" / "window_opposite_seed13.npz")
+    grids = np.unpackbits(rec["grids"], axis=-1, count=int(rec["cells"]))
+    route = Route(rec["route_xy"])
+
+    def replay(**temporal):
+        driver = make_driver("tracked_cv", temporal=temporal)
+        feed = iter(grids)
+        driver.perceive = lambda obs: next(feed)  # the recorded grids in place of the lidar
+        results, plan = [], driver.temporal.plan
+        driver.temporal.plan = lambda *a, **kw: results.append(plan(*a, **kw)) or results[-1]
+        for t, (x, y, v, phi), steer in zip(rec["t_s"], rec["states"], rec["steering_rad"]):
+            driver.act_with_diagnostics(Observation(float(t), EgoState(x, y, v, phi), float(steer), route,
+                                                    float(rec["ref_speed_mps"]), None))
+        return results[-3:]
+
+    default, wide = replay(), replay(gap_clearance_m=0.8)
+    assert all(r.n_fallback == 0 and r.path_offset_m == 0.0 and r.clearance_m < 0.8 for r in default)
+    assert wide[0].path_offset_m != 0.0 and wide[0].clearance_m >= default[0].clearance_m + 0.3
+    assert all(r.n_fallback == 0 and r.path_offset_m == wide[0].path_offset_m for r in wide)
+    assert all(w.clearance_m > d.clearance_m for w, d in zip(wide, default))

@@ -928,3 +928,12 @@ def test_offset_alternatives_pass_a_stopped_car_instead_of_waiting_behind_it():
     assert res.frames[-1, 0] > 32.0 and res.desired.states[:, 1].max() > 3.0  # past it, in the other lane
     assert not any(overlap(b, o) for b in ego_boxes(res.desired) for o in [car] + walls)
     check_dynamics(res.desired)
+
+
+def test_the_wide_gap_settings_are_checked():
+    from observenet.planning.temporal import TemporalConfig
+
+    for name in ("gap_clearance_m", "gap_gain_m"):
+        with pytest.raises(ValueError, match=f"TemporalConfig.{name} must be >= 0 m"):
+            TemporalConfig(**{name: -0.5})
+    assert TemporalConfig().gap_clearance_m == 0.0  # off by default

@@ -120,3 +120,27 @@ def test_the_predictor_tracks_across_ticks_resets_and_refuses_going_back_in_time
     memory.push(1.0, grid_of(face(30.0)), np.zeros(4))
     still = pred.predict(memory, np.zeros((2, 2)))
     assert (still.grids == grid_of(face(30.0))[None]).all()
+
+
+def test_a_car_touching_a_roadside_object_keeps_its_own_centroid_and_velocity():
+    # An oncoming face at 7 m/s in the ego's lane; from the fourth tick on, a roadside object of
+    # 3 x 2 cells (not in the frame before it: no static layer) lies one empty cell right of its
+    # right end, so that the dilation joins them. The joint group's centroid lies 1.9 m right of
+    # the face; measured by the cells near the track, the lateral velocity stays near the truth's
+    # 0, measured by the joint centroid it does not.
+    post = np.array([[x, y] for x in (0.0, 0.8, 1.6) for y in (-2.4, -3.2)])
+
+    def track(config):
+        tracks, index = (), None
+        for i in range(12):
+            t = 0.1 * i
+            x = 40.0 - 7.0 * t
+            pts = face(x) if i < 3 else np.concatenate([face(x), post + [x, 0.0]])
+            objects = find_objects(grid_of(pts), SPEC)
+            tracks, index = step_tracks(tracks, objects, np.zeros(3), t, config)
+        return tracks[index[0]]
+
+    near = track(CFG)
+    joint = track(TrackerConfig(measure_radius_m=0.0, gate_m=3.5))
+    assert abs(near.mean[3]) < 0.5 and near.mean[2] == pytest.approx(-7.0, abs=1.0)
+    assert abs(joint.mean[3]) > 1.0  # the jump to the joint centroid, read as a swerve

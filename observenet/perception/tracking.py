@@ -9,8 +9,10 @@ works at the control tick (0.1 s, a car moves 2 m) and on objects, not cells:
    grid dilated by one cell, so that a car's outline broken by a missing ray stays one object.
    A group longer than ``max_extent_m`` is layout (a kerb, a wall) and stays where it is.
 2. Each object's centroid, in the world frame, is matched to the tracks' predicted positions
-   (greedy nearest neighbour within ``gate_m``). Unmatched objects start tracks; a track unseen
-   for ``max_missed`` ticks ends.
+   (greedy nearest neighbour within ``gate_m``). A matched object is measured by its cells within
+   ``measure_radius_m`` of the track's prediction: a car whose cells touch a roadside object's
+   would otherwise jump to their joint centroid, and its velocity with it. Unmatched objects
+   start tracks; a track unseen for ``max_missed`` ticks ends.
 3. A constant-velocity Kalman filter per track (state ``[x, y, vx, vy]``, white-acceleration
    process noise ``accel_sigma_mps2``, centroid noise ``centroid_sigma_m``) gives its velocity.
 4. Every object whose track has ``min_updates`` updates and a speed of at least
@@ -29,20 +31,25 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .grid import GridSpec, ego_to_world
+from .grid import GridSpec, ego_to_world, world_to_ego
 
 
 @dataclass(frozen=True)
 class TrackerConfig:
     """The tracker's settings (SI units)."""
 
-    gate_m: float = 3.5  # the farthest a centroid may lie from a track's prediction and still match it
+    # The farthest a centroid may lie from a track's prediction and still match it: a new track
+    # (no velocity yet) of a car at 25 m/s, one tick on.
+    gate_m: float = 2.5
     max_extent_m: float = 8.0  # a group of cells whose box diagonal is longer is layout, not a vehicle
     max_missed: int = 3  # ticks a track is carried unseen before it ends
     min_updates: int = 3  # a track moves its cells only after this many matches
     moving_speed_mps: float = 1.0  # below this a track's cells stay where they are
     accel_sigma_mps2: float = 3.0  # the process noise: the acceleration a track may have
     centroid_sigma_m: float = 0.4  # the measurement noise of a group's centroid
+    # > 0: a matched group is measured by its cells within this of the track's predicted position,
+    # so that a car whose cells touch a roadside object's does not jump to their joint centroid
+    measure_radius_m: float = 2.0
     initial_speed_sigma_mps: float = 15.0  # a new track's velocity prior (any car's speed)
     body_length_m: float = 4.5  # how far behind its seen cells a moving object's body reaches
 
@@ -53,7 +60,7 @@ class TrackerConfig:
         for name in ("max_missed", "min_updates"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
-        for name in ("moving_speed_mps", "body_length_m"):
+        for name in ("moving_speed_mps", "body_length_m", "measure_radius_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"TrackerConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -163,7 +170,15 @@ def step_tracks(tracks: tuple[Track, ...], objects: Objects, pose, t_s: float, c
     for i, tr in enumerate(predicted):
         groups = np.nonzero(match == i)[0]
         if len(groups):
-            out.append(_update(tr, z_world[groups[0]], config.centroid_sigma_m))
+            j = groups[0]
+            z = z_world[j]
+            if config.measure_radius_m > 0:  # the group's cells near the track only
+                near = world_to_ego(tr.mean[None, :2], pose)[0]
+                cells = objects.xy[objects.labels == j]
+                close = np.linalg.norm(cells - near, axis=-1) <= config.measure_radius_m
+                if close.any():
+                    z = ego_to_world(cells[close].mean(axis=0)[None], pose)[0]
+            out.append(_update(tr, z, config.centroid_sigma_m))
             index[groups[0]] = len(out) - 1
         elif tr.missed + 1 <= config.max_missed:
             out.append(Track(tr.mean, tr.cov, tr.t_s, tr.updates, tr.missed + 1))

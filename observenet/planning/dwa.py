@@ -648,7 +648,12 @@ class DWAPlanner:
         return float(clear[0]) if s.ndim == 1 else clear
 
     def _clearance(self, states: np.ndarray, fields: np.ndarray, ft: np.ndarray, t0_s: float) -> np.ndarray:
-        """(S, T) smallest disc clearance at each of steps 1..T.
+        """(S, T) smallest disc clearance at each of steps 1..T of candidates from ``t0_s``."""
+        return self.clearance_at(states[:, 1:], t0_s + self._t_rel[1:], fields, ft)
+
+    def clearance_at(self, states: np.ndarray, t_s: np.ndarray, fields: np.ndarray, ft: np.ndarray) -> np.ndarray:
+        """(S, N) smallest disc clearance of the poses ``states`` (S, N, 4) at the times ``t_s`` (N,),
+        against the obstacle fields ``fields`` at the times ``ft`` (interpolated between frames).
 
         The disc centres go straight to pixel coordinates: u = m01 (y + sin(phi) off) + m02,
         v = m10 (x + cos(phi) off) + m12. The heading's cos / sin are taken in float32 (about
@@ -656,21 +661,21 @@ class DWAPlanner:
         steps at the ~1400 rows of the stacked frames), far coarser than the 1e-7 rad of
         float32 phi times a 3.5 m offset. Clearances agree with a float64 evaluation to ~1e-4 m.
         """
-        z = states[:, 1:]
+        z = states
         phi = z[..., 3].astype(np.float32)
         m = self._ego_to_pixel
-        u_axle = (m[0, 1] * z[..., 1] + m[0, 2]).astype(np.float32)  # (S, T)
+        u_axle = (m[0, 1] * z[..., 1] + m[0, 2]).astype(np.float32)  # (S, N)
         v_axle = (m[1, 0] * z[..., 0] + m[1, 2]).astype(np.float32)
         u_step = np.float32(m[0, 1]) * np.sin(phi)  # pixels per metre of offset along the heading
         v_step = np.float32(m[1, 0]) * np.cos(phi)
-        # (D, S, T): discs first, time last (see sample_fields_px).
+        # (D, S, N): discs first, time last (see sample_fields_px).
         off = self.disc_offsets_m.astype(np.float32)[:, None, None]
         u = off * u_step
         u += u_axle
         v = off * v_step
         v += v_axle
-        i0, i1, w = frame_weights(ft, t0_s + self._t_rel[1:])
-        d = sample_fields_px(fields, u, v, i0, i1, w)  # (D, S, T)
+        i0, i1, w = frame_weights(ft, t_s)
+        d = sample_fields_px(fields, u, v, i0, i1, w)  # (D, S, N)
         return np.minimum.reduce(d, axis=0) - self.disc_radius_m
 
     def _off_road(self, paths: list[ReferencePath], by_path: list, starts: np.ndarray, group: np.ndarray,

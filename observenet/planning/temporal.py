@@ -88,6 +88,13 @@ class TemporalConfig:
     # target-speed distance (stuck behind a slow car). Off: passes start before oncoming cars are seen.
     offset_slow_fraction: float = 0.0
     offset_min_gain_m: float = 5.0  # a shifted chain wins over an unblocked one if this much further
+    # > 0: the wide-gap rule. A chain unblocked but closer than this (m, disc clearance) to what is
+    # predicted also chains the shifted paths, and an unblocked one keeping ``gap_gain_m`` more
+    # clearance wins: an obstacle in the lane is passed on the side with room, not squeezed past
+    # on the side nearer the route. The shift is then held (``plan(previous_offset_m=)``) while
+    # its chain is unblocked, until the route's chain is unblocked and keeps this much. 0: off.
+    gap_clearance_m: float = 0.0
+    gap_gain_m: float = 0.3
     # Reachability gate: a predicted cell counts only within reach_speed * tau + reach_margin of
     # a moving cell or the grid's border (removes phantom cars on an empty road). None: off.
     reach_speed_mps: float | None = 17.0
@@ -127,6 +134,10 @@ class TemporalConfig:
             raise ValueError(f"TemporalConfig.offset_slow_fraction must lie in [0, 1], got {self.offset_slow_fraction!r}")
         if not (math.isfinite(self.offset_min_gain_m) and self.offset_min_gain_m >= 0):
             raise ValueError(f"TemporalConfig.offset_min_gain_m must be >= 0 m, got {self.offset_min_gain_m!r}")
+        for name in ("gap_clearance_m", "gap_gain_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"TemporalConfig.{name} must be >= 0 m, got {value!r}")
         if self.reach_speed_mps is not None and not (math.isfinite(self.reach_speed_mps) and self.reach_speed_mps > 0):
             raise ValueError(f"TemporalConfig.reach_speed_mps must be null or > 0 m/s, got {self.reach_speed_mps!r}")
         if not (math.isfinite(self.reach_margin_m) and self.reach_margin_m >= 0):
@@ -141,7 +152,8 @@ class TemporalResult:
     nothing feasible. frame_times_s: (F,) times of the obstacle fields used. alternatives_tried:
     other first steps and shifted paths chained because the greedy chain was blocked
     (``TemporalConfig``); path_offset_m: the lateral shift of the reference path the chosen
-    chain followed (0: the route itself)."""
+    chain followed (0: the route itself); clearance_m: the smallest disc clearance (m, beyond the
+    disc radius) along the chosen chain's followed segments, against the obstacle fields."""
 
     desired: Trajectory
     frames: np.ndarray
@@ -151,6 +163,7 @@ class TemporalResult:
     frame_times_s: np.ndarray
     alternatives_tried: int = 0
     path_offset_m: float = 0.0
+    clearance_m: float = math.inf
 
 
 def steering_from_states(states: np.ndarray, wheelbase_m: float, max_steer_rad: float) -> float:
@@ -177,7 +190,8 @@ class TemporalPlanner:
              state=None, delta_rad: float | None = None, past_grids: np.ndarray | None = None,
              past_states: np.ndarray | None = None, past_times_s=None,
              predicted_states: np.ndarray | None = None, previous_xy: np.ndarray | None = None,
-             target_speed_mps: float | None = None, left_kerb_m: float | None = None) -> TemporalResult:
+             target_speed_mps: float | None = None, left_kerb_m: float | None = None,
+             previous_offset_m: float = 0.0) -> TemporalResult:
         """Plan z_d^{<t+1 .. t+K>}.
 
         predicted_grids: (K, H, W) Î^{<t+k>} (probabilities) at ``k * frame_dt_s``, k = 1..K
@@ -197,6 +211,8 @@ class TemporalPlanner:
         left_kerb_m: a left kerb (m left of ``path_xy``) closer than the DWA's ``road_left_m``:
           the pass decision's lane keeping (``planning.overtake``); the shifted paths a body on
           them would cross it from are not tried.
+        previous_offset_m: the shift the previous tick's plan followed (its ``path_offset_m``),
+          held by the wide-gap rule (``TemporalConfig.gap_clearance_m``).
         """
         dwa, cfg = self.dwa, self.config
         spec, lim = dwa.grid_spec, dwa.limits
@@ -318,10 +334,15 @@ class TemporalPlanner:
                 and progress(chain) < cfg.offset_slow_fraction * v_goal * n_steps * dt_f)
         cornered = (chain[0] > 0 and not chain[1][0].fallback
                     and not self._stop_is_clear(start, float(delta_rad), fields, times, n_steps * dt_f))
-        if offsets and (slow or cornered):
+        shifted = None
+
+        def shifted_chains() -> list:
             shifted_paths = [path.offset(off) for off in offsets]
             path_offset.update((id(p), off) for p, off in zip(shifted_paths, offsets))
-            shifted = self._chains(plan_steps, n_steps, start, float(delta_rad), dt_f, shifted_paths)
+            return self._chains(plan_steps, n_steps, start, float(delta_rad), dt_f, shifted_paths)
+
+        if offsets and (slow or cornered):
+            shifted = shifted_chains()
             for off, alt in zip(offsets, shifted):
                 tried += 1
                 # fewer blocked steps; or, both unblocked, clearly further: costs against
@@ -331,13 +352,32 @@ class TemporalPlanner:
                     chain, offset = alt, off
                 if chain[0] == 0 and not slow:
                     break
+        clear = self._chain_clearance(chain, fields, times)
+        if cfg.gap_clearance_m > 0 and offsets:
+            # The route's chain, when it is the one chosen so far, is open: unblocked, with room.
+            route_open = offset == 0.0 and chain[0] == 0 and clear >= cfg.gap_clearance_m
+            held = next((off for off in offsets if abs(off - previous_offset_m) < 1e-6), None)
+            squeezed = chain[0] == 0 and clear < cfg.gap_clearance_m
+            if held is not None or squeezed:
+                if shifted is None:
+                    shifted = shifted_chains()
+                    tried += len(shifted)
+                for off, alt in zip(offsets, shifted):
+                    if alt[0] or off == offset:
+                        continue
+                    alt_clear = self._chain_clearance(alt, fields, times)
+                    if (off == held and not route_open) or (squeezed and alt_clear >= clear + cfg.gap_gain_m):
+                        chain, offset, clear = alt, off, alt_clear
+                        if off == held:
+                            break
         n_fallback, steps, segments, seg_delta, seg_t, frames, frame_delta, _ = chain
         t_all = np.concatenate(seg_t + [[n_steps * dt_f]])
         desired = Trajectory(t_all, np.concatenate(segments + [frames[-1:]]),
                              np.concatenate(seg_delta + [frame_delta[-1:]]), "ego")
         return TemporalResult(desired=desired, frames=frames, frame_delta_rad=frame_delta,
                               steps=tuple(steps), n_fallback=n_fallback,
-                              frame_times_s=times, alternatives_tried=tried, path_offset_m=offset)
+                              frame_times_s=times, alternatives_tried=tried, path_offset_m=offset,
+                              clearance_m=clear)
 
     def _chains(self, plan_steps, n_steps: int, z: np.ndarray, delta: float, dt_f: float, paths: list,
                 firsts: list[DWAResult] | None = None) -> list[tuple]:
@@ -374,6 +414,12 @@ class TemporalPlanner:
                 frames[b, k], frame_delta[b, k] = zs[b], deltas[b]
         return [(sum(r.fallback for r in steps[b]), steps[b], segments[b], seg_delta[b], list(seg_t), frames[b],
                  frame_delta[b], float(costs[b])) for b in range(n_b)]
+
+    def _chain_clearance(self, chain: tuple, fields: np.ndarray, times: np.ndarray) -> float:
+        """The smallest disc clearance (m) along a chain's followed segments and its last state."""
+        seg_t = np.concatenate(chain[4])[1:]  # the start pose cannot be changed
+        states = np.concatenate(chain[2])[1:]
+        return float(self.dwa.clearance_at(states[None], seg_t, fields, times).min())
 
     def _stop_is_clear(self, start: np.ndarray, delta_rad: float, fields: np.ndarray, times: np.ndarray,
                        horizon_s: float) -> bool:
