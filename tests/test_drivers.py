@@ -257,30 +257,38 @@ def test_causal_oracle_sees_only_the_traffic_in_view_and_carries_it_on_straight(
     assert 3.0 < np.hypot(*shift) * causal.grid.resolution_m < 4 * 12.0 * 0.5 + 1.0  # 4 frames at <= 12 m/s
 
 
+def replay_window(driver, name: str):
+    """Replay a recorded window (tests/data/) into ``driver``: its grids in place of the lidar,
+    its ego states, steering, route and reference speed tick by tick. Returns the last tick's
+    diagnostics and the recording."""
+    from pathlib import Path
+
+    from sim_pybullet.route import Route
+    from sim_pybullet.runner import Observation
+    from sim_pybullet.state import EgoState
+
+    rec = np.load(Path(__file__).parent / "data" / name)
+    feed = iter(np.unpackbits(rec["grids"], axis=-1, count=int(rec["cells"])))
+    driver.perceive = lambda obs: next(feed)
+    route = Route(rec["route_xy"])
+    for t, (x, y, v, phi), steer in zip(rec["t_s"], rec["states"], rec["steering_rad"]):
+        _, diag = driver.act_with_diagnostics(Observation(float(t), EgoState(x, y, v, phi), float(steer), route,
+                                                          float(rec["ref_speed_mps"]), None))
+    return diag, rec
+
+
 def test_the_plan_keeps_clear_of_a_car_the_network_predicts_in_the_ego_path():
     """A recorded window (tests/data/record_window.py): overtake seed 0, the slow leader ahead.
     Replayed into a fresh ObserveNet Control on the shipped h5s, the network predicts the leader
     where the ego's body would be 2 s ahead at its present speed, and the chosen plan's body
     covers no cell above the planner's threshold in any predicted frame it reaches."""
-    from pathlib import Path
-
     from observenet.eval.closed_loop import make_driver
     from observenet.model import ObserveNetModule
     from observenet.perception import rasterise_footprints
-    from sim_pybullet.route import Route
-    from sim_pybullet.runner import Observation
-    from sim_pybullet.state import EgoState
     from sim_pybullet.vehicle import VehicleParams
 
-    rec = np.load(Path(__file__).parent / "data" / "window_overtake_seed0.npz")
-    grids = np.unpackbits(rec["grids"], axis=-1, count=int(rec["cells"]))
     driver = make_driver("observenet", ObserveNetModule.load("h5s"))
-    feed = iter(grids)
-    driver.perceive = lambda obs: next(feed)  # the recorded grids in place of the lidar
-    route = Route(rec["route_xy"])
-    for t, (x, y, v, phi), steer in zip(rec["t_s"], rec["states"], rec["steering_rad"]):
-        obs = Observation(float(t), EgoState(x, y, v, phi), float(steer), route, float(rec["ref_speed_mps"]), None)
-        _, diag = driver.act_with_diagnostics(obs)
+    diag, rec = replay_window(driver, "window_overtake_seed0.npz")
     assert diag.phase == "temporal" and diag.prediction is not None
     threshold = driver.temporal.config.predicted_occupied_threshold
 
@@ -306,26 +314,13 @@ def test_the_wide_gap_rule_passes_on_the_side_with_room_and_holds_it():
     the defaults squeeze past it on the route's chain (under 0.8 m of disc clearance for the
     last three ticks); with ``gap_clearance_m=0.8`` the first squeezed tick takes a shifted path
     with at least ``gap_gain_m`` more clearance, and the next ticks hold that shift."""
-    from pathlib import Path
-
     from observenet.eval.closed_loop import make_driver
-    from sim_pybullet.route import Route
-    from sim_pybullet.runner import Observation
-    from sim_pybullet.state import EgoState
-
-    rec = np.load(Path(__file__).parent / "data" / "window_opposite_seed13.npz")
-    grids = np.unpackbits(rec["grids"], axis=-1, count=int(rec["cells"]))
-    route = Route(rec["route_xy"])
 
     def replay(**temporal):
         driver = make_driver("tracked_cv", temporal=temporal)
-        feed = iter(grids)
-        driver.perceive = lambda obs: next(feed)  # the recorded grids in place of the lidar
         results, plan = [], driver.temporal.plan
         driver.temporal.plan = lambda *a, **kw: results.append(plan(*a, **kw)) or results[-1]
-        for t, (x, y, v, phi), steer in zip(rec["t_s"], rec["states"], rec["steering_rad"]):
-            driver.act_with_diagnostics(Observation(float(t), EgoState(x, y, v, phi), float(steer), route,
-                                                    float(rec["ref_speed_mps"]), None))
+        replay_window(driver, "window_opposite_seed13.npz")
         return results[-3:]
 
     default, wide = replay(), replay(gap_clearance_m=0.8)

@@ -179,7 +179,7 @@ def step_tracks(tracks: tuple[Track, ...], objects: Objects, pose, t_s: float, c
                 if close.any():
                     z = ego_to_world(cells[close].mean(axis=0)[None], pose)[0]
             out.append(_update(tr, z, config.centroid_sigma_m))
-            index[groups[0]] = len(out) - 1
+            index[j] = len(out) - 1
         elif tr.missed + 1 <= config.max_missed:
             out.append(Track(tr.mean, tr.cov, tr.t_s, tr.updates, tr.missed + 1))
     for j in np.nonzero((match < 0) & vehicle)[0]:

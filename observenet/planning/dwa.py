@@ -661,11 +661,10 @@ class DWAPlanner:
         steps at the ~1400 rows of the stacked frames), far coarser than the 1e-7 rad of
         float32 phi times a 3.5 m offset. Clearances agree with a float64 evaluation to ~1e-4 m.
         """
-        z = states
-        phi = z[..., 3].astype(np.float32)
+        phi = states[..., 3].astype(np.float32)
         m = self._ego_to_pixel
-        u_axle = (m[0, 1] * z[..., 1] + m[0, 2]).astype(np.float32)  # (S, N)
-        v_axle = (m[1, 0] * z[..., 0] + m[1, 2]).astype(np.float32)
+        u_axle = (m[0, 1] * states[..., 1] + m[0, 2]).astype(np.float32)  # (S, N)
+        v_axle = (m[1, 0] * states[..., 0] + m[1, 2]).astype(np.float32)
         u_step = np.float32(m[0, 1]) * np.sin(phi)  # pixels per metre of offset along the heading
         v_step = np.float32(m[1, 0]) * np.cos(phi)
         # (D, S, N): discs first, time last (see sample_fields_px).

@@ -416,7 +416,7 @@ class TemporalPlanner:
                  frame_delta[b], float(costs[b])) for b in range(n_b)]
 
     def _chain_clearance(self, chain: tuple, fields: np.ndarray, times: np.ndarray) -> float:
-        """The smallest disc clearance (m) along a chain's followed segments and its last state."""
+        """The smallest disc clearance (m) along a chain's followed segments, after the start pose."""
         seg_t = np.concatenate(chain[4])[1:]  # the start pose cannot be changed
         states = np.concatenate(chain[2])[1:]
         return float(self.dwa.clearance_at(states[None], seg_t, fields, times).min())
