@@ -310,7 +310,7 @@ class _PredictingDriver(_ClosedLoopDriver):
         memory = self.history.push(obs.t_s, grid, np.array([ego.x_m, ego.y_m, ego.v_mps, ego.phi_rad]))
         if memory is None:  # history not full yet: plain DWA
             self.stats.counters["warmup_ticks"] += 1
-            plan, candidates = self.plain_dwa(obs, grid, path, self._left_kerb_m())
+            plan, candidates = self.plain_dwa(obs, grid, path, self._warmup_left_kerb_m())
             return self.track(obs, plan), TickDiagnostics(grid, path, candidates, plan, None, "warmup",
                                                           pass_phase=self._idle_pass_phase())
         with _Timer(self.stats, "predict"):
@@ -326,6 +326,10 @@ class _PredictingDriver(_ClosedLoopDriver):
     def _left_kerb_m(self) -> float | None:
         """The pass decision's left kerb for this tick (``overtake.left_kerb_m``); None without one."""
         return None
+
+    def _warmup_left_kerb_m(self) -> float | None:
+        """The left kerb of a warm-up tick: the pass decision's (``_left_kerb_m``)."""
+        return self._left_kerb_m()
 
     def _plan(self, obs, memory: AugmentedMemory, path: np.ndarray, prediction: Prediction
               ) -> tuple[Trajectory, np.ndarray | None, str, overtake.LaneView | None]:
@@ -376,6 +380,11 @@ class TemporalDriver(_PredictingDriver):
     def _left_kerb_m(self) -> float | None:
         cfg = self.temporal.config.overtake
         return overtake.left_kerb_m(self.pass_state, cfg) if cfg.enabled else None
+
+    def _warmup_left_kerb_m(self) -> float | None:
+        """The nearer of the pass decision's kerb and ``TemporalConfig.warmup_left_kerb_m``."""
+        kerbs = [k for k in (self._left_kerb_m(), self.temporal.config.warmup_left_kerb_m) if k is not None]
+        return min(kerbs) if kerbs else None
 
     def _decide_pass(self, obs, path: np.ndarray, past_grids: np.ndarray, past_times_s: np.ndarray,
                      pred_grids) -> tuple[ReferencePath | np.ndarray, float, overtake.LaneView]:

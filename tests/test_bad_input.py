@@ -138,6 +138,7 @@ VALUE_ROWS = [
     ("evaluate", ["lidar_noise_std_m=-1"], "lidar_noise_std_m", -1.0, "must be >= 0 m"),
     ("evaluate", ["+temporal.offset_slow_fraction=2"], "temporal.offset_slow_fraction", 2, "must lie in [0, 1]"),
     ("evaluate", ["+temporal.gap_clearance_m=-1"], "temporal.gap_clearance_m", -1, "must be >= 0 m"),
+    ("evaluate", ["+temporal.warmup_left_kerb_m=0"], "temporal.warmup_left_kerb_m", 0, "must be null or > 0 m"),
     ("evaluate", ["+temporal.offset_slow=0.5"], "temporal.offset_slow", 0.5,
      "not a field of TemporalConfig; choose from alternatives, consistency_weight_per_m, fallback,"),
     ("evaluate", ["+nmpc.horizon_steps=1"], "nmpc.horizon_steps", 1, "must be an integer >= 2"),

@@ -937,3 +937,7 @@ def test_the_wide_gap_settings_are_checked():
         with pytest.raises(ValueError, match=f"TemporalConfig.{name} must be >= 0 m"):
             TemporalConfig(**{name: -0.5})
     assert TemporalConfig().gap_clearance_m == 0.0  # off by default
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="TemporalConfig.warmup_left_kerb_m must be null or > 0 m"):
+            TemporalConfig(warmup_left_kerb_m=bad)
+    assert TemporalConfig().warmup_left_kerb_m is None  # off by default

@@ -99,6 +99,11 @@ class TemporalConfig:
     # a moving cell or the grid's border (removes phantom cars on an empty road). None: off.
     reach_speed_mps: float | None = 17.0
     reach_margin_m: float = 2.0
+    # The warm-up (the history not yet full: plain DWA on the newest grid) keeps the body's left
+    # edge within this far left of the route (m; 2.34: 0.59 m past the centre line, up to the edge
+    # of a 2.32 m car centred in the other lane), so that a car stopped or slow ahead is braked
+    # behind, not dodged into a lane nothing has yet been seen to come along. None: road_left_m.
+    warmup_left_kerb_m: float | None = None
     # The pass decision of the drivers that plan with this planner (``planning.overtake``); a
     # mapping of its fields is accepted (``+temporal.overtake.enabled=true``).
     overtake: OvertakeConfig = field(default_factory=OvertakeConfig)
@@ -142,6 +147,9 @@ class TemporalConfig:
             raise ValueError(f"TemporalConfig.reach_speed_mps must be null or > 0 m/s, got {self.reach_speed_mps!r}")
         if not (math.isfinite(self.reach_margin_m) and self.reach_margin_m >= 0):
             raise ValueError(f"TemporalConfig.reach_margin_m must be >= 0 m, got {self.reach_margin_m!r}")
+        kerb = self.warmup_left_kerb_m
+        if kerb is not None and not (isinstance(kerb, (int, float)) and math.isfinite(kerb) and kerb > 0):
+            raise ValueError(f"TemporalConfig.warmup_left_kerb_m must be null or > 0 m, got {kerb!r}")
 
 
 @dataclass(frozen=True)
