@@ -97,17 +97,17 @@ def test_path_in_ego_frame_starts_at_the_ego():
 def test_the_warm_up_waits_behind_a_slow_car_in_its_lane_with_the_warm_up_kerb():
     """Overtake seed 0: a slow leader 24 m ahead at the start. The warm-up's plain DWA (the
     history not yet full, 2 s) dodges it into the oncoming lane, where the oncoming car later
-    hits the ego; with ``warmup_left_kerb_m`` 2.34 the body's left edge stays 0.59 m past the
-    centre line, and the ego stays in its lane and brakes behind the leader."""
+    hits the ego; with ``warmup_left_kerb_m`` 2.34 the body's left edge stays within 0.59 m past
+    the centre line, and the ego stays in its lane and brakes behind the leader."""
     from observenet.planning.temporal import TemporalConfig
 
     ends = {}
     for kerb in (None, 2.34):
         driver = const_vel_driver(temporal=TemporalConfig(warmup_left_kerb_m=kerb), **UNTIMED)
-        log, a, ticks = drive(scenarios.build("overtake", 0), driver, 20)
+        scenario = scenarios.build("overtake", 0)
+        log, a, ticks = drive(scenario, driver, 20)
         assert [t.phase for t in ticks] == ["warmup"] * 20
-        route_y = -1.75  # the right lane's centre, the route along +x
-        left_edge = a["ego"][:, 1] - route_y + 0.5 * driver.limits.width_m
+        left_edge = scenario.route.signed_distances(a["ego"][:, :2]) + 0.5 * driver.limits.width_m
         ends[kerb] = (left_edge.max(), a["ego"][-1, 2])
     assert ends[None][0] > 2.44  # across the kerb, the body's edge in the oncoming lane (2.49 m)
     assert ends[2.34][0] < 1.75  # its own lane: the edge inside the centre line (1.32 m)
