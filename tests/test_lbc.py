@@ -172,7 +172,12 @@ def test_an_lbc_training_runs_on_the_tiny_dataset_and_its_checkpoint_drives(role
                                                 "trainer.limit_val_batches=1", "trainer.limit_test_batches=1",
                                                 "callbacks.progress_bar=false", f"run_dir={tmp_path}"]))
     out = train_lbc(cfg)
-    assert out["best_checkpoint"] and np.isfinite(out["test"]["test/expert_err_m"])
+    test = out["test"]
+    assert out["best_checkpoint"] and np.isfinite(test["test/expert_err_m"])
+    # the card's per-waypoint errors: their mean is the mean error, and the baseline's grow with the reach
+    per_step = [test[f"test/err_{k}_m"] for k in range(1, 6)]
+    assert np.mean(per_step) == pytest.approx(test["test/expert_err_m"], rel=1e-4)
+    assert test["test/straight_err_5_m"] >= test["test/straight_err_1_m"]
     module = LBCModule.load(out["best_checkpoint"])
     assert module.hparams.role == role
     for control in ("nmpc", "pid"):

@@ -211,3 +211,47 @@ def test_the_teacher_in_the_closed_loop_sees_what_generation_recorded(dataset):
             obs = types.SimpleNamespace(ego=types.SimpleNamespace(x_m=x, y_m=y, v_mps=v, phi_rad=phi), route=sc.route)
             got = driver._image(obs, None)
     assert got is not None and np.array_equal(got[0].astype(np.uint8), want)
+
+
+def test_the_teacher_sees_a_car_hidden_from_the_lidar_and_the_student_does_not():
+    """The teacher cheats: a car right behind another one, in the shadow of the ego's lidar, is in
+    the teacher's view (drawn from the scenario's true bodies) and not in the lidar grid, the
+    student's only sight of traffic."""
+    from observenet.lbc.driver import LBCDriver, student_input
+    from observenet.lbc.system import LBCModule
+    from sim_pybullet import scenarios
+    from sim_pybullet.lidar import Lidar
+    from sim_pybullet.runner import Observation
+    from sim_pybullet.state import EgoState
+
+    teacher = LBCDriver(LBCModule(role="teacher"))
+    student = LBCDriver(LBCModule(role="student"))
+    with scenarios.build("multi_vehicle", 0) as sc:
+        e = sc.ego.state()
+        ahead = lambda d: EgoState(e.x_m + d * np.cos(e.phi_rad), e.y_m + d * np.sin(e.phi_rad), 0.0, e.phi_rad)
+        # the near car 14 m ahead in the ego's lane: the lidar's rings that point down end on its
+        # rear or its roof (the -1 degree ring, from 0.25 m above the roof, on the roof), so none
+        # reaches the car 3 m behind it; the rest of the traffic 300 m away
+        spots = [ahead(14.0), ahead(14.0 + sc.ego.params.length_m + 3.0)]
+        spots += [ahead(300.0 + 10 * k) for k in range(len(sc.traffic) - 2)]
+        for agent, s in zip(sc.traffic, spots):
+            agent.vehicle.reset(s)
+        sc.world.step()
+        lidar = Lidar(sc.ego)
+        teacher.reset(sc)
+        student.reset(sc)
+        for k in range(student.history.ticks.maxlen):  # 2 s at 10 Hz: both histories fill
+            obs = Observation(k * 0.1, sc.ego.state(), 0.0, sc.route, sc.ref_speed_mps, lidar.scan())
+            grid = student.perceive(obs)
+            view = teacher._image(obs, None)
+            student_in = student_input(student.history, obs, grid, student.grid)
+        assert view is not None and student_in is not None
+        bev = view[0][PRIVILEGED_CHANNELS.index("vehicles")].astype(bool)
+        body = sc.traffic[0].vehicle.params
+        pose = (obs.ego.x_m, obs.ego.y_m, obs.ego.phi_rad)
+        near, hidden = (rasterise_footprints(body.footprint(s.x_m, s.y_m, s.phi_rad), pose, GRID).astype(bool)
+                        for s in (a.vehicle.state() for a in sc.traffic[:2]))
+        assert bev[near].all() and bev[hidden].all()  # the teacher: both bodies
+        assert grid[near].sum() >= 3 and grid[hidden].sum() == 0  # the lidar: the near car's rear, nothing behind
+    newest = student_in[0][-2]  # the student's newest lidar frame, warped to the anchor (the route is last)
+    assert newest[near].sum() >= 3 and newest[hidden].sum() == 0
