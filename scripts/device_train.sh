@@ -10,6 +10,7 @@
 #
 #   bash scripts/device_train.sh pack [DATA_DIR]      # here, once: .carry/dataset.tar.zst + .carry/whl/
 #   run(command="bash scripts/device_train.sh train h2s_scratch h5s_gap02", carry=[".carry"], timeout_s=580)
+#   run(command="bash scripts/device_train.sh train lbc_teacher lbc_student0 lbc_student1", carry=[".carry"], timeout_s=580)
 #
 # "train" writes <name>.pt and <name>.json for each model, and device_train.log, to $OUT (8 files
 # come back: 3 models a call). Commit them under observenet/weights/ once their cards are read.
@@ -21,6 +22,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 CARRY=.carry
 WHEELS="hydra-core omegaconf antlr4-python3-runtime control"  # pure Python: wheels built here run there
+RUNS=/tmp/device_runs
 
 recipe() {  # the training overrides of each model this script can train (each card says which)
   case "$1" in
@@ -28,8 +30,17 @@ recipe() {  # the training overrides of each model this script can train (each c
     h10s_scratch) echo "horizon=10s" ;;
     h20s) echo "model.init_from=h5s horizon=20s model.moving_weight=14 model.moving_weight_exponent=1.0 trainer.max_epochs=3" ;;
     h5s_gap02) echo "model.init_from=h5s model.prior_gap_s=0.2 model.moving_weight=14 model.moving_weight_exponent=1.0 trainer.max_epochs=3" ;;
-    *) echo "device_train.sh: unknown model '$1'; choose from h2s_scratch h10s_scratch h20s h5s_gap02" >&2; return 2 ;;
+    # Learning by Cheating (docs/lbc.md): the teacher, then the student on the expert (phase 0) and
+    # on the teacher (phase 1, white-box), each from the run before it in the same call
+    lbc_teacher) echo "lbc.role=teacher" ;;
+    lbc_student0) echo "lbc.role=student" ;;
+    lbc_student1) echo "lbc.role=student lbc.supervision=teacher lbc.teacher=$RUNS/lbc_teacher/checkpoints/last.ckpt lbc.init_from=$RUNS/lbc_student0/checkpoints/last.ckpt" ;;
+    *) echo "device_train.sh: unknown model '$1'; choose from h2s_scratch h10s_scratch h20s h5s_gap02 lbc_teacher lbc_student0 lbc_student1" >&2; return 2 ;;
   esac
+}
+
+entry() {  # the training entry point of a model: LBC's or ObserveNet's train.py
+  case "$1" in lbc_*) echo "-m observenet.lbc.train" ;; *) echo "train.py" ;; esac
 }
 
 pack() {
@@ -61,9 +72,9 @@ train() {
   data="$datasets/$(cat "$CARRY/dataset.name")"
   [ -f "$data/meta.json" ] || { mkdir -p "$datasets"; zstd -q -d -c "$CARRY/dataset.tar.zst" | tar -C "$datasets" -xf -; }
   for name in "$@"; do
-    local run="/tmp/device_runs/$name" t0=$SECONDS
+    local run="$RUNS/$name" t0=$SECONDS
     # shellcheck disable=SC2046,SC2086
-    python3 train.py $(recipe "$name") trainer="${TRAINER:-gpu}" data.data_dir="$data" run_dir="$run" \
+    python3 $(entry "$name") $(recipe "$name") trainer="${TRAINER:-gpu}" data.data_dir="$data" run_dir="$run" \
       callbacks.progress_bar=false ${EXTRA:-} 2>&1 | tee -a "$out/device_train.log" | grep -E "val/loss|Error|error" || true
     local ckpt
     ckpt=$(ls -t "$run"/checkpoints/best-*.ckpt 2>/dev/null | head -1)
