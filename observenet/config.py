@@ -227,6 +227,7 @@ class LBCModelConfig:
     max_shift_m: float = 1.0  # augmentation: the ego moved by up to this ...
     max_rotation_deg: float = 5.0  # ... and turned by up to this
     prior_sigma_m: Optional[float] = 4.0  # the heatmaps' straight-on prior (lbc/network.py); null: none
+    prior_sigma_grows: bool = True  # the earlier waypoints' priors narrower in proportion to their time
 
 
 @dataclass

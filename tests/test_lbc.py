@@ -278,3 +278,22 @@ def test_the_straight_on_prior_starts_an_untrained_net_at_the_baseline():
     assert err.max() < 1.0, err
     plain = LBCModule(role="teacher", prior_sigma_m=None).eval()
     assert (plain(image, speed) - straight).norm(dim=-1)[2:, -1].min() > 10.0  # 25-30 m short at 2.5 s
+
+
+def test_the_near_waypoints_prior_is_narrow_so_a_logit_slope_moves_them_little():
+    """A logit slope g per metre moves a Gaussian heatmap's expectation by sigma^2 g: with one 4 m
+    width, 0.02 per metre moves every waypoint about 0.32 m; with the widths grown in time, the
+    0.5 s waypoint (1 m wide) moves 0.02 m and the last one still 0.32 m."""
+    from observenet.lbc.network import WaypointNet, WaypointNetConfig
+
+    t = torch.arange(1, 6) * 0.5
+    grows, flat = (WaypointNet(WaypointNetConfig(5, prior_sigma_grows=g)) for g in (True, False))
+    assert grows.prior_sigmas_m(t).tolist() == pytest.approx([1.0, 1.6, 2.4, 3.2, 4.0])
+    assert flat.prior_sigmas_m(t).tolist() == pytest.approx([4.0] * 5)
+    speed = torch.tensor([10.0])
+    for net, want in ((grows, [0.02, 0.051, 0.115, 0.205, 0.32]), (flat, [0.32] * 5)):
+        prior = net.straight_prior(speed)
+        ramp = 0.02 * net.softargmax.x[None, None, :, None].expand_as(prior)  # 0.02 per metre forward
+        shift = net.softargmax(prior + ramp) - net.softargmax(prior)
+        assert shift[0, :, 0].tolist() == pytest.approx(want, abs=0.01)
+        assert shift[0, :, 1].abs().max() < 1e-4

@@ -12,7 +12,13 @@ Shapes: image (B, C, H, W), speed (B,) m/s -> waypoints (B, W, 2) ``[x, y]`` m i
 heatmaps (B, W, H/2, W/2) logits.
 
 The straight-on prior (``prior_sigma_m``): each heatmap's logits get a Gaussian log-prior centred
-where driving straight on at the present speed would be at that waypoint's time, ``sigma`` wide.
+where driving straight on at the present speed would be at that waypoint's time, ``sigma`` wide
+at the last waypoint. With ``prior_sigma_grows`` the earlier waypoints' widths shrink with their
+time (``sigma * t_k / t_last``, at least ``PRIOR_SIGMA_FLOOR_M``): a logit slope of ``g`` per metre
+moves a heatmap's expectation by about ``sigma^2 g``, so one width of 4 m for every waypoint let
+the learned logits push the 0.5 s waypoint 0.3 m off, five times driving straight on's error
+(docs/experiments/2026-12-25-lbc-90k-teacher.md), where 0.5 s of driving rarely leaves straight on
+by more than a metre.
 An untrained network's soft-argmax then starts at that baseline instead of at the grid's centre
 (the mean of a near-uniform softmax over the whole 102 m grid), and learns the corrections: the
 first teachers without it ended far worse than the baseline they had to beat
@@ -29,7 +35,10 @@ from torch import nn
 from ..perception import GridSpec
 
 SPEED_SCALE_MPS = 10.0  # the speed channel is v / this
-STRAIGHT_PRIOR_SIGMA_M = 4.0  # the straight-on prior's width: a lane change is 3.5 m
+STRAIGHT_PRIOR_SIGMA_M = 4.0  # the straight-on prior's width at the last waypoint: a lane change is 3.5 m
+# the narrowest width: on the 1.6 m heatmap cells a Gaussian this wide has its expectation within
+# 4 mm of its centre (0.8 m: 36 mm, 0.6 m: 0.18 m)
+PRIOR_SIGMA_FLOOR_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -40,6 +49,7 @@ class WaypointNetConfig:
     grid: GridSpec = GridSpec()
     frame_dt_s: float = 0.5  # waypoint k is (k + 1) frame_dt_s ahead
     prior_sigma_m: float | None = STRAIGHT_PRIOR_SIGMA_M
+    prior_sigma_grows: bool = True  # the earlier waypoints' priors narrower, in proportion to their time
 
 
 def _stage(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -98,14 +108,21 @@ class WaypointNet(nn.Module):
         return self.softargmax(logits), logits
 
     def straight_prior(self, speed_mps: torch.Tensor) -> torch.Tensor:
-        """(B,) -> (B, W, h, w) log-prior: -d^2 / (2 sigma^2), d the distance of each heatmap cell
-        from straight on at the present speed at each waypoint's time."""
+        """(B,) -> (B, W, h, w) log-prior: -d^2 / (2 sigma_k^2), d the distance of each heatmap cell
+        from straight on at the present speed at waypoint k's time."""
         sm = self.softargmax
         t = torch.arange(1, self.config.waypoints + 1, device=speed_mps.device) * self.config.frame_dt_s
         ahead = speed_mps[:, None] * t  # (B, W) m along +x
         dx2 = (sm.x[None, None, :] - ahead[..., None]) ** 2  # (B, W, h)
         d2 = dx2[..., None] + (sm.y ** 2)[None, None, None, :]  # (B, W, h, w)
-        return -d2 / (2 * self.config.prior_sigma_m ** 2)
+        return -d2 / (2 * self.prior_sigmas_m(t)[None, :, None, None] ** 2)
+
+    def prior_sigmas_m(self, t_s: torch.Tensor) -> torch.Tensor:
+        """(W,) waypoint times -> (W,) the prior's width at each."""
+        sigma = self.config.prior_sigma_m
+        if not self.config.prior_sigma_grows:
+            return torch.full_like(t_s, sigma)
+        return (sigma * t_s / t_s[-1]).clamp(min=min(PRIOR_SIGMA_FLOOR_M, sigma))
 
 
-__all__ = ["SPEED_SCALE_MPS", "STRAIGHT_PRIOR_SIGMA_M", "SpatialSoftArgmax", "WaypointNet", "WaypointNetConfig"]
+__all__ = ["PRIOR_SIGMA_FLOOR_M", "SPEED_SCALE_MPS", "STRAIGHT_PRIOR_SIGMA_M", "SpatialSoftArgmax", "WaypointNet", "WaypointNetConfig"]

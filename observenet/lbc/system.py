@@ -40,7 +40,7 @@ class LBCModule(L.LightningModule):
                  frame_dt_s: float = 0.5, tau_i: int = 5, grid_size_m: float = 102.4,
                  grid_resolution_m: float = 0.8, channels: tuple[int, ...] = (32, 64, 96), lr: float = 1e-3,
                  max_shift_m: float = 1.0, max_rotation_deg: float = 5.0,
-                 prior_sigma_m: float | None = STRAIGHT_PRIOR_SIGMA_M):
+                 prior_sigma_m: float | None = STRAIGHT_PRIOR_SIGMA_M, prior_sigma_grows: bool = True):
         super().__init__()
         if role not in ROLES:
             raise ValueError(f"role={role!r}: choose from {', '.join(ROLES)}")
@@ -51,7 +51,7 @@ class LBCModule(L.LightningModule):
         self.grid = GridSpec(grid_size_m, grid_resolution_m)
         in_channels = len(PRIVILEGED_CHANNELS) if role == "teacher" else tau_i + 1
         self.net = WaypointNet(WaypointNetConfig(in_channels, waypoints, tuple(channels), self.grid, frame_dt_s,
-                                                 prior_sigma_m))
+                                                 prior_sigma_m, prior_sigma_grows))
         self.teacher: LBCModule | None = None  # supervision="teacher": set by set_teacher, never trained
 
     @property

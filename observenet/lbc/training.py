@@ -66,7 +66,7 @@ def train_lbc(cfg, run_dir: str | Path | None = None) -> dict[str, Any]:
                        frame_dt_s=c["frame_dt_s"], tau_i=c["tau_i"], grid_size_m=grid.size_m,
                        grid_resolution_m=grid.resolution_m, channels=tuple(m["channels"]), lr=m["lr"],
                        max_shift_m=m["max_shift_m"], max_rotation_deg=m["max_rotation_deg"],
-                       prior_sigma_m=m["prior_sigma_m"])
+                       prior_sigma_m=m["prior_sigma_m"], prior_sigma_grows=m["prior_sigma_grows"])
     if m["init_from"] and c["ckpt_path"] is None:
         module.net.load_state_dict(LBCModule.load(m["init_from"]).net.state_dict())
         print(f"lbc: weights from {m['init_from']}", file=sys.stderr)
