@@ -15,10 +15,10 @@ The straight-on prior (``prior_sigma_m``): each heatmap's logits get a Gaussian 
 where driving straight on at the present speed would be at that waypoint's time, ``sigma`` wide
 at the last waypoint. With ``prior_sigma_grows`` the earlier waypoints' widths shrink with their
 time (``sigma * t_k / t_last``, at least ``PRIOR_SIGMA_FLOOR_M``): a logit slope of ``g`` per metre
-moves a heatmap's expectation by about ``sigma^2 g``, so one width of 4 m for every waypoint let
-the learned logits push the 0.5 s waypoint 0.3 m off, five times driving straight on's error
-(docs/experiments/2026-12-25-lbc-90k-teacher.md), where 0.5 s of driving rarely leaves straight on
-by more than a metre.
+moves a heatmap's expectation by about ``sigma^2 g``, and 0.5 s of driving rarely leaves straight
+on by more than a metre, where a lane change in 2.5 s leaves it by 3.5 m. On the 90K dataset
+this lowered the 2.0 s and 2.5 s waypoints' validation errors below driving straight on's
+(docs/experiments/2026-12-25-lbc-90k-teacher.md).
 An untrained network's soft-argmax then starts at that baseline instead of at the grid's centre
 (the mean of a near-uniform softmax over the whole 102 m grid), and learns the corrections: the
 first teachers without it ended far worse than the baseline they had to beat
