@@ -111,11 +111,21 @@ class WaypointNet(nn.Module):
         """(B,) -> (B, W, h, w) log-prior: -d^2 / (2 sigma_k^2), d the distance of each heatmap cell
         from straight on at the present speed at waypoint k's time."""
         sm = self.softargmax
-        t = torch.arange(1, self.config.waypoints + 1, device=speed_mps.device) * self.config.frame_dt_s
-        ahead = speed_mps[:, None] * t  # (B, W) m along +x
+        t = self.waypoint_times_s(speed_mps.device)
+        ahead = self.straight_on(speed_mps)[..., 0]  # (B, W) m along +x
         dx2 = (sm.x[None, None, :] - ahead[..., None]) ** 2  # (B, W, h)
         d2 = dx2[..., None] + (sm.y ** 2)[None, None, None, :]  # (B, W, h, w)
         return -d2 / (2 * self.prior_sigmas_m(t)[None, :, None, None] ** 2)
+
+    def waypoint_times_s(self, device=None) -> torch.Tensor:
+        """(W,) each waypoint's time ahead: (k + 1) frame_dt_s."""
+        return torch.arange(1, self.config.waypoints + 1, device=device) * self.config.frame_dt_s
+
+    def straight_on(self, speed_mps: torch.Tensor) -> torch.Tensor:
+        """(B,) -> (B, W, 2) ego-frame waypoints of driving straight on at the present speed (the
+        prior's centres, and the baseline the waypoints are measured against)."""
+        ahead = speed_mps[:, None] * self.waypoint_times_s(speed_mps.device)
+        return torch.stack([ahead, torch.zeros_like(ahead)], -1)
 
     def prior_sigmas_m(self, t_s: torch.Tensor) -> torch.Tensor:
         """(W,) waypoint times -> (W,) the prior's width at each."""

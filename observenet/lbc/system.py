@@ -103,9 +103,7 @@ class LBCModule(L.LightningModule):
         self.log(f"{stage}/expert_err_m", err.mean(), batch_size=b)
         self.log(f"{stage}/final_err_m", err[:, -1].mean(), batch_size=b)
         if stage != "train":  # per waypoint, and the baseline: straight ahead at the current speed
-            t = torch.arange(1, self.hparams.waypoints + 1, device=pred.device) * self.hparams.frame_dt_s
-            straight = torch.stack([speed[:, None] * t, torch.zeros_like(speed[:, None] * t)], -1)
-            straight_err = (straight - expert).norm(dim=-1)
+            straight_err = (self.net.straight_on(speed) - expert).norm(dim=-1)
             self.log(f"{stage}/straight_err_m", straight_err.mean(), batch_size=b)
             for k in range(self.hparams.waypoints):  # waypoint k + 1, (k + 1) * frame_dt_s ahead
                 self.log(f"{stage}/err_{k + 1}_m", err[:, k].mean(), batch_size=b)
